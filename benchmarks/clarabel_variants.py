@@ -63,7 +63,16 @@ def main() -> None:
             settings.chordal_decomposition_enable = False
         for key, value in options.items():
             setattr(settings, key, value)
-        state[name] = {"settings": settings, "update": update, "solver": None, "ms": [], "its": [], "dK": 0.0, "du": 0.0, "dg": 0.0}
+        state[name] = {
+            "settings": settings,
+            "update": update,
+            "solver": None,
+            "ms": [],
+            "its": [],
+            "dK": 0.0,
+            "du": 0.0,
+            "dg": 0.0,
+        }
     plain_ms = []
     for theta, xi in zip(thetas, xis):
         rows = input_constraint_rows(robot, float(theta), params.b)

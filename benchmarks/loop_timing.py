@@ -88,8 +88,19 @@ def main() -> int:
     with tempfile.TemporaryDirectory(prefix="khepera-loop-") as tmp:
         log = Path(tmp) / "run.csv"
         command = [
-            sys.executable, "-m", "khepera_rhc.cli", "track", args.trajectory, "--mock",
-            "--controller", args.controller, "--duration", str(args.duration), "--no-live", "--log", str(log),
+            sys.executable,
+            "-m",
+            "khepera_rhc.cli",
+            "track",
+            args.trajectory,
+            "--mock",
+            "--controller",
+            args.controller,
+            "--duration",
+            str(args.duration),
+            "--no-live",
+            "--log",
+            str(log),
         ]
         before = resource.getrusage(resource.RUSAGE_CHILDREN)
         wall_start = time.monotonic()

@@ -66,7 +66,8 @@ def main() -> int:
         log = Path(tmp) / "run.csv"
         subprocess.run(
             [*script, "simulate", "eight", "--duration", "1", "--no-live", "--log", str(log)],
-            capture_output=True, check=True,
+            capture_output=True,
+            check=True,
         )
         checks = {
             "--help": heavy_imports(["--help"]),
@@ -88,7 +89,9 @@ def main() -> int:
     if args.json:
         print(json.dumps(result))
         return 0
-    print(f"$ {' '.join(Path(script[0]).name if i == 0 else a for i, a in enumerate(script))} --help  ({args.runs} runs)")
+    print(
+        f"$ {' '.join(Path(script[0]).name if i == 0 else a for i, a in enumerate(script))} --help  ({args.runs} runs)"
+    )
     print(f"median {result['help_median_s'] * 1000:.0f} ms, max {result['help_max_s'] * 1000:.0f} ms")
     for name, (modules, code) in checks.items():
         print(f"{name}: exit {code}, heavy imports: {', '.join(modules) or 'none'}")

@@ -10,8 +10,9 @@ from __future__ import annotations
 import errno
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable, TypeVar
+from typing import Any, TypeVar
 
 import serial
 
@@ -100,9 +101,7 @@ class Khepera4:
         """Open `port` exclusively and get past the first-request quirk. Raises LinkError."""
         _check_settings(max_speed, timeout)
         try:
-            link = serial.serial_for_url(
-                port, baudrate=baudrate, timeout=POLL, write_timeout=timeout, exclusive=True
-            )
+            link = serial.serial_for_url(port, baudrate=baudrate, timeout=POLL, write_timeout=timeout, exclusive=True)
         except (serial.SerialException, OSError, ValueError) as exc:
             raise open_failure(port, exc) from exc
         try:
@@ -151,7 +150,7 @@ class Khepera4:
                     raise MalformedReply(letter, "truncated (no end of line before the timeout)", bytes(line))
                 raise ReplyTimeout(letter, f"within {max(0.0, until - started):.2f} s")
             waiting = self._io(lambda: self._port.in_waiting)
-            line += self._io(lambda: self._port.read(max(1, waiting)))
+            line += self._io(lambda n=max(1, waiting): self._port.read(n))
         return bytes(line[: line.index(b"\n") + 1])  # anything after it is flushed before the next request
 
     def _exchange(self, request: bytes, letter: str, until: float) -> Reply:
@@ -265,4 +264,3 @@ class Khepera4:
 
     def __repr__(self) -> str:
         return f"Khepera4({self.name!r}, max_speed={self.max_speed}, timeout={self.timeout})"
-

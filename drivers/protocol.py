@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import numbers
 import re
-from typing import Callable, NamedTuple, Union
+from collections.abc import Callable
+from typing import NamedTuple
 
 from drivers.errors import ErrorReply, MalformedReply, UnexpectedReply
 
@@ -153,7 +154,7 @@ class Values(NamedTuple):
     values: tuple[int, ...]
 
 
-Reply = Union[Ack, Version, WheelPair, Battery, Values]
+Reply = Ack | Version | WheelPair | Battery | Values
 
 
 def _check_count(letter: str, fields: list[str], count: int) -> None:

@@ -141,12 +141,18 @@ def run_bench(steps: int, as_json: bool, seed: int) -> dict[str, Any]:
     for column in ("median ms", "p99 ms", "max ms", "fallbacks"):
         table.add_column(column, justify="right")
     table.add_row(
-        f"{result['solver']} (default)", f"{result['median_ms']:.3f}", f"{result['p99_ms']:.3f}",
-        f"{result['max_ms']:.3f}", str(result["fallbacks"]),
+        f"{result['solver']} (default)",
+        f"{result['median_ms']:.3f}",
+        f"{result['p99_ms']:.3f}",
+        f"{result['max_ms']:.3f}",
+        str(result["fallbacks"]),
     )
     table.add_row(
-        "cvxpy (plain problem.solve)", f"{result['baseline_median_ms']:.3f}", f"{result['baseline_p99_ms']:.3f}",
-        f"{result['baseline_max_ms']:.3f}", str(result["baseline_fallbacks"]),
+        "cvxpy (plain problem.solve)",
+        f"{result['baseline_median_ms']:.3f}",
+        f"{result['baseline_p99_ms']:.3f}",
+        f"{result['baseline_max_ms']:.3f}",
+        str(result["baseline_fallbacks"]),
     )
     console = Console()
     console.print(table)

@@ -7,9 +7,9 @@ Heavy modules (cvxpy, matplotlib, the controllers) are imported inside the comma
 
 from __future__ import annotations
 
-from enum import Enum
+from enum import StrEnum
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 
@@ -25,7 +25,7 @@ app = typer.Typer(
 EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 1, 2, 130
 
 
-class Robot(str, Enum):
+class Robot(StrEnum):
     khepera4 = "khepera4"
     paper = "paper"
 
@@ -48,7 +48,7 @@ def _guarded(action):
             typer.echo("khepera-rhc: interrupted; robot sent D,0,0", err=True)
         else:
             typer.echo("khepera-rhc: interrupted; D,0,0 was not acknowledged: the robot may still be moving", err=True)
-        raise typer.Exit(EXIT_INTERRUPTED)
+        raise typer.Exit(EXIT_INTERRUPTED) from None
     except Exception as exc:  # the driver's typed errors: one line, no traceback
         from drivers.errors import KheperaError
 
@@ -63,21 +63,30 @@ CONTROLLER_HELP = "rhc (the paper's online law), rhc-offline, fl-pd, blazic, kuh
 # The options track and simulate share, declared once.
 TrajectoryArg = Annotated[str, typer.Argument(help=TRAJECTORY_HELP)]
 ControllerOpt = Annotated[str, typer.Option(help=CONTROLLER_HELP)]
-RobotOpt = Annotated[Robot, typer.Option(help="parameter preset: khepera4 (K-Team geometry) or paper (the paper's values)")]
-ConfigOpt = Annotated[Optional[Path], typer.Option(help="TOML file overriding \\[robot] and \\[controller.NAME] parameters")]
-StartOpt = Annotated[Optional[str], typer.Option(help="start pose x,y,theta (m, m, rad); default: the trajectory's")]
-DurationOpt = Annotated[Optional[float], typer.Option(help="seconds to run; default: the trajectory's length")]
+RobotOpt = Annotated[
+    Robot, typer.Option(help="parameter preset: khepera4 (K-Team geometry) or paper (the paper's values)")
+]
+ConfigOpt = Annotated[
+    Path | None, typer.Option(help="TOML file overriding \\[robot] and \\[controller.NAME] parameters")
+]
+StartOpt = Annotated[str | None, typer.Option(help="start pose x,y,theta (m, m, rad); default: the trajectory's")]
+DurationOpt = Annotated[float | None, typer.Option(help="seconds to run; default: the trajectory's length")]
 MaxSpeedOpt = Annotated[
-    Optional[int], typer.Option(help="wheel speed limit in speed units (1 to 1200); default: the config's [robot] max_speed, else 250")
+    int | None,
+    typer.Option(
+        help="wheel speed limit in speed units (1 to 1200); default: the config's [robot] max_speed, else 250"
+    ),
 ]
 LogOpt = Annotated[
-    Optional[Path],
-    typer.Option(help="CSV log path (a JSON summary is written beside it); default runs/<time>-<trajectory>-<controller>.csv"),
+    Path | None,
+    typer.Option(
+        help="CSV log path (a JSON summary is written beside it); default runs/<time>-<trajectory>-<controller>.csv"
+    ),
 ]
 ExperimentOpt = Annotated[int, typer.Option(help="1: the reference and its derivatives known ahead; 2: only r(k)")]
 
 
-def _run(options, live: Optional[bool]) -> None:
+def _run(options, live: bool | None) -> None:
     from khepera_rhc.interrupts import interrupts
     from khepera_rhc.run import execute, prepare
     from khepera_rhc.telemetry import make_telemetry
@@ -88,7 +97,9 @@ def _run(options, live: Optional[bool]) -> None:
 
     prepared = prepare(options)
     title = f"{prepared.trajectory.name} · {options.controller}"
-    telemetry = make_telemetry(live, title, prepared.steps, prepared.config.robot.sample_time, prepared.config.robot.max_speed)
+    telemetry = make_telemetry(
+        live, title, prepared.steps, prepared.config.robot.sample_time, prepared.config.robot.max_speed
+    )
     with telemetry:
         summary = execute(prepared, on_step=telemetry)
     m = summary["metrics"]
@@ -103,8 +114,14 @@ def _run(options, live: Optional[bool]) -> None:
 @app.command()
 def track(
     trajectory: TrajectoryArg,
-    port: str = typer.Option("/dev/rfcomm0", help="serial device path or pyserial URL (socket://host:port, rfc2217://...)"),
-    mock: bool = typer.Option(False, "--mock", help="start the bundled mock robot on a pseudo-terminal and drive it through the same serial stack"),
+    port: str = typer.Option(
+        "/dev/rfcomm0", help="serial device path or pyserial URL (socket://host:port, rfc2217://...)"
+    ),
+    mock: bool = typer.Option(
+        False,
+        "--mock",
+        help="start the bundled mock robot on a pseudo-terminal and drive it through the same serial stack",
+    ),
     controller: ControllerOpt = "rhc",
     robot: RobotOpt = Robot.khepera4,
     config: ConfigOpt = None,
@@ -112,11 +129,16 @@ def track(
     duration: DurationOpt = None,
     max_speed: MaxSpeedOpt = None,
     log: LogOpt = None,
-    live: Optional[bool] = typer.Option(None, "--live/--no-live", help="live console telemetry; default: when stdout is a terminal"),
+    live: bool | None = typer.Option(
+        None, "--live/--no-live", help="live console telemetry; default: when stdout is a terminal"
+    ),
     experiment: ExperimentOpt = 1,
     dead_time: float = typer.Option(1.0, help="seconds without a good reply before the link counts as lost"),
-    mock_args: Optional[str] = typer.Option(
-        None, "--mock-args", metavar="OPTIONS", rich_help_panel="Testing",
+    mock_args: str | None = typer.Option(
+        None,
+        "--mock-args",
+        metavar="OPTIONS",
+        rich_help_panel="Testing",
         help="with --mock: mock-robot fault-injection options, quoted as one argument, "
         "e.g. --mock-args '--garble 0.01 --latency 5 --seed 3' (see mock-robot --help)",
     ),
@@ -126,9 +148,19 @@ def track(
 
     def action() -> None:
         options = RunOptions(
-            trajectory=trajectory, controller=controller, robot=robot.value, config=config, start=start,
-            duration=duration, max_speed=max_speed, log=log, experiment=experiment, port=port, mock=mock,
-            dead_time=dead_time, mock_args=split_mock_args(mock_args),
+            trajectory=trajectory,
+            controller=controller,
+            robot=robot.value,
+            config=config,
+            start=start,
+            duration=duration,
+            max_speed=max_speed,
+            log=log,
+            experiment=experiment,
+            port=port,
+            mock=mock,
+            dead_time=dead_time,
+            mock_args=split_mock_args(mock_args),
         )
         _run(options, live)
 
@@ -145,15 +177,24 @@ def simulate(
     duration: DurationOpt = None,
     max_speed: MaxSpeedOpt = None,
     log: LogOpt = None,
-    live: Optional[bool] = typer.Option(False, "--live/--no-live", help="console telemetry (off by default: it runs faster than real time)"),
+    live: bool | None = typer.Option(
+        False, "--live/--no-live", help="console telemetry (off by default: it runs faster than real time)"
+    ),
     experiment: ExperimentOpt = 1,
 ) -> None:
     """Run the same loop against an ideal kinematic robot, as fast as the computer allows."""
     from khepera_rhc.run import RunOptions
 
     options = RunOptions(
-        trajectory=trajectory, controller=controller, robot=robot.value, config=config, start=start,
-        duration=duration, max_speed=max_speed, log=log, experiment=experiment,
+        trajectory=trajectory,
+        controller=controller,
+        robot=robot.value,
+        config=config,
+        start=start,
+        duration=duration,
+        max_speed=max_speed,
+        log=log,
+        experiment=experiment,
     )
     _guarded(lambda: _run(options, live))
 
@@ -180,10 +221,10 @@ def ping(
 
 @app.command()
 def compare(
-    json_path: Optional[Path] = typer.Option(None, "--json", help="write one JSON object per run to this file"),
-    markdown: Optional[Path] = typer.Option(None, help="write the tables as Markdown to this file"),
-    plots: Optional[Path] = typer.Option(None, help="directory for one four-panel PNG per run (needs matplotlib)"),
-    controllers: Optional[str] = typer.Option(None, help="comma-separated subset of controllers; default all six"),
+    json_path: Path | None = typer.Option(None, "--json", help="write one JSON object per run to this file"),
+    markdown: Path | None = typer.Option(None, help="write the tables as Markdown to this file"),
+    plots: Path | None = typer.Option(None, help="directory for one four-panel PNG per run (needs matplotlib)"),
+    controllers: str | None = typer.Option(None, help="comma-separated subset of controllers; default all six"),
 ) -> None:
     """Every controller on both paper trajectories in both experiments, simulated with the paper preset;
     prints Tables I-V beside the paper's figures."""
@@ -195,7 +236,9 @@ def compare(
 @app.command()
 def report(
     log: Path = typer.Argument(..., help="a run log CSV written by track or simulate"),
-    plot: Optional[Path] = typer.Option(None, help="draw trajectory vs reference, wheel speeds, orientation and error to this PNG"),
+    plot: Path | None = typer.Option(
+        None, help="draw trajectory vs reference, wheel speeds, orientation and error to this PNG"
+    ),
 ) -> None:
     """Tracking indices of a logged run, and optionally the four-panel figure."""
     from khepera_rhc.report import run_report

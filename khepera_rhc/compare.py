@@ -15,9 +15,10 @@ import json
 import math
 import tempfile
 import time
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Mapping
+from typing import Any
 
 from khepera_rhc.errors import RunFailed, UsageError
 
@@ -41,43 +42,63 @@ PAPER_TAG = {
 # Table V is the paper's own average of Tables I-IV, as printed.
 PAPER_TABLES: dict[str, dict[str, Any]] = {
     "I": {
-        "trajectory": "eight", "experiment": 1,
+        "trajectory": "eight",
+        "experiment": 1,
         "rows": {
-            "rhc": (2.502, 0.390, 38.026, 2.248), "kuhne-mpc": (3.084, 0.761, 36.805, 3.436),
-            "fl-pd": (2.002, 0.394, 16.952, 1.042), "blazic": (2.163, 0.454, 17.454, 1.145),
-            "klancar-mpc": (3.467, 0.467, 63.512, 4.711), "rhc-offline": (13.505, 4.765, 317.567, 113.990),
+            "rhc": (2.502, 0.390, 38.026, 2.248),
+            "kuhne-mpc": (3.084, 0.761, 36.805, 3.436),
+            "fl-pd": (2.002, 0.394, 16.952, 1.042),
+            "blazic": (2.163, 0.454, 17.454, 1.145),
+            "klancar-mpc": (3.467, 0.467, 63.512, 4.711),
+            "rhc-offline": (13.505, 4.765, 317.567, 113.990),
         },
     },
     "II": {
-        "trajectory": "circle", "experiment": 1,
+        "trajectory": "circle",
+        "experiment": 1,
         "rows": {
-            "rhc": (2.160, 0.390, 15.913, 1.305), "kuhne-mpc": (2.298, 0.462, 14.397, 1.330),
-            "fl-pd": (2.121, 0.408, 13.831, 1.269), "blazic": (3.692, 0.781, 30.919, 4.149),
-            "klancar-mpc": (2.634, 0.542, 21.046, 1.855), "rhc-offline": (8.989, 3.625, 123.516, 53.107),
+            "rhc": (2.160, 0.390, 15.913, 1.305),
+            "kuhne-mpc": (2.298, 0.462, 14.397, 1.330),
+            "fl-pd": (2.121, 0.408, 13.831, 1.269),
+            "blazic": (3.692, 0.781, 30.919, 4.149),
+            "klancar-mpc": (2.634, 0.542, 21.046, 1.855),
+            "rhc-offline": (8.989, 3.625, 123.516, 53.107),
         },
     },
     "III": {
-        "trajectory": "eight", "experiment": 2,
+        "trajectory": "eight",
+        "experiment": 2,
         "rows": {
-            "rhc": (2.502, 0.390, 38.026, 2.248), "kuhne-mpc": (9.452, 2.458, 162.222, 31.162),
-            "fl-pd": (6.631, 1.247, 122.173, 17.206), "blazic": (2.163, 0.454, 17.454, 1.145),
-            "klancar-mpc": (27.730, 26.152, 707.647, 707.830), "rhc-offline": (13.505, 4.765, 317.567, 113.990),
+            "rhc": (2.502, 0.390, 38.026, 2.248),
+            "kuhne-mpc": (9.452, 2.458, 162.222, 31.162),
+            "fl-pd": (6.631, 1.247, 122.173, 17.206),
+            "blazic": (2.163, 0.454, 17.454, 1.145),
+            "klancar-mpc": (27.730, 26.152, 707.647, 707.830),
+            "rhc-offline": (13.505, 4.765, 317.567, 113.990),
         },
     },
     "IV": {
-        "trajectory": "circle", "experiment": 2,
+        "trajectory": "circle",
+        "experiment": 2,
         "rows": {
-            "rhc": (2.160, 0.390, 15.913, 1.305), "kuhne-mpc": (6.298, 1.768, 72.313, 19.100),
-            "fl-pd": (6.220, 1.691, 73.415, 18.607), "blazic": (3.692, 0.781, 30.919, 4.149),
-            "klancar-mpc": (29.949, 50.840, 486.219, 933.627), "rhc-offline": (8.989, 3.625, 123.516, 53.107),
+            "rhc": (2.160, 0.390, 15.913, 1.305),
+            "kuhne-mpc": (6.298, 1.768, 72.313, 19.100),
+            "fl-pd": (6.220, 1.691, 73.415, 18.607),
+            "blazic": (3.692, 0.781, 30.919, 4.149),
+            "klancar-mpc": (29.949, 50.840, 486.219, 933.627),
+            "rhc-offline": (8.989, 3.625, 123.516, 53.107),
         },
     },
     "V": {
-        "trajectory": None, "experiment": None,
+        "trajectory": None,
+        "experiment": None,
         "rows": {
-            "rhc": (2.331, 0.390, 26.970, 1.776), "kuhne-mpc": (5.283, 1.362, 71.434, 13.757),
-            "fl-pd": (4.243, 0.935, 56.593, 9.531), "blazic": (2.927, 0.617, 24.186, 2.647),
-            "klancar-mpc": (15.945, 19.500, 319.606, 412.006), "rhc-offline": (11.247, 4.195, 220.541, 83.549),
+            "rhc": (2.331, 0.390, 26.970, 1.776),
+            "kuhne-mpc": (5.283, 1.362, 71.434, 13.757),
+            "fl-pd": (4.243, 0.935, 56.593, 9.531),
+            "blazic": (2.927, 0.617, 24.186, 2.647),
+            "klancar-mpc": (15.945, 19.500, 319.606, 412.006),
+            "rhc-offline": (11.247, 4.195, 220.541, 83.549),
         },
     },
 }
@@ -189,8 +210,9 @@ def simulate_case(controller: str, trajectory: str, experiment: int, log_path: P
     result = RunResult(controller, trajectory, experiment, "failed", log=log_path)
     tick = time.perf_counter()
     try:
-        prepared = prepare(RunOptions(trajectory=trajectory, controller=controller, robot=PRESET,
-                                      experiment=experiment, log=log_path))
+        prepared = prepare(
+            RunOptions(trajectory=trajectory, controller=controller, robot=PRESET, experiment=experiment, log=log_path)
+        )
         summary = execute(prepared)
     except RunFailed as exc:
         result.reason = str(exc)
@@ -227,8 +249,9 @@ def run_all(
                 if on_start:
                     on_start(f"{trajectory} · exp {experiment} · {controller}")
                 if unavailable[controller]:
-                    result = RunResult(controller, trajectory, experiment, "not-available",
-                                       reason=unavailable[controller])
+                    result = RunResult(
+                        controller, trajectory, experiment, "not-available", reason=unavailable[controller]
+                    )
                 else:
                     result = simulate_case(controller, trajectory, experiment, log_dir / f"{stem}.csv")
                     if plots_dir is not None and result.status == "completed":
@@ -273,8 +296,9 @@ def _missing(results: Mapping[Case, Any], cases: Iterable[Case]) -> list[str]:
     return out
 
 
-def _beats(results: Mapping[Case, Mapping[str, float]], winner: str, losers: Iterable[str],
-           experiments: Iterable[int]) -> tuple[str, str]:
+def _beats(
+    results: Mapping[Case, Mapping[str, float]], winner: str, losers: Iterable[str], experiments: Iterable[int]
+) -> tuple[str, str]:
     """(verdict, detail): does `winner` have strictly smaller indices than each loser, case by case?"""
     losers = list(losers)
     cases = [(c, t, e) for c in [winner, *losers] for t in TRAJECTORIES for e in experiments]
@@ -352,8 +376,9 @@ def claim_degrade(results: Mapping[Case, Mapping[str, float]], available: Iterab
         ratios = [results[(c, t, 2)][i] / results[(c, t, 1)][i] for t in TRAJECTORIES for i in INDICES]
         degrades = min(ratios) >= DEGRADE_FACTOR
         ok &= degrades
-        parts.append(f"{c} Exp2/Exp1 {min(ratios):.2f}x to {max(ratios):.2f}x"
-                     + ("" if degrades else " (not degraded)"))
+        parts.append(
+            f"{c} Exp2/Exp1 {min(ratios):.2f}x to {max(ratios):.2f}x" + ("" if degrades else " (not degraded)")
+        )
     criterion = f"degraded = every index at least {DEGRADE_FACTOR}x its Experiment 1 value on both trajectories"
     return ("holds" if ok else "does not hold"), "; ".join([criterion, *parts])
 
@@ -363,8 +388,12 @@ def claim_blazic(results: Mapping[Case, Mapping[str, float]]) -> tuple[str, str]
     missing = _missing(results, cases)
     if missing:
         return "not evaluated", "no completed run for " + ", ".join(missing)
-    better = [f"{t} {i} rhc {_fmt(results[('rhc', t, 2)][i])} vs blazic {_fmt(results[('blazic', t, 2)][i])}"
-              for t in TRAJECTORIES for i in INDICES if results[("blazic", t, 2)][i] < results[("rhc", t, 2)][i]]
+    better = [
+        f"{t} {i} rhc {_fmt(results[('rhc', t, 2)][i])} vs blazic {_fmt(results[('blazic', t, 2)][i])}"
+        for t in TRAJECTORIES
+        for i in INDICES
+        if results[("blazic", t, 2)][i] < results[("rhc", t, 2)][i]
+    ]
     if not better:
         return "does not hold", "rhc is better on every index"
     return "holds", f"blazic better on {len(better)}/{2 * len(INDICES)}: " + "; ".join(better)
@@ -374,8 +403,7 @@ def evaluate_claims(runs: Mapping[Case, RunResult], controllers: list[str]) -> l
     ours = {case: r.metrics for case, r in runs.items() if r.status == "completed" and r.metrics}
     completed = {case: r for case, r in runs.items() if r.status == "completed"}
     paper = paper_results()
-    limit = next((int(r.summary["robot"]["max_speed"]) for r in completed.values()
-                  if r.summary.get("robot")), 250)
+    limit = next((int(r.summary["robot"]["max_speed"]) for r in completed.values() if r.summary.get("robot")), 250)
     others_exp2 = [c for c in PAPER_ORDER if c not in ("rhc", "blazic")]
     claims = []
 
@@ -387,21 +415,39 @@ def evaluate_claims(runs: Mapping[Case, RunResult], controllers: list[str]) -> l
             paper_text = f"{verdict} ({'; '.join(d for d in detail.split('; ') if not d.startswith('degraded ='))})"
         claims.append(Claim(text, ours_check[0], ours_check[1], paper_text))
 
-    add("rhc respects the wheel limit at every step (violations 0, max |cmd| <= limit)",
-        claim_limit(completed, limit), claim_limit(None))
-    add("rhc uses the full speed the limit allows (max |cmd| reaches the limit)",
-        claim_full_speed(completed, limit), claim_full_speed(None))
-    add("rhc beats rhc-offline (the [31] analogue) on every index",
-        _beats(ours, "rhc", ["rhc-offline"], EXPERIMENTS), _beats(paper, "rhc", ["rhc-offline"], EXPERIMENTS))
+    add(
+        "rhc respects the wheel limit at every step (violations 0, max |cmd| <= limit)",
+        claim_limit(completed, limit),
+        claim_limit(None),
+    )
+    add(
+        "rhc uses the full speed the limit allows (max |cmd| reaches the limit)",
+        claim_full_speed(completed, limit),
+        claim_full_speed(None),
+    )
+    add(
+        "rhc beats rhc-offline (the [31] analogue) on every index",
+        _beats(ours, "rhc", ["rhc-offline"], EXPERIMENTS),
+        _beats(paper, "rhc", ["rhc-offline"], EXPERIMENTS),
+    )
     exp2_ours = _beats(ours, "rhc", [c for c in others_exp2 if c in controllers], (2,))
     if any(c not in controllers for c in others_exp2):
         exp2_ours = ("not evaluated", "not run: " + ", ".join(c for c in others_exp2 if c not in controllers))
-    add("in Experiment 2 rhc beats every controller but blazic on every index",
-        exp2_ours, _beats(paper, "rhc", others_exp2, (2,)))
-    add("the predictive and derivative-based competitors (kuhne-mpc, klancar-mpc, fl-pd) degrade in Experiment 2",
-        claim_degrade(ours, controllers), claim_degrade(paper, DEGRADING))
-    add("rhc gives identical results in both experiments (it uses only r(k))",
-        claim_identical(ours), claim_identical(paper))
+    add(
+        "in Experiment 2 rhc beats every controller but blazic on every index",
+        exp2_ours,
+        _beats(paper, "rhc", others_exp2, (2,)),
+    )
+    add(
+        "the predictive and derivative-based competitors (kuhne-mpc, klancar-mpc, fl-pd) degrade in Experiment 2",
+        claim_degrade(ours, controllers),
+        claim_degrade(paper, DEGRADING),
+    )
+    add(
+        "rhc gives identical results in both experiments (it uses only r(k))",
+        claim_identical(ours),
+        claim_identical(paper),
+    )
     add("(for information) in Experiment 2 blazic beats rhc on some index", claim_blazic(ours), claim_blazic(paper))
     return claims
 
@@ -430,15 +476,17 @@ def table_rows(table: str, runs: Mapping[Case, RunResult], controllers: list[str
             cases = [run]
         done = [r for r in cases if r is not None and r.status == "completed"]
         bad = [r for r in cases if r is not None and r.status != "completed"]
-        rows.append({
-            "controller": c,
-            "label": _label(c),
-            "ours": ours,
-            "paper": dict(zip(INDICES, paper)) if paper else None,
-            "max_abs_cmd": max((r.max_abs_cmd for r in done), default=None) if done else None,
-            "violations": sum(r.violations for r in done) if done else None,
-            "status": bad[0].status if bad else "completed",
-        })
+        rows.append(
+            {
+                "controller": c,
+                "label": _label(c),
+                "ours": ours,
+                "paper": dict(zip(INDICES, paper)) if paper else None,
+                "max_abs_cmd": max((r.max_abs_cmd for r in done), default=None) if done else None,
+                "violations": sum(r.violations for r in done) if done else None,
+                "status": bad[0].status if bad else "completed",
+            }
+        )
     return rows
 
 
@@ -476,28 +524,47 @@ def rich_table(table: str, rows: list[dict[str, Any]]):
         cells = [row["label"]]
         for i in INDICES:
             cells += [_cell(row["ours"], i), _cell(row["paper"], i)]
-        cells += ["—" if row["max_abs_cmd"] is None else str(row["max_abs_cmd"]),
-                  "—" if row["violations"] is None else str(row["violations"])]
+        cells += [
+            "—" if row["max_abs_cmd"] is None else str(row["max_abs_cmd"]),
+            "—" if row["violations"] is None else str(row["violations"]),
+        ]
         out.add_row(*cells, *([_status_note(row)] if notes else []))
     return out
 
 
 def markdown_table(table: str, rows: list[dict[str, Any]]) -> str:
-    header = ["controller"] + [f"{i} {w}" for i in INDICES for w in ("ours", "paper")] + ["max \\|cmd\\|", "violations", "note"]
-    lines = [f"### {_table_title(table)}", "", "| " + " | ".join(header) + " |",
-             "|" + "|".join(["---"] + ["---:"] * (len(header) - 2) + ["---"]) + "|"]
+    header = (
+        ["controller"]
+        + [f"{i} {w}" for i in INDICES for w in ("ours", "paper")]
+        + ["max \\|cmd\\|", "violations", "note"]
+    )
+    lines = [
+        f"### {_table_title(table)}",
+        "",
+        "| " + " | ".join(header) + " |",
+        "|" + "|".join(["---"] + ["---:"] * (len(header) - 2) + ["---"]) + "|",
+    ]
     for row in rows:
         cells = [f"`{row['controller']}` {PAPER_TAG.get(row['controller'], '')}".strip()]
         for i in INDICES:
             cells += [_cell(row["ours"], i), _cell(row["paper"], i)]
-        cells += ["—" if row["max_abs_cmd"] is None else str(row["max_abs_cmd"]),
-                  "—" if row["violations"] is None else str(row["violations"]), _status_note(row)]
+        cells += [
+            "—" if row["max_abs_cmd"] is None else str(row["max_abs_cmd"]),
+            "—" if row["violations"] is None else str(row["violations"]),
+            _status_note(row),
+        ]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
-def markdown_report(runs: Mapping[Case, RunResult], controllers: list[str], claims: list[Claim],
-                    problems: list[RunResult], elapsed: float, plots_dir: Path | None) -> str:
+def markdown_report(
+    runs: Mapping[Case, RunResult],
+    controllers: list[str],
+    claims: list[Claim],
+    problems: list[RunResult],
+    elapsed: float,
+    plots_dir: Path | None,
+) -> str:
     parts = [
         "# khepera-rhc compare: simulation against the paper's Tables I-V",
         "",
@@ -514,8 +581,10 @@ def markdown_report(runs: Mapping[Case, RunResult], controllers: list[str], clai
         parts += ["", "## Runs not completed", ""]
         parts += [f"- `{r.controller}` {r.trajectory} exp{r.experiment}: {r.status}: {r.reason}" for r in problems]
     if plots_dir is not None:
-        parts += ["", f"Figures: `{plots_dir}/<trajectory>-exp<experiment>-<controller>.png`; "
-                  f"logs: `{plots_dir}/logs/`."]
+        parts += [
+            "",
+            f"Figures: `{plots_dir}/<trajectory>-exp<experiment>-<controller>.png`; logs: `{plots_dir}/logs/`.",
+        ]
     return "\n".join(parts) + "\n"
 
 
@@ -531,8 +600,9 @@ def _console(stderr: bool = False):
     return console
 
 
-def run_compare(json_path: Path | None, markdown_path: Path | None, plots_dir: Path | None,
-                controllers: str | None) -> list[dict[str, Any]]:
+def run_compare(
+    json_path: Path | None, markdown_path: Path | None, plots_dir: Path | None, controllers: str | None
+) -> list[dict[str, Any]]:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     names = parse_controllers(controllers)
@@ -552,18 +622,33 @@ def run_compare(json_path: Path | None, markdown_path: Path | None, plots_dir: P
     tick = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="khepera-compare-") as tmp:
         log_dir = Path(plots_dir) / "logs" if plots_dir is not None else Path(tmp)
-        with Progress(TextColumn("[bold]compare"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.description}"),
-                      TimeElapsedColumn(), console=err) as progress:
+        with Progress(
+            TextColumn("[bold]compare"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TextColumn("{task.description}"),
+            TimeElapsedColumn(),
+            console=err,
+        ) as progress:
             task = progress.add_task("", total=total)
 
             def done(result: RunResult) -> None:
                 progress.advance(task)
                 if result.status == "failed":
-                    progress.console.print(f"[red]failed[/]: {result.controller} {result.trajectory} "
-                                           f"exp{result.experiment}: {result.reason}", markup=True, highlight=False)
+                    progress.console.print(
+                        f"[red]failed[/]: {result.controller} {result.trajectory} "
+                        f"exp{result.experiment}: {result.reason}",
+                        markup=True,
+                        highlight=False,
+                    )
 
-            results = run_all(names, log_dir, Path(plots_dir) if plots_dir is not None else None,
-                              on_start=lambda d: progress.update(task, description=d), on_done=done)
+            results = run_all(
+                names,
+                log_dir,
+                Path(plots_dir) if plots_dir is not None else None,
+                on_start=lambda d: progress.update(task, description=d),
+                on_done=done,
+            )
             progress.update(task, description="done")
     elapsed = time.perf_counter() - tick
     runs = {r.case: r for r in results}
@@ -577,7 +662,7 @@ def run_compare(json_path: Path | None, markdown_path: Path | None, plots_dir: P
     for c in claims:
         colour = {"holds": "green", "does not hold": "red"}.get(c.verdict, "yellow")
         out.print(f"[bold {colour}]{c.verdict}[/]: {c.text}", highlight=False)
-        for part in (c.detail.split("; ") if len(c.detail) > 100 else [c.detail]):
+        for part in c.detail.split("; ") if len(c.detail) > 100 else [c.detail]:
             out.print(f"    {part}", highlight=False)
         out.print(f"    [dim]the same check on the paper's tables: {c.paper}[/]", highlight=False)
     seen = set()
@@ -589,15 +674,20 @@ def run_compare(json_path: Path | None, markdown_path: Path | None, plots_dir: P
         where = "" if r.status == "not-available" else f" {r.trajectory} exp{r.experiment}"
         out.print(f"[yellow]{r.status}[/]: {r.controller}{where}: {r.reason}", highlight=False)
     completed = len(results) - len(problems)
-    out.print(f"{completed}/{len(results)} runs completed in {elapsed:.1f} s"
-              + (f"; figures and logs in {plots_dir}" if plots_dir is not None else ""), highlight=False)
+    out.print(
+        f"{completed}/{len(results)} runs completed in {elapsed:.1f} s"
+        + (f"; figures and logs in {plots_dir}" if plots_dir is not None else ""),
+        highlight=False,
+    )
 
     records = [r.as_json(keep_log=plots_dir is not None) for r in results]
     if json_path is not None:
         _write(Path(json_path), json.dumps(records, indent=2, default=_json_default) + "\n")
     if markdown_path is not None:
-        _write(Path(markdown_path), markdown_report(runs, names, claims, problems, elapsed,
-                                                    Path(plots_dir) if plots_dir is not None else None))
+        _write(
+            Path(markdown_path),
+            markdown_report(runs, names, claims, problems, elapsed, Path(plots_dir) if plots_dir is not None else None),
+        )
     return records
 
 

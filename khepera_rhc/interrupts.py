@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import contextlib
 import signal
-from typing import Any, Iterator
-
+from collections.abc import Iterator
+from typing import Any
 
 # SIGHUP too: an ssh session to the lab PC that drops must not leave the robot running.
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)

@@ -14,8 +14,9 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import IO, Iterator, Sequence
+from typing import IO
 
 from drivers.device import Khepera4, open_failure
 from drivers.errors import LinkError
@@ -67,7 +68,11 @@ def mock_process(args: Sequence[str], ready_timeout: float = READY_TIMEOUT) -> I
         # It also ends with us if we are killed outright (mock_robot.cli._exit_with_parent).
         environment = {**os.environ, PARENT_ENV: str(os.getpid())}
         process = subprocess.Popen(
-            command, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=stderr, process_group=0,
+            command,
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            stderr=stderr,
+            process_group=0,
             env=environment,
         )
         try:

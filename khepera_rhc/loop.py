@@ -10,8 +10,9 @@ from __future__ import annotations
 import math
 import time
 import traceback
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable, Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -22,7 +23,6 @@ from khepera_rhc.odometry import Odometry
 from khepera_rhc.params import RobotParams
 from khepera_rhc.reference import ReferenceSource, ReferenceWindow
 from khepera_rhc.runlog import RunLog, StepRow
-
 
 SENSE_SHARE = 0.45  # of Ts: the encoder read and its retries end by then
 ACTUATE_SHARE = 0.9  # of Ts: the wheel command and its retries end by then
@@ -280,13 +280,24 @@ class ControlLoop:
         with np.errstate(all="ignore"):  # an invalid step is logged as it is, inf and nan included
             error = float(np.hypot(*(ref - pose[:2])))
         return StepRow(
-            k=k, t=k * robot.sample_time, x=float(pose[0]), y=float(pose[1]), theta=float(pose[2]),
-            x_ref=float(ref[0]), y_ref=float(ref[1]), error=error,
-            cmd_left=self.sent[0], cmd_right=self.sent[1],
-            enc_left=None if enc is None else enc[0], enc_right=None if enc is None else enc[1],
+            k=k,
+            t=k * robot.sample_time,
+            x=float(pose[0]),
+            y=float(pose[1]),
+            theta=float(pose[2]),
+            x_ref=float(ref[0]),
+            y_ref=float(ref[1]),
+            error=error,
+            cmd_left=self.sent[0],
+            cmd_right=self.sent[1],
+            enc_left=None if enc is None else enc[0],
+            enc_right=None if enc is None else enc[1],
             solve_ms=solve_ms,
             period_ms=None if previous_start is None else (step_start - previous_start) * 1000,
-            status=status, demand_left=demand[0], demand_right=demand[1], clamped=clamped,
+            status=status,
+            demand_left=demand[0],
+            demand_right=demand[1],
+            clamped=clamped,
             late_ms=(step_start - deadline) * 1000,
         )
 

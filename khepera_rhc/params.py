@@ -9,9 +9,10 @@ from __future__ import annotations
 import dataclasses
 import math
 import tomllib
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -67,9 +68,7 @@ class RobotParams:
 
 
 def _all_finite(params: Any) -> bool:
-    return all(
-        math.isfinite(v) for v in dataclasses.asdict(params).values() if isinstance(v, (int, float))
-    )
+    return all(math.isfinite(v) for v in dataclasses.asdict(params).values() if isinstance(v, (int, float)))
 
 
 PRESETS: dict[str, RobotParams] = {
@@ -166,9 +165,7 @@ def load_config(preset: str, path: Path | None, max_speed: int | None = None) ->
     robot.validate()
     controllers = sections.pop("controller", {})
     if sections:
-        raise UsageError(
-            f"unknown section(s) in {path}: {', '.join(sections)}; expected [robot] and [controller.NAME]"
-        )
+        raise UsageError(f"unknown section(s) in {path}: {', '.join(sections)}; expected [robot] and [controller.NAME]")
     if not isinstance(controllers, Mapping):
         raise UsageError("[controller] must hold tables such as [controller.rhc]")
     from khepera_rhc.controllers import REGISTRY  # the registry imports nothing heavy

@@ -9,8 +9,9 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Iterable, Mapping
 from pathlib import Path
-from typing import Any, Iterable, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -137,15 +138,30 @@ def draw_run(
     ax_xy.plot(cols["x"], cols["y"], "-", color="tab:blue", lw=1.6, label="robot (odometry)")
     ax_xy.plot(cols["x"][0], cols["y"][0], "o", color="tab:blue", ms=8, label="robot start")
     if np.isfinite(cols["theta"][0]):
-        span = max(np.nanmax(cols["x_ref"]) - np.nanmin(cols["x_ref"]), np.nanmax(cols["y_ref"]) - np.nanmin(cols["y_ref"]), 0.1)
+        span = max(
+            np.nanmax(cols["x_ref"]) - np.nanmin(cols["x_ref"]),
+            np.nanmax(cols["y_ref"]) - np.nanmin(cols["y_ref"]),
+            0.1,
+        )
         length = 0.08 * span
         ax_xy.annotate(
-            "", xy=(cols["x"][0] + length * math.cos(cols["theta"][0]), cols["y"][0] + length * math.sin(cols["theta"][0])),
-            xytext=(cols["x"][0], cols["y"][0]), arrowprops={"arrowstyle": "->", "color": "tab:blue", "lw": 1.6},
+            "",
+            xy=(cols["x"][0] + length * math.cos(cols["theta"][0]), cols["y"][0] + length * math.sin(cols["theta"][0])),
+            xytext=(cols["x"][0], cols["y"][0]),
+            arrowprops={"arrowstyle": "->", "color": "tab:blue", "lw": 1.6},
         )
     ax_xy.plot(cols["x"][-1], cols["y"][-1], "x", color="tab:blue", ms=8, mew=2, label="robot end", zorder=4)
-    ax_xy.plot(cols["x_ref"][0], cols["y_ref"][0], "s", mfc="none", mec="black", mew=1.6, ms=10,
-               label="reference start", zorder=5)
+    ax_xy.plot(
+        cols["x_ref"][0],
+        cols["y_ref"][0],
+        "s",
+        mfc="none",
+        mec="black",
+        mew=1.6,
+        ms=10,
+        label="reference start",
+        zorder=5,
+    )
     ax_xy.set_aspect("equal", adjustable="datalim")
     ax_xy.set_xlabel("x (m)")
     ax_xy.set_ylabel("y (m)")
@@ -162,7 +178,9 @@ def draw_run(
     ax_w.set_xlabel("time (s)")
     ax_w.set_ylabel("wheel speed (speed units)")
     violations = summary.get("violations") if summary else None
-    ax_w.set_title("(b) wheel speeds sent" + (f" — {violations} steps asked beyond the limit, clamped" if violations else ""))
+    ax_w.set_title(
+        "(b) wheel speeds sent" + (f" — {violations} steps asked beyond the limit, clamped" if violations else "")
+    )
     ax_w.legend(loc="upper center", fontsize=9, ncol=3, framealpha=0.9)
     ax_w.grid(True, alpha=0.3)
     robot = summary.get("robot") if summary else None

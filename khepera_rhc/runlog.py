@@ -72,7 +72,9 @@ class RunLog:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._file = open(self.path, "w", newline="", encoding="utf-8")
             # A valid placeholder until the run ends: a run killed outright still leaves parseable JSON.
-            self.summary_path.write_text(json.dumps({"exit": "running", "log": str(self.path)}) + "\n", encoding="utf-8")
+            self.summary_path.write_text(
+                json.dumps({"exit": "running", "log": str(self.path)}) + "\n", encoding="utf-8"
+            )
         except OSError as exc:
             raise UsageError(f"cannot write the run log {self.path}: {exc.strerror or exc}") from None
         self._writer = csv.writer(self._file)

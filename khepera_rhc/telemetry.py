@@ -24,7 +24,9 @@ def _bar(value: float, limit: float, width: int = 20) -> str:
 class LiveTelemetry:
     """Shares the latest row with a rich Live display; the loop never waits for the terminal."""
 
-    def __init__(self, title: str, total_steps: int, sample_time: float, max_speed: int, console: Console | None = None):
+    def __init__(
+        self, title: str, total_steps: int, sample_time: float, max_speed: int, console: Console | None = None
+    ):
         self.title = title
         self.max_speed = max_speed
         self.sample_time = sample_time
@@ -41,7 +43,7 @@ class LiveTelemetry:
         self.task = self.progress.add_task(title, total=(total_steps - 1) * sample_time)
         self.live = Live(self._render(), console=console, refresh_per_second=4, get_renderable=self._render)
 
-    def __enter__(self) -> "LiveTelemetry":
+    def __enter__(self) -> LiveTelemetry:
         self.live.__enter__()
         return self
 
@@ -69,7 +71,11 @@ class LiveTelemetry:
             table.add_row(f"cmd {side}", f"{value:+5d} / {self.max_speed}  {_bar(value, self.max_speed)}")
         solve = "-" if row.solve_ms is None else f"{row.solve_ms:6.2f} ms"
         table.add_row("solve", solve)
-        period = "-" if row.period_ms is None else f"{row.period_ms:7.2f} ms (jitter {row.period_ms - self.sample_time * 1000:+.2f})"
+        period = (
+            "-"
+            if row.period_ms is None
+            else f"{row.period_ms:7.2f} ms (jitter {row.period_ms - self.sample_time * 1000:+.2f})"
+        )
         table.add_row("period", period)
         table.add_row(
             "events",
@@ -82,14 +88,22 @@ class LiveTelemetry:
 class PlainTelemetry:
     """One line about once a second: readable in a log file or a CI transcript."""
 
-    def __init__(self, title: str, total_steps: int, sample_time: float, max_speed: int, stream: TextIO | None = None, every_s: float = 1.0):
+    def __init__(
+        self,
+        title: str,
+        total_steps: int,
+        sample_time: float,
+        max_speed: int,
+        stream: TextIO | None = None,
+        every_s: float = 1.0,
+    ):
         self.stream = stream or sys.stdout
         self.every = max(1, int(round(every_s / sample_time)))
         self.total = total_steps
         # Printed with the first step, so a run refused before it starts shows only its error.
         self.header: str | None = f"{title}: {total_steps} steps of {sample_time * 1000:.0f} ms"
 
-    def __enter__(self) -> "PlainTelemetry":
+    def __enter__(self) -> PlainTelemetry:
         return self
 
     def __exit__(self, *exc: object) -> None:

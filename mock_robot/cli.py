@@ -15,8 +15,8 @@ import signal
 import socket
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 from khepera_rhc.params import PRESETS
 from mock_robot.faults import FaultConfig, Faults
@@ -47,20 +47,27 @@ def _host_port(text: str) -> tuple[str, int]:
 
 def _add_fault_options(f: argparse._ActionsContainer) -> None:
     f.add_argument("--seed", type=int, default=0, help="seed of the random faults (default 0)")
-    f.add_argument("--drop-after-requests", type=int, metavar="N",
-                   help="answer N requests, close the device when the next arrives")
+    f.add_argument(
+        "--drop-after-requests", type=int, metavar="N", help="answer N requests, close the device when the next arrives"
+    )
     f.add_argument("--drop-after-seconds", type=float, metavar="T", help="close the device T s after start")
     f.add_argument("--stall-after-requests", type=int, metavar="N", help="answer N requests, then none")
     f.add_argument("--garble", type=float, default=0.0, metavar="P", help="probability a reply is garbled")
     f.add_argument("--truncate", type=float, default=0.0, metavar="P", help="probability a reply is cut short")
     f.add_argument("--error-rate", type=float, default=0.0, metavar="P", help="probability of a $ reply")
     f.add_argument("--latency", dest="latency_ms", type=float, default=0.0, metavar="MS", help="fixed reply delay")
-    f.add_argument("--jitter", dest="jitter_ms", type=float, default=0.0, metavar="MS",
-                   help="plus a uniform random delay up to MS")
+    f.add_argument(
+        "--jitter", dest="jitter_ms", type=float, default=0.0, metavar="MS", help="plus a uniform random delay up to MS"
+    )
     f.add_argument("--ignore-first", action="store_true", help="ignore the first request (the real quirk)")
     f.add_argument("--motor-lag", type=float, default=0.0, metavar="TAU", help="wheel speed lag time constant, s")
-    f.add_argument("--slip", type=float, default=0.0, metavar="FRACTION",
-                   help="encoders over-report ground travel by this fraction")
+    f.add_argument(
+        "--slip",
+        type=float,
+        default=0.0,
+        metavar="FRACTION",
+        help="encoders over-report ground travel by this fraction",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -77,8 +84,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log", type=Path, metavar="PATH", help="JSON line per request: t, rx, tx, true pose")
     p.add_argument("--robot", choices=sorted(PRESETS), default="khepera4", help="geometry preset (default khepera4)")
     p.add_argument("--start", type=_floats(3), default=(0.0, 0.0, 0.0), metavar="X,Y,THETA", help="m, m, rad")
-    p.add_argument("--encoders", type=_floats(2, int), default=(0, 0), metavar="L,R",
-                   help="initial encoder counts, e.g. near 2**31 to exercise wrap-around")
+    p.add_argument(
+        "--encoders",
+        type=_floats(2, int),
+        default=(0, 0),
+        metavar="L,R",
+        help="initial encoder counts, e.g. near 2**31 to exercise wrap-around",
+    )
 
     _add_fault_options(p.add_argument_group("fault injection (seeded, repeatable)"))
     return p
@@ -143,8 +155,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     stopper = Stopper()  # before READY: a SIGTERM right after it must still end us cleanly
     _exit_with_parent()
     start = time.monotonic()
-    robot = WheelRobot(PRESETS[args.robot], args.start, start, faults_config.motor_lag, faults_config.slip,
-                       args.encoders)
+    robot = WheelRobot(
+        PRESETS[args.robot], args.start, start, faults_config.motor_lag, faults_config.slip, args.encoders
+    )
     with contextlib.ExitStack() as stack:
         try:
             stream = stack.enter_context(open(args.log, "w", encoding="utf-8")) if args.log else None

@@ -67,8 +67,7 @@ class Faults:
         self.dropped = False
         self._fresh_connection = True
         self._streams = {
-            name: random.Random(f"{config.seed}:{name}")
-            for name in ("error", "garble", "truncate", "jitter")
+            name: random.Random(f"{config.seed}:{name}") for name in ("error", "garble", "truncate", "jitter")
         }
 
     def _chance(self, name: str, probability: float) -> bool:

@@ -9,7 +9,7 @@ or lowercase command letter gets `$`.
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 from drivers.protocol import wrap_int16
 from mock_robot.kinematics import WheelRobot

@@ -16,9 +16,10 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import Any
 
 from khepera_rhc.runlog import COLUMNS, STATUS_DOC
 
@@ -85,15 +86,21 @@ def track(
         argv += ["--mock-args", mock_args]
     started = time.monotonic()
     done = subprocess.run(argv, capture_output=True, text=True, timeout=timeout, env=env, stdin=subprocess.DEVNULL)
-    return Run(argv, done.returncode, done.stdout, done.stderr, time.monotonic() - started, log,
-               log.with_suffix(".mock.jsonl"))
+    return Run(
+        argv, done.returncode, done.stdout, done.stderr, time.monotonic() - started, log, log.with_suffix(".mock.jsonl")
+    )
 
 
 @contextlib.contextmanager
 def mock_robot(log: Path, *args: str) -> Iterator[tuple[subprocess.Popen[str], str]]:
     """`mock-robot --pty --log LOG ARGS` as a process of its own: (process, device path)."""
-    process = subprocess.Popen([*MOCK, "--pty", "--log", str(log), *args], stdout=subprocess.PIPE,
-                               stderr=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True)
+    process = subprocess.Popen(
+        [*MOCK, "--pty", "--log", str(log), *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        stdin=subprocess.DEVNULL,
+        text=True,
+    )
     try:
         assert process.stdout is not None
         ready = process.stdout.readline().split()

@@ -32,16 +32,18 @@ def wheels(v: float, omega: float) -> np.ndarray:
     return np.array([(v + omega * D / 2) / R, (v - omega * D / 2) / R])
 
 
-def window(position, velocity=(0.0, 0.0), acceleration=(0.0, 0.0), *, heading=None, speed=None, turn_rate=None,
-           rows: int = 1) -> ReferenceWindow:
+def window(
+    position, velocity=(0.0, 0.0), acceleration=(0.0, 0.0), *, heading=None, speed=None, turn_rate=None, rows: int = 1
+) -> ReferenceWindow:
     """A window whose rows all hold the same sample; heading/speed/turn rate given or derived."""
     pos = np.tile(np.asarray(position, float), (rows, 1))
     vel = np.tile(np.asarray(velocity, float), (rows, 1))
     acc = np.tile(np.asarray(acceleration, float), (rows, 1))
     v_r, w_r, th_r = unicycle_reference(vel, acc, 0.0)
     fill = lambda given, derived: derived if given is None else np.full(rows, float(given))  # noqa: E731
-    return ReferenceWindow(TS * np.arange(rows), pos, vel, acc, fill(heading, th_r), fill(speed, v_r),
-                           fill(turn_rate, w_r))
+    return ReferenceWindow(
+        TS * np.arange(rows), pos, vel, acc, fill(heading, th_r), fill(speed, v_r), fill(turn_rate, w_r)
+    )
 
 
 def brute_prediction(a: list[np.ndarray], b: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
@@ -324,8 +326,13 @@ def advance(pose: np.ndarray, wheel_speeds: np.ndarray) -> np.ndarray:
     if abs(turn) < 1e-12:
         return np.array([x + v * TS * math.cos(theta), y + v * TS * math.sin(theta), theta])
     radius = v / omega
-    return np.array([x + radius * (math.sin(theta + turn) - math.sin(theta)),
-                     y - radius * (math.cos(theta + turn) - math.cos(theta)), theta + turn])
+    return np.array(
+        [
+            x + radius * (math.sin(theta + turn) - math.sin(theta)),
+            y - radius * (math.cos(theta + turn) - math.cos(theta)),
+            theta + turn,
+        ]
+    )
 
 
 def track(name: str, trajectory: Trajectory, experiment: int) -> np.ndarray:

@@ -10,8 +10,8 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 import pytest
 import serial
@@ -218,8 +218,9 @@ def test_tcp_drop_is_a_link_error(tmp_path: Path) -> None:
         device.close(stop=False)
 
 
-@pytest.mark.parametrize("fault, error", [("--garble", MalformedReply), ("--truncate", MalformedReply),
-                                          ("--error-rate", ErrorReply)])
+@pytest.mark.parametrize(
+    "fault, error", [("--garble", MalformedReply), ("--truncate", MalformedReply), ("--error-rate", ErrorReply)]
+)
 def test_bad_replies_raise_typed_errors(tmp_path: Path, fault: str, error: type) -> None:
     with faulty(tmp_path, fault, "1") as port:
         device = Khepera4.open(port)

@@ -20,12 +20,11 @@ import struct
 import subprocess
 import termios
 import time
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
-from typing import Callable, Iterator, Sequence
 
 import pytest
-
 from cli_runs import (
     KHEPERA,
     TS,
@@ -58,8 +57,9 @@ def signalled(workdir: Path, name: str, signals: Sequence[signal.Signals], gap: 
     with mock_robot(mock_log) as (mock, device):
         argv = [*KHEPERA, "track", "circle", "--port", device, "--duration", LONG, "--no-live", "--log", str(log)]
         started = time.monotonic()
-        process = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                                   stdin=subprocess.DEVNULL)
+        process = subprocess.Popen(
+            argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL
+        )
         try:
             wait_for_rows(log, 8, process)
             for sig in signals:
@@ -69,8 +69,9 @@ def signalled(workdir: Path, name: str, signals: Sequence[signal.Signals], gap: 
         finally:
             terminate(process)
         mock_alive = mock.poll() is None
-    return Run(argv, process.returncode, out, err, time.monotonic() - started, log, mock_log,
-               extra={"mock_alive": mock_alive})
+    return Run(
+        argv, process.returncode, out, err, time.monotonic() - started, log, mock_log, extra={"mock_alive": mock_alive}
+    )
 
 
 def ctrl_c_at_the_terminal(workdir: Path) -> Run:
@@ -79,8 +80,9 @@ def ctrl_c_at_the_terminal(workdir: Path) -> Run:
     log = workdir / "ctrl-c.csv"
     argv = [*KHEPERA, "track", "circle", "--mock", "--duration", LONG, "--no-live", "--log", str(log)]
     started = time.monotonic()
-    process = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                               stdin=subprocess.DEVNULL, process_group=0)
+    process = subprocess.Popen(
+        argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL, process_group=0
+    )
     try:
         wait_for_rows(log, 8, process)
         os.killpg(process.pid, signal.SIGINT)
@@ -97,8 +99,9 @@ def live_on_a_terminal(workdir: Path) -> Run:
     master, slave = os.openpty()
     fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 40, 100, 0, 0))
     started = time.monotonic()
-    process = subprocess.Popen(argv, stdout=slave, stderr=slave, stdin=subprocess.DEVNULL,
-                               env={**os.environ, "TERM": "xterm-256color"})
+    process = subprocess.Popen(
+        argv, stdout=slave, stderr=slave, stdin=subprocess.DEVNULL, env={**os.environ, "TERM": "xterm-256color"}
+    )
     os.close(slave)
     output = b""
     try:
@@ -144,14 +147,17 @@ SCENARIOS: dict[str, Callable[[Path], Run]] = {
     "garble": lambda w: run_in(w, "garble", "circle", "--duration", SHORT, mock_args="--garble 0.1 --seed 1"),
     "truncate": lambda w: run_in(w, "truncate", "circle", "--duration", SHORT, mock_args="--truncate 0.1 --seed 2"),
     "error-rate": lambda w: run_in(w, "dollar", "circle", "--duration", SHORT, mock_args="--error-rate 0.2 --seed 3"),
-    "latency": lambda w: run_in(w, "latency", "circle", "--duration", SHORT, mock_args="--latency 10 --jitter 10 --seed 4"),
+    "latency": lambda w: run_in(
+        w, "latency", "circle", "--duration", SHORT, mock_args="--latency 10 --jitter 10 --seed 4"
+    ),
     "ignore-first": lambda w: run_in(w, "quirk", "circle", "--duration", "2", mock_args="--ignore-first"),
     "motor-lag": lambda w: run_in(w, "lag", "circle", "--duration", SHORT, mock_args="--motor-lag 0.1"),
     "slip": lambda w: run_in(w, "slip", "circle", "--duration", SHORT, mock_args="--slip 0.05"),
     "no-port": lambda w: run_in(w, "no-port", "circle", "--port", str(w / "no-such-tty")),
     # from t = 1.5 s the reference leaves at 1e200 m/s: its speed squared overflows
-    "overflow": lambda w: run_in(w, "overflow", write(w / "overflow.csv", "t,x,y\n0,0,0\n1.5,0,0\n2,1e200,0\n"),
-                                 "--start", "0,0,0"),
+    "overflow": lambda w: run_in(
+        w, "overflow", write(w / "overflow.csv", "t,x,y\n0,0,0\n1.5,0,0\n2,1e200,0\n"), "--start", "0,0,0"
+    ),
 }
 
 
@@ -376,15 +382,23 @@ BAD_INPUTS: dict[str, tuple[Callable[[Path], list[str]], str]] = {
     "CSV missing a column": (lambda d: [write(d / "a.csv", "t,x\n0,0\n1,1\n"), "--start", "0,0,0"], "missing column"),
     "CSV with NaN": (lambda d: [write(d / "b.csv", "t,x,y\n0,0,0\n1,nan,0\n"), "--start", "0,0,0"], "NaN"),
     "CSV time not increasing": (
-        lambda d: [write(d / "c.csv", "t,x,y\n0,0,0\n1,1,0\n1,2,0\n"), "--start", "0,0,0"], "increase"),
+        lambda d: [write(d / "c.csv", "t,x,y\n0,0,0\n1,1,0\n1,2,0\n"), "--start", "0,0,0"],
+        "increase",
+    ),
     "CSV without a start pose": (lambda d: [write(d / "e.csv", "t,x,y\n0,0,0\n1,1,0\n")], "--start"),
     "CSV whose speed overflows": (
-        lambda d: [write(d / "f.csv", "t,x,y\n0,0,0\n1,1e308,0\n2,-1e308,0\n"), "--start", "0,0,0"], "overflows"),
+        lambda d: [write(d / "f.csv", "t,x,y\n0,0,0\n1,1e308,0\n2,-1e308,0\n"), "--start", "0,0,0"],
+        "overflows",
+    ),
     "bad TOML file": (lambda d: ["eight", "--config", write(d / "a.toml", "[robot\n")], "not valid TOML"),
-    "bad TOML value": (lambda d: ["eight", "--config", write(d / "b.toml", "[robot]\nwheel_radius = -1\n")],
-                       "wheel_radius"),
+    "bad TOML value": (
+        lambda d: ["eight", "--config", write(d / "b.toml", "[robot]\nwheel_radius = -1\n")],
+        "wheel_radius",
+    ),
     "bad controller value": (
-        lambda d: ["eight", "--config", write(d / "c.toml", "[controller.rhc]\nb = 'far'\n")], "controller.rhc.b"),
+        lambda d: ["eight", "--config", write(d / "c.toml", "[controller.rhc]\nb = 'far'\n")],
+        "controller.rhc.b",
+    ),
     "missing config file": (lambda d: ["eight", "--config", str(d / "none.toml")], "does not exist"),
     "max speed 0": (lambda d: ["eight", "--max-speed", "0"], "--max-speed"),
     "max speed 1201": (lambda d: ["eight", "--max-speed", "1201"], "--max-speed"),

@@ -12,8 +12,8 @@ from khepera_rhc.controllers.base import unicycle_matrix
 from khepera_rhc.controllers.fast_lmi import FastOnlineProblem
 from khepera_rhc.controllers.rhc import (
     OnlineProblem,
-    RHCParams,
     RecedingHorizonController,
+    RHCParams,
     input_constraint_rows,
     linearizing_matrix,
     make_online,
@@ -49,8 +49,8 @@ def cases(offline, n=50, seed=0):
     """Random orientations with errors inside E0: uniform, near the boundary, near zero."""
     rng = np.random.default_rng(seed)
     fractions = list(np.sqrt(rng.uniform(0, 1, n - 16)))
-    fractions += [1 - 10.0 ** -e for e in (2, 3, 4, 6, 8, 10)] + [1.0]  # towards and on the boundary of E0
-    fractions += [10.0 ** -e for e in (1, 2, 3, 4, 5, 6, 8, 10)] + [0.0]  # towards and at xi = 0
+    fractions += [1 - 10.0**-e for e in (2, 3, 4, 6, 8, 10)] + [1.0]  # towards and on the boundary of E0
+    fractions += [10.0**-e for e in (1, 2, 3, 4, 5, 6, 8, 10)] + [0.0]  # towards and at xi = 0
     for fraction in fractions:
         yield float(rng.uniform(-math.pi, math.pi)), e0_point(offline, rng.uniform(0, 2 * math.pi), fraction)
 

@@ -8,6 +8,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from drivers.protocol import wrap_int32
 from khepera_rhc.controllers.base import Command
 from khepera_rhc.errors import RunFailed, UsageError
 from khepera_rhc.odometry import Odometry, arc_step
@@ -15,7 +16,6 @@ from khepera_rhc.params import PRESETS
 from khepera_rhc.run import RunOptions, execute, prepare
 from khepera_rhc.runlog import COLUMNS, read_log
 from khepera_rhc.sim import IdealRobot, SimClock
-from drivers.protocol import wrap_int32
 
 
 @given(st.integers(-(2**31), 2**31 - 1), st.integers(-(2**20), 2**20), st.integers(-(2**20), 2**20))
@@ -63,7 +63,9 @@ def test_odometry_follows_the_ideal_robot_over_a_full_eight(tmp_path):
 
 def simulate(tmp_path, trajectory, controller, experiment=1):
     log = tmp_path / f"{trajectory}-{controller}-{experiment}.csv"
-    summary = execute(prepare(RunOptions(trajectory, controller=controller, robot="paper", log=log, experiment=experiment)))
+    summary = execute(
+        prepare(RunOptions(trajectory, controller=controller, robot="paper", log=log, experiment=experiment))
+    )
     return summary, log
 
 
@@ -144,7 +146,9 @@ def test_nan_command_is_never_sent_and_stops_the_robot(tmp_path, monkeypatch):
 
 
 def test_interrupt_stops_the_robot_and_completes_the_log(tmp_path, monkeypatch):
-    prepared, robots, device = run_scripted(tmp_path, ScriptedController([3.0, 3.0], bad_step=7, bad="interrupt"), monkeypatch)
+    prepared, robots, device = run_scripted(
+        tmp_path, ScriptedController([3.0, 3.0], bad_step=7, bad="interrupt"), monkeypatch
+    )
     with pytest.raises(KeyboardInterrupt):
         execute(prepared, device_factory=device)
     assert robots[0].commands[-1] == (0, 0)

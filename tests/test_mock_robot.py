@@ -15,8 +15,8 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 import pytest
 import serial
@@ -101,8 +101,16 @@ def test_replies_to_the_command_set(tmp_path: Path) -> None:
         assert ask(port, b"V\n") == b"$\r\n"  # V needs exactly one argument
         assert ask(port, b"V,0,1\n") == b"$\r\n"
         assert ask(port, b"V,65536\n") == b"v,7412\r\n"  # the index is stored in a short
-        for request, letter in [(b"I\n", b"i"), (b"M\n", b"m"), (b"U,0\n", b"u"), (b"H,1,2,3\n", b"h"),
-                                (b"J,1,2,3,4,5\n", b"j"), (b"Z\n", b"z"), (b"F,0,0\n", b"f"), (b"L,0,0\n", b"l")]:
+        for request, letter in [
+            (b"I\n", b"i"),
+            (b"M\n", b"m"),
+            (b"U,0\n", b"u"),
+            (b"H,1,2,3\n", b"h"),
+            (b"J,1,2,3,4,5\n", b"j"),
+            (b"Z\n", b"z"),
+            (b"F,0,0\n", b"f"),
+            (b"L,0,0\n", b"l"),
+        ]:
             assert ask(port, request) == letter + b"\r\n"
         assert ask(port, b"K,1,2,3,4,5,6,7,8,9\n") == b"k\r\n"
         assert ask(port, b"K,1,2\n") == b"$\r\n"  # K checks its 9 arguments
@@ -331,8 +339,20 @@ def test_faults_repeat_with_the_seed(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize(
     "text, value",
-    [(b"12", 12), (b"-7", -7), (b"+5", 5), (b"  \t42", 42), (b"12.7", 12), (b"abc", 0), (b"", 0),
-     (b"-", 0), (b"3x4", 3), (b"99999999999", 2**31 - 1), (b"-99999999999", -(2**31)), (b"- 5", 0)],
+    [
+        (b"12", 12),
+        (b"-7", -7),
+        (b"+5", 5),
+        (b"  \t42", 42),
+        (b"12.7", 12),
+        (b"abc", 0),
+        (b"", 0),
+        (b"-", 0),
+        (b"3x4", 3),
+        (b"99999999999", 2**31 - 1),
+        (b"-99999999999", -(2**31)),
+        (b"- 5", 0),
+    ],
 )
 def test_c_atoi(text: bytes, value: int) -> None:
     assert c_atoi(text) == value

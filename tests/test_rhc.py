@@ -10,8 +10,8 @@ from hypothesis import strategies as st
 from khepera_rhc.controllers.base import unicycle_matrix
 from khepera_rhc.controllers.rhc import (
     DEGENERATE_ERROR,
-    RHCParams,
     RecedingHorizonController,
+    RHCParams,
     input_ball_radius,
     input_constraint_rows,
     linearizing_matrix,

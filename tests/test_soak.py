@@ -11,7 +11,6 @@ import os
 from pathlib import Path
 
 import pytest
-
 from cli_runs import TS, assert_left_stopped, assert_log_complete, track
 
 FAULTS = "--latency 5 --jitter 5 --garble 0.01 --seed 7"
@@ -42,9 +41,11 @@ def soak(tmp_path: Path, seconds: int) -> None:
     assert abs(drift) < 0.1, f"{drift * 1000:.1f} ms over {seconds} s"
     assert_left_stopped(entries)
     period = summary["period_ms"]
-    print(f"soak {seconds} s: {steps} steps, drift {drift * 1000:+.1f} ms, late max {max(late):.1f} ms, "
-          f"period p50 {period['p50']:.2f} p99 {period['p99']:.2f} max {period['max']:.2f} ms, "
-          f"{garbled} garbled, {summary['link']['retries']} retries, {summary['failed_steps']} failed steps")
+    print(
+        f"soak {seconds} s: {steps} steps, drift {drift * 1000:+.1f} ms, late max {max(late):.1f} ms, "
+        f"period p50 {period['p50']:.2f} p99 {period['p99']:.2f} max {period['max']:.2f} ms, "
+        f"{garbled} garbled, {summary['link']['retries']} retries, {summary['failed_steps']} failed steps"
+    )
 
 
 def test_a_short_soak(tmp_path: Path) -> None:

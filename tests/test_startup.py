@@ -12,7 +12,11 @@ def heavy_imports(*args):
     run = subprocess.run(
         [sys.executable, "-X", "importtime", "-m", "khepera_rhc.cli", *args], capture_output=True, text=True
     )
-    modules = {line.rsplit("|", 1)[1].strip().split(".")[0] for line in run.stderr.splitlines() if line.startswith("import time:")}
+    modules = {
+        line.rsplit("|", 1)[1].strip().split(".")[0]
+        for line in run.stderr.splitlines()
+        if line.startswith("import time:")
+    }
     return run.returncode, sorted(modules & set(HEAVY))
 
 
@@ -20,8 +24,20 @@ def heavy_imports(*args):
 def run_log(tmp_path_factory):
     log = tmp_path_factory.mktemp("run") / "run.csv"
     subprocess.run(
-        [sys.executable, "-m", "khepera_rhc.cli", "simulate", "eight", "--duration", "0.5", "--no-live", "--log", str(log)],
-        check=True, capture_output=True,
+        [
+            sys.executable,
+            "-m",
+            "khepera_rhc.cli",
+            "simulate",
+            "eight",
+            "--duration",
+            "0.5",
+            "--no-live",
+            "--log",
+            str(log),
+        ],
+        check=True,
+        capture_output=True,
     )
     return log
 

@@ -80,12 +80,16 @@ def test_bad_start_pose(text):
 
 
 def test_toml_overrides_and_validation(tmp_path):
-    good = write(tmp_path, "good.toml", """
+    good = write(
+        tmp_path,
+        "good.toml",
+        """
         [robot]
         wheel_distance = 0.1047
         [controller.rhc]
         b = 0.05
-    """)
+    """,
+    )
     config = load_config("khepera4", good)
     assert config.robot.wheel_distance == 0.1047
     assert config.controllers["rhc"] == {"b": 0.05}

@@ -4,7 +4,8 @@ never pay for cvxpy."""
 from __future__ import annotations
 
 import importlib
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 from khepera_rhc.controllers.base import Command, Controller
 from khepera_rhc.errors import UsageError

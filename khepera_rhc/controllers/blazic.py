@@ -13,8 +13,9 @@ a > 2 keeps 1 + e_c/a > 0 for every e_th (e_c lies in [-2, 0]).
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 

@@ -111,7 +111,10 @@ class FastOnlineProblem:
         p_check = rng.normal(size=N_PARAMS)
         A_check, b_check, _, _ = _conic_data(model, p_check)
         A_mapped = self._matrix(self._MA @ np.r_[1.0, p_check]).toarray()
-        if not (np.allclose(A_mapped, A_check, atol=1e-12) and np.allclose(self._Mb @ np.r_[1.0, p_check], b_check, atol=1e-12)):
+        if not (
+            np.allclose(A_mapped, A_check, atol=1e-12)
+            and np.allclose(self._Mb @ np.r_[1.0, p_check], b_check, atol=1e-12)
+        ):
             raise AssertionError("the conic data of (23) is not affine in the parameters as probed")
 
         # 3. x -> (Q, Y, gamma), probed through cvxpy's inverse chain.
@@ -200,6 +203,7 @@ class FastOnlineProblem:
         if not det > 0:  # Q > 0 at any solved point; never trust a gain from a singular Q
             return None
         # Y Q^-1 with the 2x2 inverse written out.
-        return np.array(
-            [[y11 * q22 - y12 * q21, y12 * q11 - y11 * q12], [y21 * q22 - y22 * q21, y22 * q11 - y21 * q12]]
-        ) / det
+        return (
+            np.array([[y11 * q22 - y12 * q21, y12 * q11 - y11 * q12], [y21 * q22 - y22 * q21, y22 * q11 - y21 * q12]])
+            / det
+        )

@@ -25,8 +25,9 @@ speed is clipped to +-W on its own (`clip_wheels`).
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 

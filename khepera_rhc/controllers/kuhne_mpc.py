@@ -24,14 +24,14 @@ feasible (u~ = -u_r stops the robot), so a fallback means a numerical breakdown.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any
 
 import cvxpy as cp
 import numpy as np
 
-from khepera_rhc.controllers.base import Command, unicycle_matrix, wrap_angle
-from khepera_rhc.controllers.base import saturated_command
+from khepera_rhc.controllers.base import Command, saturated_command, unicycle_matrix, wrap_angle
 from khepera_rhc.controllers.tracking import MpcWeights, prediction_matrices, require_horizon
 from khepera_rhc.params import RobotParams, override
 from khepera_rhc.reference import ReferenceWindow

@@ -10,8 +10,9 @@ The law (24): u = -Y Q^-1 xi, [v, omega] = T_FL(theta) u, [w_R, w_L] = T^-1 [v, 
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any
 
 import cvxpy as cp
 import numpy as np
