@@ -7,12 +7,14 @@ import dataclasses
 import math
 import shlex
 import time
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any
 
 from khepera_rhc.errors import Interrupted, RunFailed, UsageError
 from khepera_rhc.interrupts import interrupts
+from khepera_rhc.observers import DEFAULT_NAME, Observers, RunInfo, RunObserver
 from khepera_rhc.params import Config, load_config
 from khepera_rhc.runlog import RunLog, default_log_path
 from khepera_rhc.trajectories import Trajectory, load_trajectory, parse_pose
@@ -33,6 +35,7 @@ class RunOptions:
     mock: bool = False
     dead_time: float = 1.0
     mock_args: tuple[str, ...] = ()
+    name: str = DEFAULT_NAME  # the robot's name in published keys and recorded channels
 
 
 @dataclass
@@ -72,7 +75,9 @@ def prepare(options: RunOptions) -> Prepared:
     steps = int(math.floor(duration / ts + 1e-9)) + 1
     log_path = Path(options.log or default_log_path(trajectory.name, options.controller))
     if log_path.with_suffix(".json") == log_path:
-        raise UsageError(f"--log {log_path}: the JSON summary is written beside the log as <stem>.json; give a .csv path")
+        raise UsageError(
+            f"--log {log_path}: the JSON summary is written beside the log as <stem>.json; give a .csv path"
+        )
     return Prepared(options, config, trajectory, start_pose, steps, log_path)
 
 
@@ -100,11 +105,10 @@ def _check_mock_args(options: RunOptions) -> None:
         raise UsageError(f"--mock-args: {exc}") from None
 
 
-
-
 def execute(
     prepared: Prepared,
     on_step: Callable | None = None,
+    observers: Sequence[RunObserver] = (),
     device_factory: Callable[[Prepared], contextlib.AbstractContextManager] | None = None,
 ) -> dict[str, Any]:
     """Run to the end; returns the summary (also written beside the log). Raises KeyboardInterrupt on
@@ -115,16 +119,18 @@ def execute(
 
     options = prepared.options
     robot = prepared.config.robot
-    controller = make_controller(
-        options.controller, robot, prepared.config.controllers.get(options.controller, {})
-    )
+    controller = make_controller(options.controller, robot, prepared.config.controllers.get(options.controller, {}))
     # The offline stage (the RHC's SDP (20)) before connecting: a problem there is bad input, and
     # nothing has moved.
-    start_controller(controller, ReferenceSource(prepared.trajectory, robot.sample_time, options.experiment), prepared.start_pose)
+    start_controller(
+        controller, ReferenceSource(prepared.trajectory, robot.sample_time, options.experiment), prepared.start_pose
+    )
     log = RunLog(prepared.log_path)
     source = ReferenceSource(prepared.trajectory, robot.sample_time, options.experiment)
     loop_config = LoopConfig(
-        steps=prepared.steps, start_pose=prepared.start_pose, dead_time=options.dead_time,
+        steps=prepared.steps,
+        start_pose=prepared.start_pose,
+        dead_time=options.dead_time,
         stop_requested=interrupts.stop_requested,
     )
     context = {
@@ -141,6 +147,18 @@ def execute(
     }
     if options.mock_args:
         context["mock_args"] = list(options.mock_args)
+    watchers = Observers([*observers, *([_CallbackObserver(on_step)] if on_step else [])])
+    watchers.on_start(
+        RunInfo(
+            name=options.name,
+            trajectory=prepared.trajectory.name,
+            controller=options.controller,
+            sample_time=robot.sample_time,
+            max_speed=robot.max_speed,
+            total_steps=prepared.steps,
+            reference_path=prepared.trajectory.path_xy(),
+        )
+    )
     cpu_start = time.process_time()
     stats = LoopStats(total_steps=prepared.steps, exit="error")
     link_stats: Any = None
@@ -152,7 +170,7 @@ def execute(
             with factory(prepared) as (device, clock):
                 link_stats = getattr(device, "stats", None)
                 try:
-                    stats = run_loop(device, controller, source, robot, loop_config, log, clock, on_step)
+                    stats = run_loop(device, controller, source, robot, loop_config, log, clock, watchers)
                 finally:
                     interrupts.disarm()  # the robot has been stopped; nothing may cut the rest short
         except KeyboardInterrupt:  # while connecting or starting the mock: nothing moved yet
@@ -166,12 +184,28 @@ def execute(
             if dataclasses.is_dataclass(link_stats):
                 summary["link"] = dataclasses.asdict(link_stats)
             summary["cpu_s"] = time.process_time() - cpu_start
+            if watchers.errors:
+                summary["observer_errors"] = watchers.errors
             log.write_summary(summary)
+            watchers.on_end(summary)
     if stats.exit == "interrupted":
         raise Interrupted(stats.stopped or not stats.commanded)
     if stats.exit != "completed":
         raise RunFailed(f"run ended: {stats.exit}: {stats.error}{_unstopped(stats)} (log: {log.path})")
     return summary
+
+
+class _CallbackObserver:
+    """A plain on_step callable (the console telemetry) as an observer."""
+
+    def __init__(self, on_step: Callable[[Any, Any], None]):
+        self.on_step = on_step
+
+    def on_start(self, info: RunInfo) -> None:
+        pass
+
+    def on_end(self, summary: Any) -> None:
+        pass
 
 
 def _unstopped(stats: Any) -> str:

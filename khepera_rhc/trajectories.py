@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import csv
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -32,6 +32,11 @@ class Trajectory:
     def position(self, t: float) -> Array:
         return self.sample(t)[0][0]
 
+    def path_xy(self, step: float = 0.05) -> Array:
+        """The whole path as (N, 2) points every `step` seconds, end included: for drawing it."""
+        times = np.append(np.arange(0.0, self.duration, step), self.duration)
+        return self.sample(times)[0]
+
 
 def _sinusoid(ax: float, wx: float, px: float, ay: float, wy: float, py: float):
     """x = ax sin(wx t + px), y = ay sin(wy t + py), with exact derivatives."""
@@ -48,9 +53,7 @@ def _sinusoid(ax: float, wx: float, px: float, ay: float, wy: float, py: float):
 # The paper's trajectories (section IV): r(t) = [0.6 sin(t/3.5), 0.6 sin(t/7)], and
 # r(t) = [0.3 sin(t/3.8), 0.3 cos(t/3.8)] (a cosine is a sine shifted by pi/2).
 EIGHT = Trajectory("eight", 44.0, (0.6, 0.0, math.pi), _sinusoid(0.6, 1 / 3.5, 0.0, 0.6, 1 / 7, 0.0))
-CIRCLE = Trajectory(
-    "circle", 24.0, (0.3, 0.3, math.pi), _sinusoid(0.3, 1 / 3.8, 0.0, 0.3, 1 / 3.8, math.pi / 2)
-)
+CIRCLE = Trajectory("circle", 24.0, (0.3, 0.3, math.pi), _sinusoid(0.3, 1 / 3.8, 0.0, 0.3, 1 / 3.8, math.pi / 2))
 BUILTIN = {"eight": EIGHT, "circle": CIRCLE}
 
 
