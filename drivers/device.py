@@ -23,8 +23,7 @@ except ImportError:  # pragma: no cover - Windows
 
 from drivers import protocol
 from drivers.errors import KheperaError, LinkError, MalformedReply, ReplyError, ReplyTimeout
-from drivers.protocol import Battery, Reply, Version, WheelPair
-from khepera_rhc.params import FIRMWARE_MAX_SPEED
+from drivers.protocol import FIRMWARE_MAX_SPEED, Battery, Reply, Version, WheelPair
 
 R = TypeVar("R", bound=Reply)
 

@@ -15,6 +15,7 @@ from typing import NamedTuple
 
 from drivers.errors import ErrorReply, MalformedReply, UnexpectedReply
 
+FIRMWARE_MAX_SPEED = 1200  # speed units: the motor controller's ceiling; the one owner of this number
 MAX_LINE = 82  # the server reads at most this many characters of a line
 MAX_ARGS = 16
 MAX_ARG_CHARS = 9  # the server copies each argument into a char[10]

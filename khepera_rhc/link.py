@@ -20,7 +20,10 @@ from typing import IO
 
 from drivers.device import Khepera4, open_failure
 from drivers.errors import LinkError
-from mock_robot.cli import PARENT_ENV
+
+# The mock's parent-death variable (mock_robot.cli.PARENT_ENV), named here too: importing the mock to
+# read it would load the whole mock on the real-robot path.
+PARENT_ENV = "KHEPERA_MOCK_PARENT"
 
 READY_TIMEOUT = 15.0  # s: a cold Python start with numpy on a slow laptop
 STOP_GRACE = 3.0  # s between SIGTERM and SIGKILL
@@ -60,8 +63,10 @@ def _terminate(process: subprocess.Popen[bytes]) -> None:
 
 @contextlib.contextmanager
 def mock_process(args: Sequence[str], ready_timeout: float = READY_TIMEOUT) -> Iterator[str]:
-    """Run `python -m mock_robot ARGS`; yield the device path or URL of its READY line; stop it on exit."""
-    command = [sys.executable, "-m", "mock_robot", *args]
+    """Run `python -P -m mock_robot ARGS`; yield the device path or URL of its READY line; stop it on exit."""
+    # -P: the current folder is not put first on the import path, so a `drivers/` or `mock_robot/`
+    # folder where the user stands cannot shadow the installed packages.
+    command = [sys.executable, "-P", "-m", "mock_robot", *args]
     with tempfile.TemporaryFile() as stderr:
         # A process group of its own: a Ctrl-C at the terminal goes to the foreground group, and the
         # mock must outlive the client's interrupt to receive (and log) the client's final D,0,0.

@@ -16,9 +16,8 @@ from typing import Any
 
 import numpy as np
 
+from drivers.protocol import FIRMWARE_MAX_SPEED  # re-exported: the ceiling is the driver's (one owner)
 from khepera_rhc.errors import UsageError
-
-FIRMWARE_MAX_SPEED = 1200  # speed units; the motor controller's ceiling
 
 
 @dataclass(frozen=True)

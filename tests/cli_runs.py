@@ -75,9 +75,10 @@ def track(
     mock_args: str | None = None,
     timeout: float = 120.0,
     env: dict[str, str] | None = None,
+    cwd: Path | None = None,
 ) -> Run:
-    """`khepera-rhc track ARGS --no-live --log WORKDIR/NAME.csv` to the end; with --mock unless a
-    --port is given."""
+    """`khepera-rhc track ARGS --no-live --log WORKDIR/NAME.csv` to the end (in folder `cwd`); with
+    --mock unless a --port is given."""
     log = workdir / f"{name}.csv"
     argv = [*KHEPERA, "track", *args, "--no-live", "--log", str(log)]
     if "--port" not in args:
@@ -85,7 +86,9 @@ def track(
     if mock_args is not None:
         argv += ["--mock-args", mock_args]
     started = time.monotonic()
-    done = subprocess.run(argv, capture_output=True, text=True, timeout=timeout, env=env, stdin=subprocess.DEVNULL)
+    done = subprocess.run(
+        argv, capture_output=True, text=True, timeout=timeout, env=env, stdin=subprocess.DEVNULL, cwd=cwd
+    )
     return Run(
         argv, done.returncode, done.stdout, done.stderr, time.monotonic() - started, log, log.with_suffix(".mock.jsonl")
     )

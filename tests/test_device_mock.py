@@ -352,3 +352,37 @@ def test_the_mock_ends_with_the_program_that_started_it_even_when_killed_outrigh
     finally:
         if starter.poll() is None:
             starter.kill()
+
+
+# --- issue 9: the driver stands alone, the real-robot path does not load the mock -------------
+
+
+def imported_after(statement: str) -> set[str]:
+    """The top-level packages a fresh interpreter has loaded after `statement`."""
+    code = f"import sys\n{statement}\nprint(' '.join(sorted({{m.split('.')[0] for m in sys.modules}})))"
+    done = subprocess.run([sys.executable, "-P", "-c", code], capture_output=True, text=True, timeout=60, check=True)
+    return set(done.stdout.split())
+
+
+def test_the_driver_imports_neither_the_application_nor_the_mock() -> None:
+    loaded = imported_after("import drivers.device, drivers.protocol, drivers.errors")
+    assert "drivers" in loaded and "serial" in loaded
+    assert not loaded & {"khepera_rhc", "mock_robot", "numpy"}
+
+
+def test_the_real_robot_path_does_not_load_the_mock() -> None:
+    loaded = imported_after("from khepera_rhc import link")
+    assert "khepera_rhc" in loaded and "mock_robot" not in loaded
+
+
+def test_the_parent_death_variable_is_the_mocks() -> None:
+    from mock_robot.cli import PARENT_ENV
+
+    assert link.PARENT_ENV == PARENT_ENV
+
+
+def test_the_firmware_ceiling_has_one_owner() -> None:
+    from drivers.protocol import FIRMWARE_MAX_SPEED
+    from khepera_rhc import params
+
+    assert params.FIRMWARE_MAX_SPEED is FIRMWARE_MAX_SPEED == 1200

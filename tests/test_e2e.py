@@ -42,6 +42,8 @@ from cli_runs import (
     wheel_commands,
 )
 
+pytestmark = pytest.mark.realtime
+
 WORKERS = 5  # runs at once: they mostly sleep between steps; more would crowd start-up on 2 cores
 SHORT = "4"  # s: the fault runs' --duration
 LONG = "20"  # s: runs that a fault (or a signal) is expected to end early
@@ -427,3 +429,27 @@ def test_an_unwritable_log_location_fails_before_the_robot_moves(tmp_path: Path)
     assert run.returncode == 2, run.describe()
     assert_one_line_error(run, "cannot write the run log")
     assert not run.mock_log.exists()  # beside the log: the mock never started
+
+
+# --- issue 9: the installed packages, wherever the user stands ----------------------------------
+
+
+def decoy_folder(folder: Path) -> Path:
+    """A folder holding `drivers/`, `mock_robot/` and `khepera_rhc/` packages that explode on import."""
+    for package in ("drivers", "mock_robot", "khepera_rhc"):
+        (folder / package).mkdir(parents=True)
+        (folder / package / "__init__.py").write_text(f"raise ImportError('decoy {package} imported from the cwd')\n")
+    return folder
+
+
+def test_the_mock_runs_from_a_folder_holding_decoy_packages(tmp_path: Path) -> None:
+    here = decoy_folder(tmp_path / "work")
+    run = track(tmp_path, "decoy", "circle", "--duration", "1", cwd=here)
+    assert run.returncode == 0, run.describe()
+    assert "decoy" not in run.stderr
+    assert_log_complete(run)
+    assert_left_stopped(run.mock_entries)
+    ping = subprocess.run(
+        [*KHEPERA, "ping", "--mock"], capture_output=True, text=True, timeout=60, cwd=here, stdin=subprocess.DEVNULL
+    )
+    assert ping.returncode == 0 and "C.2" in ping.stdout, ping.stdout + ping.stderr

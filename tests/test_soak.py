@@ -13,6 +13,8 @@ from pathlib import Path
 import pytest
 from cli_runs import TS, assert_left_stopped, assert_log_complete, track
 
+pytestmark = pytest.mark.realtime
+
 FAULTS = "--latency 5 --jitter 5 --garble 0.01 --seed 7"
 
 
