@@ -8,11 +8,13 @@ request within a time budget (`deadline`, monotonic seconds) for the control loo
 from __future__ import annotations
 
 import errno
+import functools
+import logging
 import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, TypeVar
+from typing import Protocol, TypeVar
 
 import serial
 
@@ -22,10 +24,12 @@ except ImportError:  # pragma: no cover - Windows
     TermiosError = OSError  # type: ignore[assignment,misc]
 
 from drivers import protocol
-from drivers.errors import KheperaError, LinkError, MalformedReply, ReplyError, ReplyTimeout
+from drivers.errors import KheperaError, LinkError, MalformedReply, ReplyError, ReplyTimeout, ServerNotRunning
 from drivers.protocol import FIRMWARE_MAX_SPEED, Battery, Reply, Version, WheelPair
 
 R = TypeVar("R", bound=Reply)
+T = TypeVar("T")
+log = logging.getLogger(__name__)
 
 POLL = 0.01  # s: pyserial read granularity; a reply is read as soon as it arrives, deadlines to ~10 ms
 MAX_REPLY = 512  # bytes: longer than any reply; more without an end of line is garbage
@@ -54,7 +58,7 @@ def _errno_of(exc: BaseException) -> int | None:
         number = getattr(seen, "errno", None)
         if number is None and seen.args and isinstance(seen.args[0], int):
             number = seen.args[0]  # termios.error carries (errno, message) without .errno
-        if number is not None:
+        if isinstance(number, int):
             return number
         seen = seen.__cause__ or seen.__context__
     return None
@@ -65,7 +69,9 @@ def open_failure(port: str, exc: BaseException) -> LinkError:
     if isinstance(exc, ValueError):  # pyserial: unknown URL scheme or bad parameter
         return LinkError(port, f"cannot open: {exc}", "use a device path or socket://host:port, rfc2217://host:port")
     number = _errno_of(exc)
-    problem, hint = _HINTS.get(number, (f"cannot open: {exc}", f"{_PAIRING}? is another program using it?"))
+    problem, hint = _HINTS.get(
+        -1 if number is None else number, (f"cannot open: {exc}", f"{_PAIRING}? is another program using it?")
+    )
     return LinkError(port, problem, hint)
 
 
@@ -74,6 +80,54 @@ def _check_settings(max_speed: int, timeout: float) -> None:
         raise ValueError(f"max_speed must be an integer from 1 to {FIRMWARE_MAX_SPEED}, got {max_speed!r}")
     if not timeout > 0:
         raise ValueError(f"timeout must be > 0 s, got {timeout!r}")
+
+
+# Said when nothing has answered since the port opened. kh4server reads a hung-up tty forever and never
+# reopens it, so after the Bluetooth link was closed and reopened it no longer serves the robot's port.
+NEVER_ANSWERED = (
+    "nothing has answered since the port opened: if the Bluetooth link was closed and reopened, kh4server "
+    "stopped serving it (it does not survive a hang-up): restart kh4server on the robot"
+)
+
+
+class Port(Protocol):
+    """What the driver uses of a pyserial port (serial_for_url's result, kh4mock's in-process port)."""
+
+    @property
+    def is_open(self) -> bool: ...
+    @property
+    def in_waiting(self) -> int: ...
+    def read(self, size: int = 1, /) -> bytes: ...
+    def write(self, data: bytes, /) -> int | None: ...
+    def reset_input_buffer(self) -> None: ...
+    def close(self) -> None: ...
+
+
+class Clock(Protocol):
+    """The driver's time: `deadline`s are instants of `monotonic()`."""
+
+    def monotonic(self) -> float: ...
+    def sleep_until(self, deadline: float) -> None: ...
+
+
+class WallClock:
+    """Real time (time.monotonic), the clock of every real port."""
+
+    def monotonic(self) -> float:
+        return time.monotonic()
+
+    def sleep_until(self, deadline: float) -> None:
+        remaining = deadline - time.monotonic()
+        if remaining > 0:
+            time.sleep(remaining)
+
+
+def port_clock(port: object) -> Clock:
+    """The port's own clock if it keeps one (kh4mock://?clock=virtual: time that jumps), else wall time."""
+    clock = getattr(port, "clock", None)
+    if callable(getattr(clock, "monotonic", None)) and callable(getattr(clock, "sleep_until", None)):
+        return clock  # type: ignore[return-value]  # checked structurally just above
+    return WallClock()
 
 
 @dataclass
@@ -85,26 +139,42 @@ class LinkStats:
 
 
 class Khepera4:
-    """The robot at the far end of a serial link. Use `Khepera4.open(port)`; a context manager."""
+    """The robot at the far end of a serial link. Use `Khepera4.open(port)`; a context manager.
 
-    def __init__(self, port: serial.SerialBase, name: str, max_speed: int = 250, timeout: float = 0.3):
+    `clock` is the time deadlines are measured in (default: the port's own, see `port_clock`); a
+    caller that waits between requests (the control loop) should wait on the same clock.
+    """
+
+    def __init__(
+        self,
+        port: Port,
+        name: str,
+        max_speed: int = 250,
+        timeout: float = 0.3,
+        clock: Clock | None = None,
+    ) -> None:
         _check_settings(max_speed, timeout)
         self._port = port
         self.name = name
         self.max_speed = max_speed
         self.timeout = timeout
+        self.clock = clock if clock is not None else port_clock(port)
         self.stats = LinkStats()
+        self._answered = False  # any line received since the port opened
 
     @classmethod
-    def open(cls, port: str, max_speed: int = 250, timeout: float = 0.3, baudrate: int = 115200) -> Khepera4:
+    def open(
+        cls, port: str, max_speed: int = 250, timeout: float = 0.3, baudrate: int = 115200, clock: Clock | None = None
+    ) -> Khepera4:
         """Open `port` exclusively and get past the first-request quirk. Raises LinkError."""
         _check_settings(max_speed, timeout)
         try:
             link = serial.serial_for_url(port, baudrate=baudrate, timeout=POLL, write_timeout=timeout, exclusive=True)
         except (serial.SerialException, OSError, ValueError) as exc:
             raise open_failure(port, exc) from exc
+        log.debug("%s: opened", port)
         try:
-            device = cls(link, port, max_speed, timeout)
+            device = cls(link, port, max_speed, timeout, clock)
             device._settle()
         except BaseException:
             link.close()
@@ -116,14 +186,23 @@ class Khepera4:
     def _settle(self) -> None:
         # The server sometimes ignores the first request after the port opens: send a harmless one
         # and drop whatever comes back (a reply, garbage or nothing), so the next request is clean.
-        self._write(protocol.encode_version())
+        request = protocol.encode_version()
+        self._write(request)
         try:
-            self._read_line(time.monotonic() + self.timeout, "B")
-        except ReplyError:
-            pass
+            line = self._read_line(self.clock.monotonic() + self.timeout, "B")
+        except ReplyError as exc:
+            log.debug("%s: first request not answered (%s); going on", self.name, exc)
+        else:
+            self._check_echo(request, line)
+            log.debug("%s: first request answered %r", self.name, line)
         self._discard_input()
 
-    def _io(self, action: Callable[[], Any]) -> Any:
+    def _check_echo(self, request: bytes, line: bytes) -> None:
+        # No server but the robot's tty open: its terminal echoes our request back (B\n as B\r\n).
+        if protocol.is_echo(request, line):
+            raise ServerNotRunning(self.name, line)
+
+    def _io(self, action: Callable[[], T]) -> T:
         try:
             return action()
         except (serial.SerialException, OSError, TermiosError) as exc:
@@ -131,6 +210,10 @@ class Khepera4:
             raise LinkError(self.name, f"link lost: {exc}", hint) from exc
 
     def _discard_input(self) -> None:
+        if log.isEnabledFor(logging.DEBUG):
+            waiting = self._io(lambda: self._port.in_waiting)
+            if waiting:
+                log.debug("%s: discarding %d bytes of stale input", self.name, waiting)
         self._io(self._port.reset_input_buffer)
 
     def _write(self, line: bytes) -> None:
@@ -139,28 +222,31 @@ class Khepera4:
 
     def _read_line(self, until: float, letter: str) -> bytes:
         """Bytes up to and including the first `\\n`, or a ReplyError once `until` has passed."""
-        started = time.monotonic()
+        started = self.clock.monotonic()
         line = bytearray()
         while b"\n" not in line:
             if len(line) > MAX_REPLY:
                 raise MalformedReply(letter, "no end of line", bytes(line[:80]))
-            if time.monotonic() >= until:
+            if self.clock.monotonic() >= until:
                 if line:
                     raise MalformedReply(letter, "truncated (no end of line before the timeout)", bytes(line))
                 raise ReplyTimeout(letter, f"within {max(0.0, until - started):.2f} s")
             waiting = self._io(lambda: self._port.in_waiting)
-            line += self._io(lambda n=max(1, waiting): self._port.read(n))
+            line += self._io(functools.partial(self._port.read, max(1, waiting)))
+        self._answered = True
         return bytes(line[: line.index(b"\n") + 1])  # anything after it is flushed before the next request
 
     def _exchange(self, request: bytes, letter: str, until: float) -> Reply:
         self._discard_input()  # a late reply to an earlier request must not be read as this one's
         self._write(request)
-        return protocol.parse_reply(self._read_line(until, letter), letter)
+        line = self._read_line(until, letter)
+        self._check_echo(request, line)
+        return protocol.parse_reply(line, letter)
 
     def request(self, line: bytes, expect: type[R], deadline: float | None = None, retries: int | None = None) -> R:
         """Send one encoded request and return its parsed reply, retrying a failed attempt afresh.
 
-        Each attempt waits at most `timeout`, and never past `deadline` (time.monotonic() seconds).
+        Each attempt waits at most `timeout`, and never past `deadline` (an instant of `self.clock`).
         `retries=None`: as many as the deadline allows, none without a deadline. ReplyErrors are
         retried, LinkErrors are not. Every request this driver sends is idempotent (speeds are absolute,
         I resets to 0), so a retry after a lost reply never does anything twice.
@@ -169,21 +255,25 @@ class Khepera4:
         allowed = retries if retries is not None else (0 if deadline is None else math.inf)
         attempt = 0
         while True:
-            until = time.monotonic() + self.timeout
+            until = self.clock.monotonic() + self.timeout
             if deadline is not None:
                 until = min(until, deadline)
             try:
-                if until <= time.monotonic():
+                if until <= self.clock.monotonic():
                     raise ReplyTimeout(letter, "the deadline has passed")
                 reply = self._exchange(line, letter, until)
                 assert isinstance(reply, expect), reply  # parse_reply's shape is fixed per letter
                 return reply
             except ReplyError as exc:
                 exc.port = self.name
+                if isinstance(exc, ReplyTimeout) and not self._answered:
+                    exc.detail = f"{exc.detail}; {NEVER_ANSWERED}"
                 self.stats.errors += 1
                 self.stats.last_error = str(exc)
-                if attempt >= allowed or (deadline is not None and time.monotonic() >= deadline):
+                if attempt >= allowed or (deadline is not None and self.clock.monotonic() >= deadline):
+                    log.info("%s: giving up on %s: %s", self.name, letter, exc)
                     raise
+                log.info("%s: retrying %s after: %s", self.name, letter, exc)
             attempt += 1
             self.stats.retries += 1
 
@@ -247,8 +337,8 @@ class Khepera4:
             try:
                 self.stop()
                 stopped = True
-            except KheperaError:
-                pass
+            except KheperaError as exc:
+                log.warning("%s: D,0,0 at close not acknowledged: %s", self.name, exc)
         try:
             self._port.close()
         except (serial.SerialException, OSError, TermiosError):

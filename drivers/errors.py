@@ -37,6 +37,18 @@ class LinkError(KheperaError):
         return _one_line(text)
 
 
+class ServerNotRunning(LinkError):
+    """The request came back as it was sent: the robot's tty is open and echoing, no kh4server reads it."""
+
+    def __init__(self, port: str, line: bytes) -> None:
+        super().__init__(
+            port,
+            f"kh4server is not running on the robot: the request came back as it was sent (got {line!r})",
+            "start kh4server on the robot (ssh to it, run it on the Bluetooth tty), then run ping again",
+        )
+        self.line = line
+
+
 class ReplyError(KheperaError):
     """A request got no usable reply; the link is still up, a fresh request may succeed."""
 

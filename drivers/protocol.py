@@ -224,6 +224,14 @@ _PARSERS: dict[str, Callable[[str, list[str]], Reply]] = {
 }
 
 
+def is_echo(request: bytes, line: bytes) -> bool:
+    """True if `line` is `request` itself coming back (a terminal echoing it, `\\n` maybe as `\\r\\n`).
+
+    A reply never is: it starts with a lowercase letter or `$`, a request with an uppercase one.
+    """
+    return line.endswith(b"\n") and line.rstrip(b"\r\n") == request.rstrip(b"\r\n") != b""
+
+
 def parse_reply(line: bytes, request_letter: str) -> Reply:
     """Typed value of the reply `line` (with its end of line) to a request of `request_letter`.
 

@@ -117,8 +117,24 @@ def start_mock(
     return mock_process([*args, *extra_args])
 
 
+MOCK_URL_SCHEME = "kh4mock://"  # the mock in-process (mock_robot/protocol_kh4mock.py)
+
+
+def enable_mock_urls() -> None:
+    """Let pyserial open `kh4mock://` ports: it then looks for mock_robot.protocol_kh4mock.
+
+    Only the package's name is registered; the mock is imported when such a port is opened.
+    """
+    import serial
+
+    if "mock_robot" not in serial.protocol_handler_packages:
+        serial.protocol_handler_packages.append("mock_robot")
+
+
 def open_device(port: str, max_speed: int, timeout: float = 0.3) -> Khepera4:
     """Khepera4.open, with every way an open can fail reported as a one-line LinkError."""
+    if port.startswith(MOCK_URL_SCHEME):
+        enable_mock_urls()
     try:
         return Khepera4.open(port, max_speed=max_speed, timeout=timeout)
     except LinkError:

@@ -176,7 +176,7 @@ class ControlLoop:
             stats.exit, stats.error = "error", f"{type(exc).__name__}: {exc}"
             stats.traceback = traceback.format_exc()
         finally:
-            stats.stopped = stop_robot(self.device)
+            stats.stopped = stop_robot(self.device, clock=self.clock)
         return stats
 
     def _check_stop_request(self) -> None:
@@ -302,13 +302,14 @@ class ControlLoop:
         )
 
 
-def stop_robot(device: Device, budget: float = STOP_BUDGET) -> bool:
+def stop_robot(device: Device, budget: float = STOP_BUDGET, clock: Clock | None = None) -> bool:
     """D,0,0, retried as fresh requests for `budget` seconds; True if the robot acknowledged it.
 
     Retries run on time, not on a count: `$` and garbled replies come back within a millisecond, and a
     few instant failures in a row must not give up on a robot that is still moving.
     """
-    until = time.monotonic() + budget  # the driver's deadlines are time.monotonic() instants
+    now = (clock or RealClock()).monotonic  # the driver's deadlines are instants of the loop's clock
+    until = now() + budget
     while True:
         try:
             device.stop(deadline=until)
@@ -317,7 +318,7 @@ def stop_robot(device: Device, budget: float = STOP_BUDGET) -> bool:
             pass  # a Ctrl-C now must not leave the robot moving: try again
         except Exception:  # noqa: BLE001 - the link is gone (nothing more to try) or the time is up
             return False
-        if time.monotonic() >= until:
+        if now() >= until:
             return False
 
 

@@ -231,7 +231,6 @@ def _default_device(prepared: Prepared) -> Iterator[tuple[Any, Any]]:
         yield IdealRobot(robot, prepared.start_pose, clock, robot.max_speed), clock
         return
     from khepera_rhc import link
-    from khepera_rhc.loop import RealClock
 
     with contextlib.ExitStack() as stack:
         port = options.port
@@ -245,6 +244,6 @@ def _default_device(prepared: Prepared) -> Iterator[tuple[Any, Any]]:
         # A robot left moving by an earlier run that died would move through the set-up and spoil the
         # encoder reset and the start pose: stop it first. Both retried for as long as the loop would
         # wait for a good reply: one glitch must not end a run.
-        device.stop(deadline=time.monotonic() + options.dead_time)
-        device.reset_encoders(deadline=time.monotonic() + options.dead_time)
-        yield device, RealClock()
+        device.stop(deadline=device.clock.monotonic() + options.dead_time)
+        device.reset_encoders(deadline=device.clock.monotonic() + options.dead_time)
+        yield device, device.clock  # the port's time: wall time, or kh4mock://?clock=virtual's

@@ -16,6 +16,7 @@ import socket
 import time
 import tty
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO
@@ -149,6 +150,10 @@ class Session:
     faults: Faults
     log: RequestLog
     pending: bytearray
+    # The mock's time. Wall time for the pty and TCP mock; kh4mock:// (protocol_kh4mock.py) hands in
+    # a virtual clock whose sleep jumps ahead, so fault and loop tests run without real-time waits.
+    clock: Callable[[], float] = time.monotonic
+    sleep: Callable[[float], None] = time.sleep
 
     def feed(self, channel: Channel, data: bytes) -> bool:
         """Handle what arrived; False if the device must now close (a drop fault)."""
@@ -164,7 +169,7 @@ class Session:
         return True
 
     def _serve(self, channel: Channel, request: bytes) -> bool:
-        now = time.monotonic()
+        now = self.clock()
         plan = self.faults.plan()
         if plan.error:
             reply: bytes | None = ERROR
@@ -176,7 +181,7 @@ class Session:
             self.log.write(now, request, None, robot.pose.tolist(), plan.fault)
             return not plan.drop
         if plan.delay > 0:
-            time.sleep(plan.delay)
+            self.sleep(plan.delay)
         sent, damage = self.faults.corrupt(reply)
         # Logged before the reply goes out: a client holding the reply finds its entry in the log.
         self.log.write(now, request, sent, robot.pose.tolist(), plan.fault or damage)
