@@ -149,6 +149,14 @@ def run_loop(
 
 
 class ControlLoop:
+    """One robot's run in three parts, so that a fleet can step several robots on one clock:
+    `begin()` (the first encoder read, the odometry, r(0)), `step(k, deadline)` for k = 0, 1, ...,
+    and `finish()` (D,0,0 while the link answers). `run()` is the single robot's schedule.
+
+    `begin` and `step` never raise for what ends a run: they record it in `stats.exit` and return
+    False, so one robot's failure cannot stop the others' steps.
+    """
+
     def __init__(self, device, controller, source, robot, config, log, clock, on_step):
         self.device: Device = device
         self.controller: Controller = controller
@@ -161,61 +169,95 @@ class ControlLoop:
         self.link_errors = link_errors()
         self.stats = LoopStats(total_steps=config.steps)
         self.sent = (0, 0)  # the last command the robot acknowledged
+        self.previous_start: float | None = None
+        self.ended = False  # begin or a step recorded why the run ended
+        self.finished = False  # the final D,0,0 has been tried
 
     def run(self) -> LoopStats:
+        """Steps at start + k Ts until the last step or whatever ends the run; the robot is stopped."""
+        try:
+            if self.begin():
+                start = self.clock.monotonic()
+                k = 0
+                while self.step(k, start + k * self.robot.sample_time):
+                    k += 1
+        finally:
+            stats = self.finish()
+        return stats
+
+    def begin(self) -> bool:
+        """The controller has been started (its offline stage) by the caller, before connecting."""
+
+        def begin() -> bool:
+            self._check_stop_request()
+            # Retried for up to the dead time, as a read in the loop would be: one glitch must not end a run.
+            counts = self.device.read_encoders(deadline=self.clock.monotonic() + self.config.dead_time)
+            self.odometry = Odometry(self.robot, self.config.start_pose, counts)
+            with np.errstate(**FLOAT_ERRORS):
+                self.start_window = checked(self.source.window(0, self.controller.horizon))
+            return True
+
+        return self._guarded(begin)
+
+    def step(self, k: int, deadline: float) -> bool:
+        """Step k, due at `deadline` (a clock instant; the step waits for it). False once the run ended."""
+        return self._guarded(lambda: self._step_at(k, deadline))
+
+    def finish(self) -> LoopStats:
+        """D,0,0 (once) while the link answers; the stats, `exit` as the steps left it."""
+        if not self.finished:
+            self.finished = True
+            self.stats.stopped = stop_robot(self.device)
+        return self.stats
+
+    def _guarded(self, action: Callable[[], bool]) -> bool:
+        if self.ended:
+            return False
         stats = self.stats
         try:
-            self._run_steps()
+            if action():
+                return True
         except KeyboardInterrupt:
             stats.exit = "interrupted"
-        except (InvalidCommand, FloatingPointError, OverflowError) as exc:  # at the start, before step 0
+        except (InvalidCommand, FloatingPointError, OverflowError) as exc:  # also at the start, before step 0
             stats.exit, stats.error = "invalid-command", _invalid_reason(exc)
         except self.link_errors as exc:
             stats.exit, stats.error = "link-lost", str(exc)
         except Exception as exc:  # noqa: BLE001 - a robot must stop whatever broke; the CLI shows one line
             stats.exit, stats.error = "error", f"{type(exc).__name__}: {exc}"
             stats.traceback = traceback.format_exc()
-        finally:
-            stats.stopped = stop_robot(self.device)
-        return stats
+        self.ended = True
+        return False
 
     def _check_stop_request(self) -> None:
         if self.config.stop_requested():
             raise KeyboardInterrupt
 
-    def _run_steps(self) -> None:
-        """The controller has been started (its offline stage) by the caller, before connecting."""
-        ts = self.robot.sample_time
+    def _step_at(self, k: int, deadline: float) -> bool:
+        if k == 0:
+            # Sensing and actuation each need good replies: encoders that answer while every wheel command
+            # fails would otherwise leave the robot on its last command for the whole run.
+            self.last_sensed = self.last_actuated = deadline
+        self.clock.sleep_until(deadline)
         self._check_stop_request()
-        # Retried for up to the dead time, as a read in the loop would be: one glitch must not end a run.
-        counts = self.device.read_encoders(deadline=self.clock.monotonic() + self.config.dead_time)
-        self.odometry = Odometry(self.robot, self.config.start_pose, counts)
-        with np.errstate(**FLOAT_ERRORS):
-            self.start_window = checked(self.source.window(0, self.controller.horizon))
-        start = self.clock.monotonic()
-        # Sensing and actuation each need good replies: encoders that answer while every wheel command
-        # fails would otherwise leave the robot on its last command for the whole run.
-        self.last_sensed = self.last_actuated = start
-        previous_start: float | None = None
-        for k in range(self.config.steps):
-            deadline = start + k * ts
-            self.clock.sleep_until(deadline)
-            self._check_stop_request()
-            step_start = self.clock.monotonic()
-            row = self._step(k, deadline, step_start, previous_start)
-            previous_start = step_start
-            self.log.write(row)
-            _record(self.stats, row)
-            self._telemetry(row)
-            if row.status == "invalid":
-                raise InvalidCommand(self.stats.error or "non-finite value")
-            now = self.clock.monotonic()
-            for what, last in (("encoder reading", self.last_sensed), ("wheel command", self.last_actuated)):
-                if now - last > self.config.dead_time:
-                    self.stats.exit = "link-lost"
-                    self.stats.error = f"no {what} acknowledged by the robot for {self.config.dead_time:g} s"
-                    return
-        self.stats.exit = "completed"
+        step_start = self.clock.monotonic()
+        row = self._step(k, deadline, step_start, self.previous_start)
+        self.previous_start = step_start
+        self.log.write(row)
+        _record(self.stats, row)
+        self._telemetry(row)
+        if row.status == "invalid":
+            raise InvalidCommand(self.stats.error or "non-finite value")
+        now = self.clock.monotonic()
+        for what, last in (("encoder reading", self.last_sensed), ("wheel command", self.last_actuated)):
+            if now - last > self.config.dead_time:
+                self.stats.exit = "link-lost"
+                self.stats.error = f"no {what} acknowledged by the robot for {self.config.dead_time:g} s"
+                return False
+        if k + 1 >= self.config.steps:
+            self.stats.exit = "completed"
+            return False
+        return True
 
     def _telemetry(self, row: StepRow) -> None:
         """Telemetry must never stop the control: one that fails (a closed pipe) is switched off."""
