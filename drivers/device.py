@@ -338,7 +338,7 @@ class Khepera4:
                 self.stop()
                 stopped = True
             except KheperaError as exc:
-                log.warning("%s: D,0,0 at close not acknowledged: %s", self.name, exc)
+                log.info("%s: D,0,0 at close not acknowledged: %s", self.name, exc)
         try:
             self._port.close()
         except (serial.SerialException, OSError, TermiosError):

@@ -2,15 +2,25 @@
 
 - `realtime` marks tests that run in real time (a pseudo-terminal, a subprocess, a robot): they run by
   default; `pytest -m "not realtime"` leaves them out for a quick pass.
+- `kh4mock` opens the driver on the mock robot in this process (`kh4mock://`, mock_robot's own server
+  and faults) on a virtual clock: driver, fault and loop tests without a subprocess or real-time waits.
 - `KHEPERA_PORT=/dev/rfcomm0` runs the hardware-safe tests (`hardware` marker) against a real robot;
   without it they are skipped.
 """
 
 from __future__ import annotations
 
+import json
 import os
+import urllib.parse
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
 
 import pytest
+
+from drivers.device import Khepera4
+from khepera_rhc import link
 
 HARDWARE_ENV = "KHEPERA_PORT"
 
@@ -29,3 +39,37 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     for item in items:
         if item.get_closest_marker("hardware"):
             item.add_marker(pytest.mark.realtime)
+
+
+# --- the mock robot in-process: kh4mock:// on a virtual clock --------------------------------
+
+link.enable_mock_urls()  # pyserial finds mock_robot.protocol_kh4mock for kh4mock:// ports
+
+
+def kh4mock_url(log: Path | None = None, clock: str = "virtual", **options: object) -> str:
+    """`kh4mock://?clock=virtual&log=LOG&OPTION=VALUE...` (mock-robot's long options, `_` for `-`)."""
+    query: dict[str, object] = {"clock": clock, **options}
+    if log is not None:
+        query["log"] = str(log)
+    return "kh4mock://?" + urllib.parse.urlencode(query)
+
+
+def mock_entries(log: Path) -> list[dict[str, Any]]:
+    """The mock's request log: one {"t", "rx", "tx", "pose"[, "fault"]} per request."""
+    return [json.loads(line) for line in log.read_text().splitlines()]
+
+
+@pytest.fixture
+def kh4mock(tmp_path: Path) -> Iterator[Callable[..., Khepera4]]:
+    """Open a Khepera4 on an in-process mock robot with a virtual clock, logging to tmp_path/mock.jsonl:
+    `kh4mock(latency=5, seed=3, timeout=0.3)`; each device is closed (without a stop) at the end."""
+    opened: list[Khepera4] = []
+
+    def open_device(timeout: float = 0.3, max_speed: int = 250, **options: object) -> Khepera4:
+        device = Khepera4.open(kh4mock_url(tmp_path / "mock.jsonl", **options), max_speed=max_speed, timeout=timeout)
+        opened.append(device)
+        return device
+
+    yield open_device
+    for device in opened:
+        device.close(stop=False)

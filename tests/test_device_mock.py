@@ -1,57 +1,50 @@
-"""drivers.device and khepera_rhc.link against the mock robot: a separate process behind a real pty."""
+"""drivers.device and khepera_rhc.link against the mock robot: mostly in-process (`kh4mock://`, the
+mock's own server and faults on a virtual clock: exact timings, no waiting), and the pty/TCP mock (a
+separate process behind a real pseudo-terminal or socket) where the real transport is the point."""
 
 from __future__ import annotations
 
-import contextlib
 import errno
-import json
 import os
 import socket
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
 import serial
+from conftest import kh4mock_url, mock_entries
 
 from drivers.device import Khepera4, open_failure
-from drivers.errors import ErrorReply, LinkError, MalformedReply, ReplyTimeout, UnexpectedReply
+from drivers.errors import (
+    ErrorReply,
+    LinkError,
+    MalformedReply,
+    ReplyTimeout,
+    ServerNotRunning,
+    UnexpectedReply,
+)
 from drivers.protocol import Version, encoder_delta
 from khepera_rhc import link
 from khepera_rhc.params import PRESETS
 
 P = PRESETS["khepera4"]
 PULSES_PER_UNIT_SECOND = P.speed_unit / P.metres_per_pulse  # 1 unit = 1 pulse / 10 ms
-
-
-@pytest.fixture(scope="module")
-def mock_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return tmp_path_factory.mktemp("mock") / "mock.jsonl"
-
-
-@pytest.fixture(scope="module")
-def mock_port(mock_log: Path) -> Iterator[str]:
-    with link.start_mock(log_path=mock_log) as port:
-        yield port
+Open = Callable[..., Khepera4]
 
 
 @pytest.fixture
-def robot(mock_port: str) -> Iterator[Khepera4]:
-    with Khepera4.open(mock_port) as device:
-        yield device
+def robot(kh4mock: Open) -> Khepera4:
+    return kh4mock()
 
 
-def faulty(tmp_path: Path, *args: str) -> contextlib.AbstractContextManager[str]:
-    return link.start_mock(log_path=tmp_path / "mock.jsonl", extra_args=args)
+def wait(device: Khepera4, seconds: float) -> None:
+    device.clock.sleep_until(device.clock.monotonic() + seconds)
 
 
-def log_entries(path: Path) -> list[dict]:
-    return [json.loads(line) for line in path.read_text().splitlines()]
-
-
-# --- normal exchanges -------------------------------------------------------------------------
+# --- normal exchanges (in-process, virtual time) -----------------------------------------------
 
 
 def test_version_and_battery(robot: Khepera4) -> None:
@@ -62,26 +55,27 @@ def test_version_and_battery(robot: Khepera4) -> None:
         robot.battery(8)
 
 
+def test_the_in_process_port_keeps_virtual_time(robot: Khepera4) -> None:
+    begin, wall = robot.clock.monotonic(), time.monotonic()
+    wait(robot, 30.0)
+    assert robot.clock.monotonic() - begin == pytest.approx(30.0)
+    assert time.monotonic() - wall < 5.0  # a virtual wait does not sleep
+
+
 def test_encoders_advance_by_the_commanded_speed(robot: Khepera4) -> None:
     robot.reset_encoders()
     assert robot.read_encoders() == (0, 0)
-    before_command = time.monotonic()
     assert robot.set_speeds(100, 100) == (100, 100)
-    after_command = time.monotonic()
-    time.sleep(0.3)
-    before_read = time.monotonic()
+    wait(robot, 0.3)
     left, right = robot.read_encoders()
-    after_read = time.monotonic()
-    # The mock moved from when it got D to when it got R; bracket that with our own clock.
-    low = 100 * PULSES_PER_UNIT_SECOND * (before_read - after_command)
-    high = 100 * PULSES_PER_UNIT_SECOND * (after_read - before_command)
-    assert low - 1 <= left <= high + 1 and left == right
+    # Virtual time: exactly 0.3 s between D and R, so exactly this many pulses (floored by the mock).
+    assert left == right == int(100 * PULSES_PER_UNIT_SECOND * 0.3)
     assert 2800 < left < 3500  # ~100 units x 100 pulses/s x 0.3 s
     assert robot.read_speeds() == (100, 100)
     robot.stop()
     assert robot.read_speeds() == (0, 0)
     still = robot.read_encoders()
-    time.sleep(0.1)
+    wait(robot, 0.1)
     assert robot.read_encoders() == still
 
 
@@ -96,23 +90,23 @@ def test_set_speeds_clamps_and_takes_integers_only(robot: Khepera4) -> None:
     robot.stop()
 
 
-def test_max_speed_never_exceeds_the_firmware_limit(mock_port: str) -> None:
-    with Khepera4.open(mock_port, max_speed=1200) as device:
-        assert device.set_speeds(5000, -5000) == (1200, -1200)
-        device.stop()
+def test_max_speed_never_exceeds_the_firmware_limit(kh4mock: Open) -> None:
+    device = kh4mock(max_speed=1200)
+    assert device.set_speeds(5000, -5000) == (1200, -1200)
+    device.stop()
     for bad in (0, 1201, 2.5):
         with pytest.raises(ValueError):
-            Khepera4.open(mock_port, max_speed=bad)  # type: ignore[arg-type]
+            kh4mock(max_speed=bad)
 
 
-def test_close_stops_the_robot_and_the_log_shows_it(mock_port: str, mock_log: Path) -> None:
-    device = Khepera4.open(mock_port)
+def test_close_stops_the_robot_and_the_log_shows_it(kh4mock: Open, tmp_path: Path) -> None:
+    device = kh4mock()
     device.set_speeds(120, -40)
     assert device.close() is True
     assert device.close() is False  # already closed: nothing sent
-    rx = [e["rx"] for e in log_entries(mock_log)]
-    assert rx[-3:] == ["B", "D,120,-40", "D,0,0"]  # connect quirk request, command, final stop
-    assert all(set(e) >= {"t", "rx", "tx", "pose"} for e in log_entries(mock_log))
+    entries = mock_entries(tmp_path / "mock.jsonl")
+    assert [e["rx"] for e in entries] == ["B", "D,120,-40", "D,0,0"]  # connect quirk request, command, stop
+    assert all(set(e) >= {"t", "rx", "tx", "pose"} for e in entries)
 
 
 def test_stats_count_requests(robot: Khepera4) -> None:
@@ -123,18 +117,165 @@ def test_stats_count_requests(robot: Khepera4) -> None:
     assert robot.stats.retries == 0 and robot.stats.errors == 0
 
 
-def test_encoder_wrap_through_the_link(tmp_path: Path) -> None:
-    with faulty(tmp_path, f"--encoders={2**31 - 100},{-(2**31) + 100}") as port, Khepera4.open(port) as device:
-        before = device.read_encoders()
-        device.set_speeds(100, -100)
-        time.sleep(0.2)
-        after = device.read_encoders()
-        device.stop()
+def test_encoder_wrap_through_the_link(kh4mock: Open) -> None:
+    device = kh4mock(encoders=f"{2**31 - 100},{-(2**31) + 100}")
+    before = device.read_encoders()
+    device.set_speeds(100, -100)
+    wait(device, 0.2)
+    after = device.read_encoders()
+    device.stop()
     assert after[0] < 0 < after[1]  # both counters wrapped
     forward, backward = encoder_delta(after[0], before[0]), encoder_delta(after[1], before[1])
-    assert 1500 < forward < 2600 and -2600 < backward < -1500
+    expected = 100 * PULSES_PER_UNIT_SECOND * 0.2  # pulses in exactly 0.2 s of virtual time
+    assert abs(forward - expected) <= 1 and abs(backward + expected) <= 1
 
 
+def test_ping_in_process() -> None:
+    port = kh4mock_url(robot="paper")
+    assert link.ping(port) == {"port": port, "version": "C.2", "battery_v": pytest.approx(7.412)}
+
+
+def test_a_bad_kh4mock_option_is_one_line_at_open() -> None:
+    for query, words in (("warp=9", ("no option", "warp")), ("garble=7", ("probability",)), ("clock=fast", ("clock",))):
+        with pytest.raises(LinkError) as info:
+            Khepera4.open("kh4mock://?" + query)
+        assert_one_line(info.value, "kh4mock://", *words)
+
+
+# --- faults the driver must see (in-process, virtual time) -------------------------------------
+
+
+def test_ignore_first_is_absorbed_at_connect(kh4mock: Open, tmp_path: Path) -> None:
+    device = kh4mock(ignore_first=1)
+    assert device.version(retries=0) == Version("C", 2)
+    first = mock_entries(tmp_path / "mock.jsonl")[0]
+    assert first["rx"] == "B" and first["tx"] is None and first["fault"] == "ignore-first"
+
+
+def test_stall_times_out_and_retries_cannot_help(kh4mock: Open) -> None:
+    device = kh4mock(stall_after_requests=2)
+    clock = device.clock
+    device.version()  # requests 1 (connect) and 2 are answered
+    begin = clock.monotonic()
+    with pytest.raises(ReplyTimeout) as info:
+        device.read_encoders()
+    assert 0.3 <= clock.monotonic() - begin < 0.3 + 0.011  # the timeout, to one read granularity
+    assert "kh4mock://" in str(info.value) and "R" in str(info.value)
+    assert "restart kh4server" not in str(info.value)  # it did answer earlier: no hang-up advice
+    sent = device.stats.requests
+    with pytest.raises(ReplyTimeout):
+        device.read_encoders(retries=2)
+    assert device.stats.requests == sent + 3 and device.stats.retries == 2
+    begin = clock.monotonic()
+    with pytest.raises(ReplyTimeout):
+        device.read_encoders(deadline=clock.monotonic() + 0.1)  # retries until the deadline only
+    assert 0.1 <= clock.monotonic() - begin < 0.1 + 0.011
+    with pytest.raises(ReplyTimeout, match="deadline"):
+        device.read_encoders(deadline=clock.monotonic() - 1)
+
+
+def test_a_server_that_never_answers_says_to_restart_kh4server(kh4mock: Open) -> None:
+    # kh4server after a Bluetooth hang-up: the port opens, nothing ever answers (issue 14, section 1).
+    device = kh4mock(stall_after_requests=0)
+    with pytest.raises(ReplyTimeout) as info:
+        device.version(retries=1)
+    text = str(info.value)
+    assert "\n" not in text and text.startswith("kh4mock://")
+    assert "no reply to B" in text and "restart kh4server on the robot" in text
+
+
+def test_drop_after_requests_is_a_link_error(kh4mock: Open) -> None:
+    device = kh4mock(drop_after_requests=2)
+    device.version()
+    with pytest.raises(LinkError) as info:
+        device.read_encoders(retries=3)  # not retried: the device is gone
+    assert "link lost" in str(info.value) and "kh4mock://" in str(info.value)
+    assert device.stats.retries == 0
+    assert device.close() is False
+
+
+def test_drop_after_seconds_is_a_link_error(kh4mock: Open) -> None:
+    device = kh4mock(drop_after_seconds=0.5)
+    device.version()
+    wait(device, 0.6)
+    with pytest.raises(LinkError):
+        device.version()
+
+
+@pytest.mark.parametrize(
+    "fault, error", [("garble", MalformedReply), ("truncate", MalformedReply), ("error_rate", ErrorReply)]
+)
+def test_bad_replies_raise_typed_errors(kh4mock: Open, fault: str, error: type) -> None:
+    device = kh4mock(**{fault: 1})
+    for request in (device.version, device.read_encoders, device.stop):
+        with pytest.raises(error):
+            request()
+    assert device.stats.errors == 3
+
+
+def test_retries_ride_through_random_faults(kh4mock: Open) -> None:
+    device = kh4mock(timeout=0.1, seed=3, error_rate=0.2, garble=0.1, truncate=0.1)
+    for _ in range(25):
+        assert device.read_encoders(retries=10) == (0, 0)
+    assert device.stats.retries > 0
+    assert device.stats.errors == device.stats.retries  # every failure was retried to success
+
+
+def test_latency_within_the_timeout_is_fine(kh4mock: Open) -> None:
+    device = kh4mock(latency=60)
+    begin = device.clock.monotonic()
+    assert device.version() == Version("C", 2)
+    assert device.clock.monotonic() - begin == pytest.approx(0.06)
+
+
+# --- an echoing tty: no kh4server (issue 14, section 1) ----------------------------------------
+
+
+def test_an_echoing_port_is_no_server_at_open() -> None:
+    # loop:// sends back exactly what is written, as a robot tty without kh4server does.
+    with pytest.raises(ServerNotRunning) as info:
+        Khepera4.open("loop://")
+    text = str(info.value)
+    assert text.startswith("loop://: kh4server is not running on the robot")
+    assert "got b'B\\n'" in text and "start kh4server" in text and "\n" not in text
+    assert isinstance(info.value, LinkError)  # not retried: no request will ever be answered
+
+
+def test_an_echo_in_the_middle_of_a_run_is_no_server_either() -> None:
+    port = serial.serial_for_url("loop://", timeout=0.01)
+    device = Khepera4(port, "loop://")  # opened without the connect request
+    with pytest.raises(ServerNotRunning, match="got b'R"):
+        device.read_encoders(retries=5)
+    assert device.stats.retries == 0
+    with pytest.raises(ServerNotRunning):
+        link.ping("loop://")
+
+
+# --- the pty and TCP mock: the real transport (a subprocess, real time) ------------------------
+
+
+@pytest.fixture(scope="module")
+def pty_mock(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    with link.start_mock(log_path=tmp_path_factory.mktemp("mock") / "mock.jsonl") as port:
+        yield port
+
+
+def faulty(tmp_path: Path, *args: str):  # type: ignore[no-untyped-def]
+    return link.start_mock(log_path=tmp_path / "mock.jsonl", extra_args=args)
+
+
+@pytest.mark.realtime
+def test_exchanges_over_a_real_pty(pty_mock: str) -> None:
+    with Khepera4.open(pty_mock) as device:
+        assert device.version() == Version("C", 2)
+        device.reset_encoders()
+        device.set_speeds(100, 100)
+        time.sleep(0.2)
+        assert 1500 < device.read_encoders()[0] < 2600
+        assert device.read_speeds() == (100, 100)
+
+
+@pytest.mark.realtime
 def test_tcp_link(tmp_path: Path) -> None:
     with link.mock_process(["--tcp", "127.0.0.1:0"]) as url, Khepera4.open(url) as device:
         assert device.version() == Version("C", 2)
@@ -143,6 +284,7 @@ def test_tcp_link(tmp_path: Path) -> None:
         assert device.read_encoders()[0] > 0
 
 
+@pytest.mark.realtime
 def test_ping_and_start_mock_cleanup() -> None:
     with link.start_mock() as port:
         assert link.ping(port) == {"port": port, "version": "C.2", "battery_v": pytest.approx(7.412)}
@@ -152,6 +294,7 @@ def test_ping_and_start_mock_cleanup() -> None:
     assert not os.path.exists(port)  # the mock is gone and its pty with it
 
 
+@pytest.mark.realtime
 def test_start_mock_reports_a_mock_that_cannot_start() -> None:
     with pytest.raises(link.MockFailed) as info:
         with link.start_mock(extra_args=["--garble", "7"]):
@@ -160,55 +303,7 @@ def test_start_mock_reports_a_mock_that_cannot_start() -> None:
     assert "\n" not in str(info.value)
 
 
-# --- faults the driver must see ---------------------------------------------------------------
-
-
-def test_ignore_first_is_absorbed_at_connect(tmp_path: Path) -> None:
-    with faulty(tmp_path, "--ignore-first") as port, Khepera4.open(port) as device:
-        assert device.version(retries=0) == Version("C", 2)
-    first = log_entries(tmp_path / "mock.jsonl")[0]
-    assert first["rx"] == "B" and first["tx"] is None and first["fault"] == "ignore-first"
-
-
-def test_stall_times_out_and_retries_cannot_help(tmp_path: Path) -> None:
-    with faulty(tmp_path, "--stall-after-requests", "2") as port, Khepera4.open(port) as device:
-        device.version()  # requests 1 (connect) and 2 are answered
-        begin = time.monotonic()
-        with pytest.raises(ReplyTimeout) as info:
-            device.read_encoders()
-        assert 0.28 < time.monotonic() - begin < 0.5
-        assert port in str(info.value) and "R" in str(info.value)
-        sent = device.stats.requests
-        with pytest.raises(ReplyTimeout):
-            device.read_encoders(retries=2)
-        assert device.stats.requests == sent + 3 and device.stats.retries == 2
-        begin = time.monotonic()
-        with pytest.raises(ReplyTimeout):
-            device.read_encoders(deadline=time.monotonic() + 0.1)  # retries until the deadline only
-        assert time.monotonic() - begin < 0.2
-        with pytest.raises(ReplyTimeout, match="deadline"):
-            device.read_encoders(deadline=time.monotonic() - 1)
-
-
-def test_drop_after_requests_is_a_link_error(tmp_path: Path) -> None:
-    with faulty(tmp_path, "--drop-after-requests", "2") as port:
-        device = Khepera4.open(port)
-        device.version()
-        with pytest.raises(LinkError) as info:
-            device.read_encoders(retries=3)  # not retried: the device is gone
-        assert "link lost" in str(info.value) and port in str(info.value)
-        assert device.stats.retries == 0
-        assert device.close() is False
-
-
-def test_drop_after_seconds_is_a_link_error(tmp_path: Path) -> None:
-    with faulty(tmp_path, "--drop-after-seconds", "0.5") as port, Khepera4.open(port) as device:
-        device.version()
-        time.sleep(0.6)
-        with pytest.raises(LinkError):
-            device.version()
-
-
+@pytest.mark.realtime
 def test_tcp_drop_is_a_link_error(tmp_path: Path) -> None:
     with link.mock_process(["--tcp", "127.0.0.1:0", "--drop-after-requests", "2"]) as url:
         device = Khepera4.open(url)
@@ -218,28 +313,7 @@ def test_tcp_drop_is_a_link_error(tmp_path: Path) -> None:
         device.close(stop=False)
 
 
-@pytest.mark.parametrize(
-    "fault, error", [("--garble", MalformedReply), ("--truncate", MalformedReply), ("--error-rate", ErrorReply)]
-)
-def test_bad_replies_raise_typed_errors(tmp_path: Path, fault: str, error: type) -> None:
-    with faulty(tmp_path, fault, "1") as port:
-        device = Khepera4.open(port)
-        for request in (device.version, device.read_encoders, device.stop):
-            with pytest.raises(error):
-                request()
-        assert device.stats.errors == 3
-        device.close(stop=False)
-
-
-def test_retries_ride_through_random_faults(tmp_path: Path) -> None:
-    args = ("--seed", "3", "--error-rate", "0.2", "--garble", "0.1", "--truncate", "0.1")
-    with faulty(tmp_path, *args) as port, Khepera4.open(port, timeout=0.1) as device:
-        for _ in range(25):
-            assert device.read_encoders(retries=10) == (0, 0)
-        assert device.stats.retries > 0
-        assert device.stats.errors == device.stats.retries  # every failure was retried to success
-
-
+@pytest.mark.realtime
 def test_late_replies_are_not_taken_for_the_next_request(tmp_path: Path) -> None:
     # Replies take 0.4 s, the driver waits 0.3 s: each reply lands during the next request, whose
     # own line the server discarded before writing that late reply.
@@ -252,13 +326,6 @@ def test_late_replies_are_not_taken_for_the_next_request(tmp_path: Path) -> None
         with pytest.raises(UnexpectedReply, match="got 'e'"):
             device.read_encoders()
         device.close(stop=False)
-
-
-def test_latency_within_the_timeout_is_fine(tmp_path: Path) -> None:
-    with faulty(tmp_path, "--latency", "60") as port, Khepera4.open(port) as device:
-        begin = time.monotonic()
-        assert device.version() == Version("C", 2)
-        assert time.monotonic() - begin >= 0.06
 
 
 # --- ports that cannot be opened --------------------------------------------------------------
@@ -290,7 +357,9 @@ def test_not_a_serial_device(tmp_path: Path, kind: str) -> None:
     assert_one_line(info.value, str(port), "serial device")
 
 
-def test_busy_port(mock_port: str) -> None:
+@pytest.mark.realtime
+def test_busy_port(pty_mock: str) -> None:
+    mock_port = pty_mock
     holder = serial.Serial(mock_port, exclusive=True)  # someone else has it
     try:
         with pytest.raises(LinkError) as info:
@@ -330,7 +399,8 @@ def test_permission_denied_names_the_dialout_group() -> None:
     assert_one_line(error, "/dev/rfcomm0", "permission denied", "dialout")
 
 
-def test_the_mock_ends_with_the_program_that_started_it_even_when_killed_outright(tmp_path) -> None:
+@pytest.mark.realtime
+def test_the_mock_ends_with_the_program_that_started_it_even_when_killed_outright(tmp_path: Path) -> None:
     script = tmp_path / "starter.py"
     script.write_text(
         "import sys, time\n"

@@ -7,7 +7,8 @@ whether the robot was left stopped (the mock's last executed command is D,0,0, o
 and whether the log is complete (every row whole and parseable, the summary written).
 
 The real-time runs are independent, so they are started together when this module starts (a few at a
-time) and each test waits for its own; the module takes little more than the full eight (44 s).
+time) and each test waits for its own; the module takes little more than the longest, the 24 s soak.
+The full eight runs on the in-process mock (`kh4mock://`) on a virtual clock, in a few seconds.
 """
 
 from __future__ import annotations
@@ -32,18 +33,24 @@ from cli_runs import (
     assert_left_stopped,
     assert_log_complete,
     assert_one_line_error,
+    check_soak,
     executed,
     mock_robot,
     path_length,
+    soak_run,
     speeds,
     terminate,
     track,
     wait_for_rows,
     wheel_commands,
 )
+from conftest import kh4mock_url
+
+from khepera_rhc.run import RunOptions, prepare
 
 pytestmark = pytest.mark.realtime
 
+SOAK_SECONDS = 24  # the short soak (test_soak.py has the 10-minute one)
 WORKERS = 5  # runs at once: they mostly sleep between steps; more would crowd start-up on 2 cores
 SHORT = "4"  # s: the fault runs' --duration
 LONG = "20"  # s: runs that a fault (or a signal) is expected to end early
@@ -133,8 +140,8 @@ def run_in(workdir: Path, name: str, *args: str, mock_args: str | None = None) -
 
 
 SCENARIOS: dict[str, Callable[[Path], Run]] = {
-    # the full eight first: it is the longest
-    "eight": lambda w: run_in(w, "eight", "eight"),
+    # the soak first: it is the longest
+    "soak": lambda w: soak_run(w, SOAK_SECONDS),
     "live": live_on_a_terminal,
     "sigint": lambda w: signalled(w, "sigint", [signal.SIGINT]),
     "sigterm": lambda w: signalled(w, "sigterm", [signal.SIGTERM]),
@@ -188,16 +195,28 @@ def runs(*names: str):
     return pytest.mark.parametrize("run", names, indirect=True)
 
 
-# --- issue 3: the full eight in real time -----------------------------------------------------
+# --- issue 6: the short soak, alongside the other real-time runs --------------------------------
 
 
-@runs("eight")
-def test_the_full_eight_on_the_mock(run: Run) -> None:
+@runs("soak")
+def test_a_short_soak(run: Run) -> None:
+    check_soak(run, SOAK_SECONDS)
+
+
+# --- issue 3: the full eight -----------------------------------------------------
+
+
+def test_the_full_eight_on_the_mock(tmp_path: Path) -> None:
+    # In-process mock on a virtual clock: the whole CLI and serial stack, the mock's own server, in
+    # the time the computation takes (the real-time schedule is checked by the soak and latency runs).
+    start = prepare(RunOptions("eight", log=tmp_path / "unused.csv")).start_pose  # the robot is put there
+    url = kh4mock_url(log=tmp_path / "eight.mock.jsonl", start=",".join(map(repr, start)))
+    run = track(tmp_path, "eight", "eight", "--port", url)
     assert run.returncode == 0, run.describe()
     rows = assert_log_complete(run)
     summary = run.summary
     assert len(rows) == summary["steps"] == summary["planned_steps"] == 294
-    assert summary["exit"] == "completed" and summary["port"] == "mock" and summary["stopped"]
+    assert summary["exit"] == "completed" and summary["port"] == url and summary["stopped"]
     assert all(r["status"] in ("ok", "fallback") for r in rows)
     entries = run.mock_entries
     commands = wheel_commands(entries)
@@ -209,7 +228,7 @@ def test_the_full_eight_on_the_mock(run: Run) -> None:
     gap_mm = math.hypot(float(last["x"]) - truth[0], float(last["y"]) - truth[1]) * 1000
     assert gap_mm < 1.0, f"odometry {gap_mm:.3f} mm from the true pose"
     assert abs(float(last["theta"]) - truth[2]) < 1e-3
-    # Real time: every step started on its own deadline, none ran into the next.
+    # On the port's clock: every step started on its own deadline, none ran into the next.
     assert summary["deadline_misses"] == 0
     assert max(float(r["late_ms"]) for r in rows) < 50
     assert "completed: 294 steps" in run.stdout
@@ -339,6 +358,7 @@ def test_latency_and_jitter_keep_the_schedule(run: Run) -> None:
 def test_the_ignored_first_request_is_absorbed_at_connect(run: Run) -> None:
     assert run.returncode == 0, run.describe()
     assert_log_complete(run)
+    assert run.summary["port"] == "mock"
     entries = run.mock_entries
     assert entries[0]["rx"] == "B" and entries[0]["tx"] is None and entries[0]["fault"] == "ignore-first"
     assert all(not e.get("fault") for e in entries[1:])
