@@ -26,6 +26,7 @@ _DECIMAL = re.compile(r"-?[0-9]+\.[0-9]+")
 _VERSION_LETTER = re.compile(r"[A-Z]")
 INT16 = (-(2**15), 2**15 - 1)
 INT32 = (-(2**31), 2**31 - 1)
+FIRMWARE_MAX_SPEED = 1200  # speed units; the motor controller's ceiling
 
 
 # --- integer arithmetic of the robot's counters ------------------------------------------------

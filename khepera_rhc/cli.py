@@ -13,7 +13,9 @@ from typing import Annotated
 
 import typer
 
+from drivers.protocol import FIRMWARE_MAX_SPEED
 from khepera_rhc.errors import RunFailed, UsageError
+from khepera_rhc.params import DEFAULT_ROBOT
 
 app = typer.Typer(
     help="Input-constrained receding-horizon trajectory tracking for the K-Team Khepera IV.",
@@ -74,7 +76,8 @@ DurationOpt = Annotated[float | None, typer.Option(help="seconds to run; default
 MaxSpeedOpt = Annotated[
     int | None,
     typer.Option(
-        help="wheel speed limit in speed units (1 to 1200); default: the config's [robot] max_speed, else 250"
+        help=f"wheel speed limit in speed units (1 to {FIRMWARE_MAX_SPEED}); "
+        f"default: the config's [robot] max_speed, else {DEFAULT_ROBOT.max_speed}"
     ),
 ]
 LogOpt = Annotated[
@@ -102,16 +105,18 @@ def _run(options, live: bool | None) -> None:
     )
     with telemetry:
         summary = execute(prepared, on_step=telemetry)
-    m = summary["metrics"]
+    m = summary.metrics
     typer.echo(
-        f"{summary['exit']}: {summary['steps']} steps, IAE {m['IAE']:.3f} ISE {m['ISE']:.3f} "
-        f"ITAE {m['ITAE']:.3f} ITSE {m['ITSE']:.3f}, max |cmd| {summary['max_abs_cmd']}, "
-        f"misses {summary['deadline_misses']}, fallbacks {summary['fallbacks']}\n"
-        f"log: {summary['log']}"
+        f"{summary.exit}: {summary.steps} steps, IAE {m['IAE']:.3f} ISE {m['ISE']:.3f} "
+        f"ITAE {m['ITAE']:.3f} ITSE {m['ITSE']:.3f}, max |cmd| {summary.max_abs_cmd}, "
+        f"misses {summary.deadline_misses}, fallbacks {summary.fallbacks}\n"
+        f"log: {summary.log}"
     )
 
 
-@app.command()
+@app.command(
+    help=f"Track a trajectory on the robot (or on the mock robot with --mock) at Ts = {DEFAULT_ROBOT.sample_time:g} s."
+)
 def track(
     trajectory: TrajectoryArg,
     port: str = typer.Option(
@@ -143,11 +148,12 @@ def track(
         "e.g. --mock-args '--garble 0.01 --latency 5 --seed 3' (see mock-robot --help)",
     ),
 ) -> None:
-    """Track a trajectory on the robot (or on the mock robot with --mock) at Ts = 0.15 s."""
+    from khepera_rhc.results import RunMode
     from khepera_rhc.run import RunOptions, split_mock_args
 
     def action() -> None:
         options = RunOptions(
+            mode=RunMode.track,
             trajectory=trajectory,
             controller=controller,
             robot=robot.value,
@@ -183,9 +189,11 @@ def simulate(
     experiment: ExperimentOpt = 1,
 ) -> None:
     """Run the same loop against an ideal kinematic robot, as fast as the computer allows."""
+    from khepera_rhc.results import RunMode
     from khepera_rhc.run import RunOptions
 
     options = RunOptions(
+        mode=RunMode.simulate,
         trajectory=trajectory,
         controller=controller,
         robot=robot.value,

@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from khepera_rhc.errors import RunFailed, UsageError
+from khepera_rhc.params import robot_preset
 
 INDICES = ("IAE", "ISE", "ITAE", "ITSE")
 TRAJECTORIES = ("eight", "circle")
@@ -191,10 +192,10 @@ def parse_controllers(spec: str | None) -> list[str]:
 
 def check_available(name: str) -> str | None:
     """None when the controller can be built with the paper preset, else why not."""
-    from khepera_rhc.controllers import make_controller
+    from khepera_rhc.controllers import REGISTRY, make_controller
     from khepera_rhc.params import load_config
 
-    config = load_config(PRESET, None)
+    config = load_config(PRESET, None, known_controllers=REGISTRY)
     try:
         make_controller(name, config.robot, config.controllers.get(name, {}))
     except UsageError as exc:
@@ -225,10 +226,10 @@ def simulate_case(controller: str, trajectory: str, experiment: int, log_path: P
         result.reason = f"{type(exc).__name__}: {exc}"
     else:
         result.status = "completed"
-        result.summary = summary
-        result.metrics = dict(summary["metrics"])
-        result.max_abs_cmd = int(summary["max_abs_cmd"])
-        result.violations = int(summary["violations"])
+        result.summary = summary.as_dict()
+        result.metrics = dict(summary.metrics)
+        result.max_abs_cmd = summary.max_abs_cmd
+        result.violations = summary.violations
     result.wall_s = time.perf_counter() - tick
     return result
 
@@ -320,7 +321,8 @@ def _beats(
     return ("holds" if not lost else "does not hold"), detail
 
 
-def claim_limit(runs: Mapping[Case, RunResult] | None, limit: int = 250) -> tuple[str, str]:
+def claim_limit(runs: Mapping[Case, RunResult] | None, limit: int | None = None) -> tuple[str, str]:
+    limit = robot_preset(PRESET).max_speed if limit is None else limit
     if runs is None:
         return "not evaluated", "no wheel data in the tables"
     cases = [("rhc", t, e) for t in TRAJECTORIES for e in EXPERIMENTS]
@@ -335,7 +337,8 @@ def claim_limit(runs: Mapping[Case, RunResult] | None, limit: int = 250) -> tupl
     return ("holds" if ok else "does not hold"), "; ".join([f"limit {limit}", *parts])
 
 
-def claim_full_speed(runs: Mapping[Case, RunResult] | None, limit: int = 250) -> tuple[str, str]:
+def claim_full_speed(runs: Mapping[Case, RunResult] | None, limit: int | None = None) -> tuple[str, str]:
+    limit = robot_preset(PRESET).max_speed if limit is None else limit
     if runs is None:
         return "not evaluated", "no wheel data in the tables"
     cases = [("rhc", t, e) for t in TRAJECTORIES for e in EXPERIMENTS]
@@ -403,7 +406,10 @@ def evaluate_claims(runs: Mapping[Case, RunResult], controllers: list[str]) -> l
     ours = {case: r.metrics for case, r in runs.items() if r.status == "completed" and r.metrics}
     completed = {case: r for case, r in runs.items() if r.status == "completed"}
     paper = paper_results()
-    limit = next((int(r.summary["robot"]["max_speed"]) for r in completed.values() if r.summary.get("robot")), 250)
+    limit = next(
+        (int(r.summary["robot"]["max_speed"]) for r in completed.values() if r.summary.get("robot")),
+        robot_preset(PRESET).max_speed,
+    )
     others_exp2 = [c for c in PAPER_ORDER if c not in ("rhc", "blazic")]
     claims = []
 
@@ -565,10 +571,12 @@ def markdown_report(
     elapsed: float,
     plots_dir: Path | None,
 ) -> str:
+    robot = robot_preset(PRESET)
     parts = [
         "# khepera-rhc compare: simulation against the paper's Tables I-V",
         "",
-        f"Simulated with the `{PRESET}` preset (R = 0.021 m, D = 0.0884 m, Ts = 0.15 s, limit 250 speed units) "
+        f"Simulated with the `{PRESET}` preset (R = {robot.wheel_radius:g} m, D = {robot.wheel_distance:g} m, "
+        f"Ts = {robot.sample_time:g} s, limit {robot.max_speed} speed units) "
         "on the ideal kinematic robot; the paper's figures are from the real Khepera IV. "
         f"{len(runs)} runs in {elapsed:.1f} s.",
         "",

@@ -22,6 +22,7 @@ from khepera_rhc.metrics import percentiles, tracking_indices
 from khepera_rhc.odometry import Odometry
 from khepera_rhc.params import RobotParams
 from khepera_rhc.reference import ReferenceSource, ReferenceWindow
+from khepera_rhc.results import RunExit, RunSummary, StepStatus
 from khepera_rhc.runlog import RunLog, StepRow
 
 SENSE_SHARE = 0.45  # of Ts: the encoder read and its retries end by then
@@ -68,7 +69,7 @@ class LoopStats:
     violations: int = 0
     failed_steps: int = 0
     max_abs_cmd: int = 0
-    exit: str = "running"
+    exit: RunExit = RunExit.running
     stopped: bool = False  # the robot acknowledged the final D,0,0
     commanded: bool = False  # a wheel command was ever sent (so the robot may have moved)
     telemetry_error: str | None = None  # telemetry that failed was switched off; control went on
@@ -167,13 +168,13 @@ class ControlLoop:
         try:
             self._run_steps()
         except KeyboardInterrupt:
-            stats.exit = "interrupted"
+            stats.exit = RunExit.interrupted
         except (InvalidCommand, FloatingPointError, OverflowError) as exc:  # at the start, before step 0
-            stats.exit, stats.error = "invalid-command", _invalid_reason(exc)
+            stats.exit, stats.error = RunExit.invalid_command, _invalid_reason(exc)
         except self.link_errors as exc:
-            stats.exit, stats.error = "link-lost", str(exc)
+            stats.exit, stats.error = RunExit.link_lost, str(exc)
         except Exception as exc:  # noqa: BLE001 - a robot must stop whatever broke; the CLI shows one line
-            stats.exit, stats.error = "error", f"{type(exc).__name__}: {exc}"
+            stats.exit, stats.error = RunExit.error, f"{type(exc).__name__}: {exc}"
             stats.traceback = traceback.format_exc()
         finally:
             stats.stopped = stop_robot(self.device)
@@ -207,15 +208,15 @@ class ControlLoop:
             self.log.write(row)
             _record(self.stats, row)
             self._telemetry(row)
-            if row.status == "invalid":
+            if row.status == StepStatus.invalid:
                 raise InvalidCommand(self.stats.error or "non-finite value")
             now = self.clock.monotonic()
             for what, last in (("encoder reading", self.last_sensed), ("wheel command", self.last_actuated)):
                 if now - last > self.config.dead_time:
-                    self.stats.exit = "link-lost"
+                    self.stats.exit = RunExit.link_lost
                     self.stats.error = f"no {what} acknowledged by the robot for {self.config.dead_time:g} s"
                     return
-        self.stats.exit = "completed"
+        self.stats.exit = RunExit.completed
 
     def _telemetry(self, row: StepRow) -> None:
         """Telemetry must never stop the control: one that fails (a closed pipe) is switched off."""
@@ -233,13 +234,13 @@ class ControlLoop:
         # to send the command, and the step ends before the next one is due.
         sense_by = deadline + SENSE_SHARE * robot.sample_time
         actuate_by = deadline + ACTUATE_SHARE * robot.sample_time
-        status = "ok"
+        status: str = StepStatus.ok
         enc: tuple[int, int] | None = None
         try:
             enc = self.device.read_encoders(deadline=sense_by)
             self.last_sensed = self.clock.monotonic()
         except self.link_errors:
-            status = "sense-fail"  # the robot keeps its last command; odometry catches up next read
+            status = StepStatus.sense_fail  # the robot keeps its last command; odometry catches up next read
         pose = self.odometry.update(enc) if enc is not None else self.odometry.pose
         ref = np.full(2, math.nan)  # until the window is known to be finite
         solve_ms, demand, clamped = None, (None, None), 0
@@ -249,7 +250,7 @@ class ControlLoop:
                 # The window is computed every step, so Experiment 2's differences see every point.
                 window = self.start_window if k == 0 else checked(self.source.window(k, self.controller.horizon))
                 ref = window.current
-                if status == "ok":
+                if status == StepStatus.ok:
                     if not np.all(np.isfinite(pose)):
                         raise InvalidCommand(f"non-finite pose estimate {pose.tolist()}")
                     tick = time.perf_counter()
@@ -260,20 +261,20 @@ class ControlLoop:
                     demand = to_wheel_units(robot, command.demand)
                     target = (clamp_units(wanted[0], limit), clamp_units(wanted[1], limit))
         except (InvalidCommand, FloatingPointError, OverflowError) as exc:
-            status, stats.error = "invalid", _invalid_reason(exc)
+            status, stats.error = StepStatus.invalid, _invalid_reason(exc)
         else:
             if target is not None:
                 clamped = int(any(abs(round(w) - c) > 1 for w, c in zip(wanted, target)))
                 stats.clamps += clamped
                 stats.violations += any(math.isfinite(d) and abs(d) > limit + 0.5 for d in demand)
-                stats.fallbacks += status == "fallback"
+                stats.fallbacks += status == StepStatus.fallback
                 stats.commanded = True  # from here the robot may have received it, acknowledged or not
                 try:
                     self.sent = self.device.set_speeds(*target, deadline=actuate_by)
                     self.last_actuated = self.clock.monotonic()
                 except self.link_errors:
-                    status = "actuate-fail"
-        stats.failed_steps += status in ("sense-fail", "actuate-fail")
+                    status = StepStatus.actuate_fail
+        stats.failed_steps += status in (StepStatus.sense_fail, StepStatus.actuate_fail)
         stats.max_abs_cmd = max(stats.max_abs_cmd, abs(self.sent[0]), abs(self.sent[1]))
         # A miss: this step's work ran into the next step's slot.
         stats.deadline_misses += self.clock.monotonic() > deadline + robot.sample_time
@@ -332,27 +333,28 @@ def _record(stats: LoopStats, row: StepRow) -> None:
     stats.last_row = row
 
 
-def summarize(stats: LoopStats, **context: Any) -> dict[str, Any]:
+def summarize(stats: LoopStats, **context: Any) -> RunSummary:
+    """The loop's figures of a run beside `context` (what the run was: RunSummary's first fields)."""
     p50, p99, pmax = percentiles(stats.period_ms, 50, 99, 100)
     s50, s99, smax = percentiles(stats.solve_ms, 50, 99, 100)
     with np.errstate(all="ignore"):  # the indices of a run that blew up are inf: say so, quietly
         metrics = tracking_indices(stats.t, stats.errors)
-    return {
+    return RunSummary(
         **context,
-        "steps": stats.steps,
-        "planned_steps": stats.total_steps,
-        "metrics": metrics,
-        "max_abs_cmd": stats.max_abs_cmd,
-        "deadline_misses": stats.deadline_misses,
-        "fallbacks": stats.fallbacks,
-        "clamps": stats.clamps,
-        "violations": stats.violations,
-        "failed_steps": stats.failed_steps,
-        "period_ms": {"p50": p50, "p99": p99, "max": pmax},
-        "solve_ms": {"median": s50, "p99": s99, "max": smax},
-        "exit": stats.exit,
-        "stopped": stats.stopped,
-        "error": stats.error,
-        **({"traceback": stats.traceback} if stats.traceback else {}),
-        **({"telemetry_error": stats.telemetry_error} if stats.telemetry_error else {}),
-    }
+        steps=stats.steps,
+        planned_steps=stats.total_steps,
+        metrics=metrics,
+        max_abs_cmd=stats.max_abs_cmd,
+        deadline_misses=stats.deadline_misses,
+        fallbacks=stats.fallbacks,
+        clamps=stats.clamps,
+        violations=stats.violations,
+        failed_steps=stats.failed_steps,
+        period_ms={"p50": p50, "p99": p99, "max": pmax},
+        solve_ms={"median": s50, "p99": s99, "max": smax},
+        exit=stats.exit,
+        stopped=stats.stopped,
+        error=stats.error,
+        traceback=stats.traceback,
+        telemetry_error=stats.telemetry_error,
+    )

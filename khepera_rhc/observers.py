@@ -8,7 +8,7 @@ loop goes on; nothing here may block for long (publish, enqueue, return).
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Protocol
 
@@ -16,6 +16,7 @@ if TYPE_CHECKING:
     import numpy as np
 
     from khepera_rhc.loop import LoopStats
+    from khepera_rhc.results import RunSummary
     from khepera_rhc.runlog import StepRow
 
 DEFAULT_NAME = "khepera"  # the robot's name in every key and channel unless --name or a fleet says
@@ -37,7 +38,7 @@ class RunInfo:
 class RunObserver(Protocol):
     def on_start(self, info: RunInfo) -> None: ...
     def on_step(self, row: StepRow, stats: LoopStats) -> None: ...
-    def on_end(self, summary: Mapping[str, Any]) -> None: ...
+    def on_end(self, summary: RunSummary) -> None: ...
 
 
 class Observers:
@@ -61,7 +62,7 @@ class Observers:
     def on_step(self, row: StepRow, stats: LoopStats) -> None:
         self._each("on_step", row, stats)
 
-    def on_end(self, summary: Mapping[str, Any]) -> None:
+    def on_end(self, summary: RunSummary) -> None:
         self._each("on_end", summary)
 
     __call__ = on_step  # usable wherever the loop takes an on_step callback

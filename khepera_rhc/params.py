@@ -9,20 +9,19 @@ from __future__ import annotations
 import dataclasses
 import math
 import tomllib
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
+from drivers.protocol import FIRMWARE_MAX_SPEED
 from khepera_rhc.errors import UsageError
-
-FIRMWARE_MAX_SPEED = 1200  # speed units; the motor controller's ceiling
 
 
 @dataclass(frozen=True)
 class RobotParams:
+    """The robot's geometry and the run's policy: the one owner of the speed limit and of Ts."""
+
     name: str = "khepera4"
     wheel_radius: float = 0.021  # m
     wheel_distance: float = 0.1054  # m, axle length D (KH4_WHEELS_DISTANCE)
@@ -56,26 +55,32 @@ class RobotParams:
             (self.wheel_distance > 0, "robot.wheel_distance must be > 0 (m)"),
             (self.pulses_per_rev > 0, "robot.pulses_per_rev must be > 0"),
             (self.speed_unit > 0, "robot.speed_unit must be > 0 (m/s per speed unit)"),
-            (
-                1 <= self.max_speed <= FIRMWARE_MAX_SPEED,
-                f"max speed must be an integer from 1 to {FIRMWARE_MAX_SPEED} speed units, got {self.max_speed}",
-            ),
             (self.sample_time > 0, "robot.sample_time (Ts) must be > 0 (s)"),
         ]
         for ok, message in checks:
             if not ok or not _all_finite(self):
                 raise UsageError(message if not ok else "robot parameters must be finite numbers")
+        check_max_speed(self.max_speed, "robot.max_speed")
+
+
+def check_max_speed(value: object, where: str) -> int:
+    """The one range check of a speed limit: an integer from 1 to the firmware's ceiling."""
+    if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= FIRMWARE_MAX_SPEED:
+        raise UsageError(f"{where} must be an integer from 1 to {FIRMWARE_MAX_SPEED} speed units, got {value!r}")
+    return value
 
 
 def _all_finite(params: Any) -> bool:
     return all(math.isfinite(v) for v in dataclasses.asdict(params).values() if isinstance(v, (int, float)))
 
 
+DEFAULT_ROBOT = RobotParams()  # its max_speed (250) and sample_time (0.15 s) are every run's defaults
+
 PRESETS: dict[str, RobotParams] = {
     # K-Team's geometry (kb_khepera4.h).
-    "khepera4": RobotParams(),
-    # The paper's text: D = 88.4 mm and 250 units = 8.0655 rad/s.
-    "paper": RobotParams(name="paper", wheel_distance=0.0884, speed_unit=8.0655 * 0.021 / 250),
+    "khepera4": DEFAULT_ROBOT,
+    # The paper's text: D = 88.4 mm and the limit (250 units) = 8.0655 rad/s.
+    "paper": RobotParams(name="paper", wheel_distance=0.0884, speed_unit=8.0655 * 0.021 / DEFAULT_ROBOT.max_speed),
 }
 
 
@@ -131,6 +136,8 @@ def _coerce(value: Any, current: Any, where: str) -> Any:
             raise UsageError(f"{where} must be a string, got {value!r}")
         return value
     if isinstance(current, tuple):  # matrices: nested lists of numbers
+        import numpy as np  # here, so that the CLI can read the defaults without numpy
+
         try:
             array = np.array(value, dtype=float)
         except (TypeError, ValueError):
@@ -142,6 +149,8 @@ def _coerce(value: Any, current: Any, where: str) -> Any:
 
 
 def check_positive_definite(matrix: Any, where: str) -> None:
+    import numpy as np
+
     m = np.array(matrix, dtype=float)
     if not np.allclose(m, m.T) or np.min(np.linalg.eigvalsh((m + m.T) / 2)) <= 0:
         raise UsageError(f"{where} must be symmetric positive definite")
@@ -155,12 +164,17 @@ class Config:
     controllers: dict[str, dict[str, Any]] = field(default_factory=dict)  # raw [controller sections]
 
 
-def load_config(preset: str, path: Path | None, max_speed: int | None = None) -> Config:
+def load_config(
+    preset: str, path: Path | None, max_speed: int | None = None, *, known_controllers: Collection[str]
+) -> Config:
+    """The preset with the file's overrides and --max-speed; `known_controllers` (the registry's names,
+    passed in because the controllers sit above this module) are the [controller.NAME] sections allowed."""
     robot = robot_preset(preset)
     sections: dict[str, Any] = load_toml(path) if path is not None else {}
     if "robot" in sections:
         robot = override(robot, sections.pop("robot"), "robot")
     if max_speed is not None:
+        check_max_speed(max_speed, "--max-speed")
         robot = dataclasses.replace(robot, max_speed=max_speed)
     robot.validate()
     controllers = sections.pop("controller", {})
@@ -168,12 +182,10 @@ def load_config(preset: str, path: Path | None, max_speed: int | None = None) ->
         raise UsageError(f"unknown section(s) in {path}: {', '.join(sections)}; expected [robot] and [controller.NAME]")
     if not isinstance(controllers, Mapping):
         raise UsageError("[controller] must hold tables such as [controller.rhc]")
-    from khepera_rhc.controllers import REGISTRY  # the registry imports nothing heavy
-
-    unknown = [name for name in controllers if name not in REGISTRY]
+    unknown = [name for name in controllers if name not in known_controllers]
     if unknown:
         raise UsageError(
             f"unknown controller section(s) in {path}: {', '.join(f'[controller.{n}]' for n in unknown)}; "
-            f"known: {', '.join(REGISTRY)}"
+            f"known: {', '.join(known_controllers)}"
         )
     return Config(robot=robot, controllers=dict(controllers))

@@ -16,10 +16,11 @@ from typing import Any
 import numpy as np
 
 from khepera_rhc.errors import UsageError
+from khepera_rhc.params import DEFAULT_ROBOT
 
 # What the figure needs from a log; read_log rows or arrays keyed by these names.
 PLOT_COLUMNS = ("t", "x", "y", "theta", "x_ref", "y_ref", "error", "cmd_left", "cmd_right")
-DEFAULT_LIMIT = 250  # speed units, when no summary says otherwise
+DEFAULT_LIMIT = DEFAULT_ROBOT.max_speed  # speed units, when no summary says otherwise
 MATPLOTLIB_MISSING = "matplotlib is not installed: install the plots extra: pip install 'khepera-rhc[plots]'"
 
 

@@ -15,7 +15,7 @@ import numpy as np
 
 from khepera_rhc.errors import UsageError
 from khepera_rhc.metrics import percentiles, tracking_indices
-from khepera_rhc.plots import PLOT_COLUMNS, speed_limit, summary_beside, to_columns
+from khepera_rhc.plots import DEFAULT_LIMIT, PLOT_COLUMNS, speed_limit, summary_beside, to_columns
 
 NEEDED = ("t", "error")  # what the indices need; the figure needs PLOT_COLUMNS
 OPTIONAL = ("cmd_left", "cmd_right", "demand_left", "demand_right", "clamped", "solve_ms", "period_ms")
@@ -131,7 +131,7 @@ def format_report(info: dict[str, Any]) -> str:
         exit_ = f"exit {run.get('exit')}" + (f" ({run['error']})" if run.get("error") else "")
         lines.append(f"run: {' · '.join(what)} · {exit_}")
     else:
-        lines.append("run: no summary beside the log (limit assumed 250 speed units)")
+        lines.append(f"run: no summary beside the log (limit assumed {DEFAULT_LIMIT} speed units)")
     lines.append(f"steps: {info['steps']} (t {info['t_start']:.2f} to {info['t_end']:.2f} s)")
     lines.append(f"IAE {m['IAE']:.3f}  ISE {m['ISE']:.3f}  ITAE {m['ITAE']:.3f}  ITSE {m['ITSE']:.3f}")
     wheels = []

@@ -16,6 +16,7 @@ from khepera_rhc.errors import Interrupted, RunFailed, UsageError
 from khepera_rhc.interrupts import interrupts
 from khepera_rhc.observers import DEFAULT_NAME, Observers, RunInfo, RunObserver
 from khepera_rhc.params import Config, load_config
+from khepera_rhc.results import RunExit, RunMode, RunSummary
 from khepera_rhc.runlog import RunLog, default_log_path
 from khepera_rhc.trajectories import Trajectory, load_trajectory, parse_pose
 
@@ -28,10 +29,11 @@ class RunOptions:
     config: Path | None = None
     start: str | None = None
     duration: float | None = None
-    max_speed: int | None = None  # None: the preset's or the config file's limit (250 by default)
+    max_speed: int | None = None  # None: the preset's or the config file's limit (RobotParams' by default)
     log: Path | None = None
     experiment: int = 1
-    port: str | None = None  # None: simulate with the ideal robot
+    mode: RunMode = RunMode.simulate  # simulate: the ideal robot; track: a robot over the serial stack
+    port: str | None = None  # with track: the serial device or URL (ignored with mock)
     mock: bool = False
     dead_time: float = 1.0
     mock_args: tuple[str, ...] = ()
@@ -50,12 +52,16 @@ class Prepared:
 
 def prepare(options: RunOptions) -> Prepared:
     """Validate every input before anything moves; raises UsageError with one clear line."""
-    if options.max_speed is not None and not 1 <= options.max_speed <= 1200:
-        raise UsageError(f"--max-speed must be from 1 to 1200 speed units, got {options.max_speed}")
+    if options.mode == RunMode.track and options.port is None and not options.mock:
+        raise UsageError("a track run needs --port or --mock")
+    if options.mode == RunMode.simulate and (options.port is not None or options.mock):
+        raise UsageError("a simulated run drives the ideal robot: --port and --mock belong to track")
     if options.experiment not in (1, 2):
         raise UsageError(f"--experiment must be 1 or 2, got {options.experiment}")
     trajectory = load_trajectory(options.trajectory)
-    config = load_config(options.robot, options.config, options.max_speed)
+    from khepera_rhc.controllers import REGISTRY  # the registry imports no controller module
+
+    config = load_config(options.robot, options.config, options.max_speed, known_controllers=REGISTRY)
     if options.start is not None:
         start_pose = parse_pose(options.start)
     elif trajectory.start_pose is not None:
@@ -110,7 +116,7 @@ def execute(
     on_step: Callable | None = None,
     observers: Sequence[RunObserver] = (),
     device_factory: Callable[[Prepared], contextlib.AbstractContextManager] | None = None,
-) -> dict[str, Any]:
+) -> RunSummary:
     """Run to the end; returns the summary (also written beside the log). Raises KeyboardInterrupt on
     Ctrl-C/SIGTERM after stopping the robot and writing the summary; RunFailed when the run failed."""
     from khepera_rhc.controllers import make_controller
@@ -141,7 +147,7 @@ def execute(
         "controller_params": _controller_params(controller),
         "start_pose": list(prepared.start_pose),
         "port": options.port if not options.mock else "mock",
-        "mode": "simulate" if options.port is None and not options.mock else "track",
+        "mode": options.mode,
         "log": str(log.path),
         "started_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     }
@@ -160,7 +166,7 @@ def execute(
         )
     )
     cpu_start = time.process_time()
-    stats = LoopStats(total_steps=prepared.steps, exit="error")
+    stats = LoopStats(total_steps=prepared.steps, exit=RunExit.error)
     link_stats: Any = None
     with interrupts.installed():
         try:
@@ -174,23 +180,22 @@ def execute(
                 finally:
                     interrupts.disarm()  # the robot has been stopped; nothing may cut the rest short
         except KeyboardInterrupt:  # while connecting or starting the mock: nothing moved yet
-            stats.exit = "interrupted"
+            stats.exit = RunExit.interrupted
         except link_errors() as exc:  # the link failed while connecting: nothing moved yet
-            stats.exit, stats.error = "link-lost", str(exc)
+            stats.exit, stats.error = RunExit.link_lost, str(exc)
         finally:
             interrupts.disarm()  # also when connecting failed
             log.close()
             summary = summarize(stats, **context)
-            if dataclasses.is_dataclass(link_stats):
-                summary["link"] = dataclasses.asdict(link_stats)
-            summary["cpu_s"] = time.process_time() - cpu_start
-            if watchers.errors:
-                summary["observer_errors"] = watchers.errors
+            if dataclasses.is_dataclass(link_stats) and not isinstance(link_stats, type):
+                summary.link = dataclasses.asdict(link_stats)
+            summary.cpu_s = time.process_time() - cpu_start
+            summary.observer_errors = list(watchers.errors) or None
             log.write_summary(summary)
             watchers.on_end(summary)
-    if stats.exit == "interrupted":
+    if stats.exit == RunExit.interrupted:
         raise Interrupted(stats.stopped or not stats.commanded)
-    if stats.exit != "completed":
+    if stats.exit != RunExit.completed:
         raise RunFailed(f"run ended: {stats.exit}: {stats.error}{_unstopped(stats)} (log: {log.path})")
     return summary
 
@@ -204,7 +209,7 @@ class _CallbackObserver:
     def on_start(self, info: RunInfo) -> None:
         pass
 
-    def on_end(self, summary: Any) -> None:
+    def on_end(self, summary: RunSummary) -> None:
         pass
 
 
@@ -224,7 +229,7 @@ def _controller_params(controller: Any) -> dict[str, Any] | None:
 def _default_device(prepared: Prepared) -> Iterator[tuple[Any, Any]]:
     options = prepared.options
     robot = prepared.config.robot
-    if options.port is None and not options.mock:
+    if options.mode == RunMode.simulate:
         from khepera_rhc.sim import IdealRobot, SimClock
 
         clock = SimClock()

@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from khepera_rhc.errors import UsageError
+from khepera_rhc.results import RunExit, RunSummary, StepStatus
 
 
 @dataclass
@@ -39,13 +40,14 @@ class StepRow:
 
 COLUMNS = [f.name for f in fields(StepRow)]
 
-# Row statuses beyond interface.md's `ok` and `fallback`.
-STATUS_DOC = {
-    "ok": "online solve optimal (or a controller without a solver)",
-    "fallback": "the online solve failed; the offline gain was used",
-    "sense-fail": "the encoders could not be read within the step; the last command stays on the robot",
-    "actuate-fail": "the wheel command could not be sent within the step",
-    "invalid": "a non-finite pose or command appeared; the run stops",
+# Every row status (docs/interface.md).
+STATUS_DOC: dict[StepStatus, str] = {
+    StepStatus.ok: "online solve optimal (or a controller without a solver)",
+    StepStatus.fallback: "the online solve failed; the offline gain was used",
+    StepStatus.sense_fail: "the encoders could not be read within the step; the last command stays on the robot",
+    StepStatus.actuate_fail: "the wheel command could not be sent within the step",
+    StepStatus.invalid: "a non-finite pose or command appeared; the run stops",
+    StepStatus.no_reference: "no fresh streamed reference point: the robot is held stopped",
 }
 
 
@@ -73,7 +75,7 @@ class RunLog:
             self._file = open(self.path, "w", newline="", encoding="utf-8")
             # A valid placeholder until the run ends: a run killed outright still leaves parseable JSON.
             self.summary_path.write_text(
-                json.dumps({"exit": "running", "log": str(self.path)}) + "\n", encoding="utf-8"
+                json.dumps({"exit": RunExit.running, "log": str(self.path)}) + "\n", encoding="utf-8"
             )
         except OSError as exc:
             raise UsageError(f"cannot write the run log {self.path}: {exc.strerror or exc}") from None
@@ -88,10 +90,10 @@ class RunLog:
         self._file.flush()  # row by row: a crash or a pulled plug loses at most the step in progress
         self.rows += 1
 
-    def write_summary(self, summary: dict[str, Any]) -> None:
+    def write_summary(self, summary: RunSummary) -> None:
         tmp = self.summary_path.with_suffix(".json.tmp")
         with open(tmp, "w", encoding="utf-8") as f:
-            json.dump(summary, f, indent=2, default=str)
+            f.write(summary.to_json())
             f.write("\n")
             f.flush()
             os.fsync(f.fileno())

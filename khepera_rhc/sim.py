@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from drivers.protocol import clamp_speed, wrap_int32
+from drivers.protocol import FIRMWARE_MAX_SPEED, clamp_speed, wrap_int32
 from khepera_rhc.odometry import arc_step
-from khepera_rhc.params import FIRMWARE_MAX_SPEED, RobotParams
+from khepera_rhc.params import RobotParams
 
 
 class SimClock:

@@ -21,9 +21,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from khepera_rhc.params import DEFAULT_ROBOT
 from khepera_rhc.runlog import COLUMNS, STATUS_DOC
 
-TS = 0.15  # s, interface.md
+TS = DEFAULT_ROBOT.sample_time  # s
 
 
 def command(name: str, module: str) -> list[str]:

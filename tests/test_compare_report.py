@@ -15,6 +15,7 @@ from khepera_rhc import compare
 from khepera_rhc.cli import app
 from khepera_rhc.controllers import REGISTRY
 from khepera_rhc.errors import UsageError
+from khepera_rhc.params import DEFAULT_ROBOT, robot_preset
 
 PNG = b"\x89PNG\r\n\x1a\n"
 JSON_KEYS = {"controller", "trajectory", "experiment", "IAE", "ISE", "ITAE", "ITSE", "max_abs_cmd", "violations"}
@@ -77,7 +78,7 @@ def test_rhc_respects_the_limit_and_uses_it(subset):
     for r in records:
         if r["controller"] == "rhc":
             assert r["violations"] == 0
-            assert r["max_abs_cmd"] == 250  # at the limit, never beyond
+            assert r["max_abs_cmd"] == robot_preset(compare.PRESET).max_speed  # at the limit, never beyond
 
 
 def test_rhc_is_identical_in_both_experiments_and_beats_offline(subset):
@@ -194,7 +195,8 @@ def test_report_cli_prints_indices_and_draws_the_figure(subset, tmp_path):
     result = CliRunner().invoke(app, ["report", str(log), "--plot", str(png)])
     assert result.exit_code == 0, result.output
     assert f"IAE {summary['metrics']['IAE']:.3f}" in result.stdout
-    assert "max |cmd| 250 of limit 250" in result.stdout
+    limit = robot_preset(compare.PRESET).max_speed
+    assert f"max |cmd| {limit} of limit {limit}" in result.stdout
     assert "statuses: ok" in result.stdout
     assert png.read_bytes()[:8] == PNG
 
@@ -232,7 +234,7 @@ def test_report_errors_exit_2_with_one_line(tmp_path, content, message):
 
 def test_report_plot_needs_the_figure_columns(tmp_path):
     log = tmp_path / "run.csv"
-    log.write_text("t,error\n0,0.5\n0.15,0.4\n")
+    log.write_text(f"t,error\n0,0.5\n{DEFAULT_ROBOT.sample_time},0.4\n")
     assert CliRunner().invoke(app, ["report", str(log)]).exit_code == 0
     result = CliRunner().invoke(app, ["report", str(log), "--plot", str(tmp_path / "x.png")])
     assert result.exit_code == 2
@@ -250,7 +252,7 @@ def test_plots_without_matplotlib_say_how_to_install_it(monkeypatch, tmp_path):
 
     monkeypatch.setitem(sys.modules, "matplotlib", None)
     with pytest.raises(UsageError, match=r"pip install 'khepera-rhc\[plots\]'"):
-        plots.draw_run({c: [0.0, 0.15] for c in plots.PLOT_COLUMNS}, tmp_path / "x.png")
+        plots.draw_run({c: [0.0, DEFAULT_ROBOT.sample_time] for c in plots.PLOT_COLUMNS}, tmp_path / "x.png")
 
 
 def test_reference_heading_of_the_circle_is_continuous():
@@ -258,7 +260,7 @@ def test_reference_heading_of_the_circle_is_continuous():
 
     from khepera_rhc.plots import reference_heading
 
-    t = np.arange(0, 24.0001, 0.15)
+    t = np.arange(0, 24.0001, DEFAULT_ROBOT.sample_time)
     heading = reference_heading(t, 0.3 * np.sin(t / 3.8), 0.3 * np.cos(t / 3.8))
     assert np.all(np.isfinite(heading))
     assert np.max(np.abs(np.diff(heading))) < 0.1  # unwrapped: no 2 pi jumps

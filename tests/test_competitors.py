@@ -206,7 +206,7 @@ def test_klancar_one_step_horizon_by_hand():
     # v = v_r cos(0) + u1 = 0.1446809 (speeds up to catch the reference), omega = 0.
     law = make_controller("klancar-mpc", ROBOT, {"horizon": 1})
     command = law.step(np.zeros(3), window((0.02, 0.0), (0.1, 0.0), rows=2))
-    np.testing.assert_allclose(command.wheels, wheels(0.1 + 0.15 * 0.007 / 0.0235, 0.0), rtol=1e-12)
+    np.testing.assert_allclose(command.wheels, wheels(0.1 + TS * 0.007 / (TS**2 + 0.001), 0.0), rtol=1e-12)
 
 
 def test_klancar_full_horizon_matches_the_closed_form():

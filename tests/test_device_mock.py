@@ -18,9 +18,9 @@ import serial
 
 from drivers.device import Khepera4, open_failure
 from drivers.errors import ErrorReply, LinkError, MalformedReply, ReplyTimeout, UnexpectedReply
-from drivers.protocol import Version, encoder_delta
+from drivers.protocol import FIRMWARE_MAX_SPEED, Version, encoder_delta
 from khepera_rhc import link
-from khepera_rhc.params import PRESETS
+from khepera_rhc.params import DEFAULT_ROBOT, PRESETS
 
 P = PRESETS["khepera4"]
 PULSES_PER_UNIT_SECOND = P.speed_unit / P.metres_per_pulse  # 1 unit = 1 pulse / 10 ms
@@ -86,8 +86,10 @@ def test_encoders_advance_by_the_commanded_speed(robot: Khepera4) -> None:
 
 
 def test_set_speeds_clamps_and_takes_integers_only(robot: Khepera4) -> None:
-    assert robot.set_speeds(400, -1000) == (250, -250)
-    assert robot.read_speeds() == (250, -250)
+    limit = robot.max_speed
+    assert limit < 400
+    assert robot.set_speeds(400, -1000) == (limit, -limit)
+    assert robot.read_speeds() == (limit, -limit)
     sent = robot.stats.requests
     for bad in (1.5, True, "10"):
         with pytest.raises(TypeError):
@@ -97,8 +99,8 @@ def test_set_speeds_clamps_and_takes_integers_only(robot: Khepera4) -> None:
 
 
 def test_max_speed_never_exceeds_the_firmware_limit(mock_port: str) -> None:
-    with Khepera4.open(mock_port, max_speed=1200) as device:
-        assert device.set_speeds(5000, -5000) == (1200, -1200)
+    with Khepera4.open(mock_port, max_speed=FIRMWARE_MAX_SPEED) as device:
+        assert device.set_speeds(5000, -5000) == (FIRMWARE_MAX_SPEED, -FIRMWARE_MAX_SPEED)
         device.stop()
     for bad in (0, 1201, 2.5):
         with pytest.raises(ValueError):
@@ -286,7 +288,7 @@ def test_not_a_serial_device(tmp_path: Path, kind: str) -> None:
     else:
         port = Path("/dev/null") if kind == "devnull" else tmp_path
     with pytest.raises(LinkError) as info:
-        link.open_device(str(port), max_speed=250)
+        link.open_device(str(port), max_speed=DEFAULT_ROBOT.max_speed)
     assert_one_line(info.value, str(port), "serial device")
 
 

@@ -42,6 +42,8 @@ from cli_runs import (
     wheel_commands,
 )
 
+from khepera_rhc.params import DEFAULT_ROBOT
+
 WORKERS = 5  # runs at once: they mostly sleep between steps; more would crowd start-up on 2 cores
 SHORT = "4"  # s: the fault runs' --duration
 LONG = "20"  # s: runs that a fault (or a signal) is expected to end early
@@ -200,7 +202,7 @@ def test_the_full_eight_on_the_mock(run: Run) -> None:
     entries = run.mock_entries
     commands = wheel_commands(entries)
     assert len(commands) >= 294 and all(e["tx"] == "d" for e in commands)
-    assert max(abs(v) for e in commands for v in speeds(e)) <= 250
+    assert max(abs(v) for e in commands for v in speeds(e)) <= DEFAULT_ROBOT.max_speed
     assert commands[-1]["rx"] == "D,0,0" and entries[-1]["rx"] == "D,0,0"
     # Odometry against the true pose: the last row's estimate is from the last encoder read.
     last, truth = rows[-1], [e for e in entries if e["rx"] == "R"][-1]["pose"]

@@ -73,25 +73,26 @@ def simulate(tmp_path, trajectory, controller, experiment=1):
 def test_rhc_tracks_at_least_as_well_as_the_paper_and_beats_offline(tmp_path, trajectory, paper_iae):
     online, log = simulate(tmp_path, trajectory, "rhc")
     offline, _ = simulate(tmp_path, trajectory, "rhc-offline")
-    assert online["exit"] == "completed"
-    assert online["metrics"]["IAE"] <= paper_iae
-    assert online["max_abs_cmd"] <= 250 and online["violations"] == 0 and online["clamps"] == 0
+    assert online.exit == "completed"
+    assert online.metrics["IAE"] <= paper_iae
+    limit, ts = PRESETS["khepera4"].max_speed, PRESETS["khepera4"].sample_time
+    assert online.max_abs_cmd <= limit and online.violations == 0 and online.clamps == 0
     for index in ("IAE", "ISE", "ITAE", "ITSE"):
-        assert online["metrics"][index] < offline["metrics"][index]
+        assert online.metrics[index] < offline.metrics[index]
     # The limit is used, not just respected: the law is not conservative.
-    assert online["max_abs_cmd"] >= 245
+    assert online.max_abs_cmd >= limit - 5
     rows = read_log(log)
     assert list(rows[0]) == COLUMNS
-    assert len(rows) == online["steps"] == int(44 / 0.15) + 1 if trajectory == "eight" else len(rows) == online["steps"]
-    assert all(abs(int(r["cmd_left"])) <= 250 and abs(int(r["cmd_right"])) <= 250 for r in rows)
+    assert len(rows) == online.steps == int(44 / ts) + 1 if trajectory == "eight" else len(rows) == online.steps
+    assert all(abs(int(r["cmd_left"])) <= limit and abs(int(r["cmd_right"])) <= limit for r in rows)
     on_disk = json.loads(log.with_suffix(".json").read_text())
-    assert on_disk["metrics"] == online["metrics"] and on_disk["exit"] == "completed"
+    assert on_disk["metrics"] == online.metrics and on_disk["exit"] == "completed"
 
 
 def test_rhc_is_identical_in_both_experiments(tmp_path):
     one, _ = simulate(tmp_path, "circle", "rhc", 1)
     two, _ = simulate(tmp_path, "circle", "rhc", 2)
-    assert one["metrics"] == pytest.approx(two["metrics"], rel=1e-9)
+    assert one.metrics == pytest.approx(two.metrics, rel=1e-9)
 
 
 class ScriptedController:
@@ -163,8 +164,10 @@ def test_commands_are_clamped_and_counted(tmp_path, monkeypatch):
     too_fast = robot.to_rad_s(400)
     prepared, robots, device = run_scripted(tmp_path, ScriptedController([too_fast, -too_fast]), monkeypatch)
     summary = execute(prepared, device_factory=device)
-    assert summary["max_abs_cmd"] == 250 and summary["clamps"] == summary["steps"] == summary["violations"]
-    assert set(robots[0].commands[:-1]) == {(-250, 250)}  # left first on the wire; w_L was negative
+    limit = robot.max_speed
+    assert limit < 400
+    assert summary.max_abs_cmd == limit and summary.clamps == summary.steps == summary.violations
+    assert set(robots[0].commands[:-1]) == {(-limit, limit)}  # left first on the wire; w_L was negative
 
 
 def test_unwritable_log_fails_before_anything_moves(tmp_path):
@@ -241,17 +244,18 @@ def test_a_failing_telemetry_does_not_stop_the_control(tmp_path):
         raise BrokenPipeError(32, "Broken pipe")
 
     summary = execute(prepare(RunOptions("circle", log=tmp_path / "t.csv", duration=2.0)), on_step=broken_display)
-    assert summary["exit"] == "completed" and summary["steps"] == 14
-    assert "BrokenPipeError" in summary["telemetry_error"]
+    assert summary.exit == "completed" and summary.steps == 14
+    # The display is an observer: dropped and named in the summary, the control went on.
+    assert any("BrokenPipeError" in e for e in summary.observer_errors)
 
 
 def test_the_config_files_speed_limit_holds_unless_the_option_overrides_it(tmp_path):
     config = tmp_path / "slow.toml"
     config.write_text("[robot]\nmax_speed = 100\n")
     slow = execute(prepare(RunOptions("eight", config=config, log=tmp_path / "slow.csv", duration=3.0)))
-    assert slow["robot"]["max_speed"] == 100 and slow["max_abs_cmd"] == 100
+    assert slow.robot["max_speed"] == 100 and slow.max_abs_cmd == 100
     fast = execute(prepare(RunOptions("eight", config=config, max_speed=200, log=tmp_path / "fast.csv", duration=3.0)))
-    assert fast["robot"]["max_speed"] == 200 and fast["max_abs_cmd"] == 200
+    assert fast.robot["max_speed"] == 200 and fast.max_abs_cmd == 200
 
 
 def test_more_bad_inputs(tmp_path):

@@ -21,6 +21,7 @@ from pathlib import Path
 import pytest
 import serial
 
+from drivers.protocol import FIRMWARE_MAX_SPEED
 from khepera_rhc.link import mock_process
 from khepera_rhc.params import PRESETS
 from mock_robot.kh4server import c_atoi, request_text, split_args
@@ -85,7 +86,9 @@ def test_arguments_are_read_with_atoi(tmp_path: Path) -> None:
         assert ask(port, b"D,,-20\n") == b"d\r\n"  # strtok: an empty field vanishes
         assert ask(port, b"E\n") == b"e,-20,0\r\n"
         assert ask(port, b"D,5000,-9999\n") == b"d\r\n"
-        assert ask(port, b"E\n") == b"e,1200,-1200\r\n"  # the motor controller's ceiling
+        assert (
+            ask(port, b"E\n") == f"e,{FIRMWARE_MAX_SPEED},-{FIRMWARE_MAX_SPEED}\r\n".encode()
+        )  # the motor controller's ceiling
         long_line = b"D," + b"0" * 85 + b"5,7\n"  # past 82 characters the line is not read
         assert ask(port, long_line) == b"d\r\n"
         assert ask(port, b"E\n") == b"e,0,0\r\n"  # not 5,7

@@ -34,7 +34,7 @@ def test_every_row_reaches_each_observer_and_a_broken_one_is_dropped(tmp_path):
     assert good.info.name == "r1" and good.info.total_steps == prepared.steps
     assert good.info.reference_path.shape[1] == 2
     assert [r.k for r in good.rows] == [int(r["k"]) for r in logged]
-    assert good.summary["exit"] == "completed" and good.summary["steps"] == len(good.rows)
+    assert good.summary.exit == "completed" and good.summary.steps == len(good.rows)
     assert [r.k for r in broken.rows] == [0, 1, 2] and broken.summary is None
-    assert summary["exit"] == "completed"
-    assert any("BrokenPipeError" in e for e in summary["observer_errors"])
+    assert summary.exit == "completed"
+    assert any("BrokenPipeError" in e for e in summary.observer_errors)

@@ -209,4 +209,6 @@ def test_wraps() -> None:
     assert protocol.wrap_int32(2**31) == -(2**31)
     assert protocol.wrap_int16(32768) == -32768
     assert protocol.wrap_int16(-32769) == 32767
-    assert protocol.clamp_speed(2000, 250) == 250 and protocol.clamp_speed(-2000, 250) == -250
+    limit = protocol.FIRMWARE_MAX_SPEED
+    assert protocol.clamp_speed(5000, limit) == limit and protocol.clamp_speed(-5000, limit) == -limit
+    assert protocol.clamp_speed(limit - 1, limit) == limit - 1

@@ -4,6 +4,8 @@ import textwrap
 import numpy as np
 import pytest
 
+from drivers.protocol import FIRMWARE_MAX_SPEED
+from khepera_rhc.controllers import REGISTRY
 from khepera_rhc.errors import UsageError
 from khepera_rhc.params import PRESETS, load_config
 from khepera_rhc.reference import ReferenceSource
@@ -31,7 +33,7 @@ def test_derivatives_match_finite_differences(trajectory):
 def test_units_of_the_presets():
     k4, paper = PRESETS["khepera4"], PRESETS["paper"]
     assert k4.metres_per_pulse * 1000 == pytest.approx(0.006781, rel=1e-3)
-    assert k4.to_units(k4.max_wheel_rad_s) == pytest.approx(250)
+    assert k4.to_units(k4.max_wheel_rad_s) == pytest.approx(k4.max_speed)
     assert paper.max_wheel_rad_s == pytest.approx(8.0655)
     assert paper.wheel_distance == 0.0884
 
@@ -90,7 +92,7 @@ def test_toml_overrides_and_validation(tmp_path):
         b = 0.05
     """,
     )
-    config = load_config("khepera4", good)
+    config = load_config("khepera4", good, known_controllers=REGISTRY)
     assert config.robot.wheel_distance == 0.1047
     assert config.controllers["rhc"] == {"b": 0.05}
     from khepera_rhc.controllers import make_controller
@@ -98,19 +100,20 @@ def test_toml_overrides_and_validation(tmp_path):
     assert make_controller("rhc", config.robot, {"solver": "cvxpy"}).params.solver == "cvxpy"
     bad_cases = {
         "[robot]\nsample_time = -1\n": "sample_time",
-        "[robot]\nmax_speed = 5000\n": "1 to 1200",
+        "[robot]\nmax_speed = 5000\n": f"1 to {FIRMWARE_MAX_SPEED}",
         "[robot]\nwheel_radius = 'big'\n": "finite number",
         "[robot]\ncolour = 1\n": "unknown key robot.colour",
         "[wheels]\nx = 1\n": "unknown section",
+        "[controller.pid]\nkp = 1\n": r"unknown controller section\(s\) in .*\[controller.pid\]; known: rhc,",
         "[robot\n": "not valid TOML",
     }
     for text, message in bad_cases.items():
         with pytest.raises(UsageError, match=message):
-            load_config("khepera4", write(tmp_path, "bad.toml", text))
+            load_config("khepera4", write(tmp_path, "bad.toml", text), known_controllers=REGISTRY)
     with pytest.raises(UsageError, match="does not exist"):
-        load_config("khepera4", tmp_path / "missing.toml")
+        load_config("khepera4", tmp_path / "missing.toml", known_controllers=REGISTRY)
     with pytest.raises(UsageError, match="unknown robot preset"):
-        load_config("khepera3", None)
+        load_config("khepera3", None, known_controllers=REGISTRY)
 
 
 def test_controller_parameter_validation():
@@ -133,7 +136,7 @@ def test_controller_parameter_validation():
 
 
 def test_experiment_two_sees_only_the_current_point():
-    ts = 0.15
+    ts = PRESETS["khepera4"].sample_time
     one, two = ReferenceSource(EIGHT, ts, 1), ReferenceSource(EIGHT, ts, 2)
     for k in range(4):
         w1, w2 = one.window(k, 10), two.window(k, 10)

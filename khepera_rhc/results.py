@@ -1,0 +1,97 @@
+"""What a run produces, typed: the step statuses of the CSV log, the run's exits and mode, and the
+summary written beside the log (docs/interface.md lists every value and key).
+
+Pure data: no I/O, importable from anywhere without cost.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from enum import StrEnum
+from typing import Any
+
+
+class StepStatus(StrEnum):
+    """The CSV `status` column; what each means is runlog.STATUS_DOC."""
+
+    ok = "ok"
+    fallback = "fallback"
+    sense_fail = "sense-fail"
+    actuate_fail = "actuate-fail"
+    invalid = "invalid"
+    no_reference = "no-reference"
+
+
+class RunExit(StrEnum):
+    """The summary's `exit`."""
+
+    running = "running"  # the placeholder summary while the run is under way
+    completed = "completed"
+    interrupted = "interrupted"  # Ctrl-C, SIGTERM or SIGHUP
+    link_lost = "link-lost"
+    invalid_command = "invalid-command"  # a non-finite value upstream of the command
+    remote_stop = "remote-stop"  # stopped over Zenoh
+    overrun = "overrun"  # the controller overran the step
+    error = "error"  # any other failure
+
+
+class RunMode(StrEnum):
+    """The summary's `mode`: on a robot (real or the mock, over the serial stack) or the ideal robot."""
+
+    track = "track"
+    simulate = "simulate"
+
+
+# Keys written only when they have a value; every other key is always there (null when unknown).
+_OPTIONAL = frozenset({"mock_args", "traceback", "telemetry_error", "link", "observer_errors"})
+
+
+@dataclass
+class RunSummary:
+    """The JSON summary of a run, in the order its keys are written."""
+
+    trajectory: str
+    controller: str
+    experiment: int
+    robot: dict[str, Any]
+    controller_params: dict[str, Any] | None
+    start_pose: list[float]
+    port: str | None
+    mode: RunMode
+    log: str
+    started_at: str
+    mock_args: list[str] | None = None
+    steps: int = 0
+    planned_steps: int = 0
+    metrics: dict[str, float] = field(default_factory=dict)  # IAE, ISE, ITAE, ITSE
+    max_abs_cmd: int = 0
+    deadline_misses: int = 0
+    fallbacks: int = 0
+    clamps: int = 0
+    violations: int = 0
+    failed_steps: int = 0
+    period_ms: dict[str, float | None] = field(default_factory=dict)  # p50, p99, max
+    solve_ms: dict[str, float | None] = field(default_factory=dict)  # median, p99, max
+    exit: RunExit = RunExit.running
+    stopped: bool = False
+    error: str | None = None
+    traceback: str | None = None
+    telemetry_error: str | None = None
+    link: dict[str, Any] | None = None
+    cpu_s: float = 0.0
+    observer_errors: list[str] | None = None
+
+    def as_dict(self) -> dict[str, Any]:
+        """The summary as plain JSON values (enums as their strings), optional keys only when set."""
+        out: dict[str, Any] = {}
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if f.name in _OPTIONAL and not value:
+                continue
+            out[f.name] = str(value) if isinstance(value, StrEnum) else value
+        return out
+
+    def to_json(self, indent: int | None = 2) -> str:
+        return json.dumps(self.as_dict(), indent=indent, default=str)
