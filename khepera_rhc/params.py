@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from drivers.protocol import FIRMWARE_MAX_SPEED
+from drivers.protocol import FIRMWARE_MAX_SPEED  # re-exported: the ceiling is the driver's (one owner)
 from khepera_rhc.errors import UsageError
 
 
