@@ -18,10 +18,9 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from khepera_rhc.params import PRESETS
 from mock_robot.faults import FaultConfig, Faults
 from mock_robot.kh4server import Kh4Server
-from mock_robot.kinematics import WheelRobot
+from mock_robot.kinematics import GEOMETRIES, WheelRobot
 from mock_robot.serve import PtyChannel, RequestLog, Session, Stopper, serve_pty, serve_tcp
 
 
@@ -82,7 +81,7 @@ def build_parser() -> argparse.ArgumentParser:
     where.add_argument("--tcp", type=_host_port, metavar="HOST:PORT", help="serve TCP, for socket://HOST:PORT")
     p.add_argument("--link", type=Path, metavar="PATH", help="with --pty: also make PATH a symlink to the device")
     p.add_argument("--log", type=Path, metavar="PATH", help="JSON line per request: t, rx, tx, true pose")
-    p.add_argument("--robot", choices=sorted(PRESETS), default="khepera4", help="geometry preset (default khepera4)")
+    p.add_argument("--robot", choices=sorted(GEOMETRIES), default="khepera4", help="geometry preset (default khepera4)")
     p.add_argument("--start", type=_floats(3), default=(0.0, 0.0, 0.0), metavar="X,Y,THETA", help="m, m, rad")
     p.add_argument(
         "--encoders",
@@ -156,7 +155,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     _exit_with_parent()
     start = time.monotonic()
     robot = WheelRobot(
-        PRESETS[args.robot], args.start, start, faults_config.motor_lag, faults_config.slip, args.encoders
+        GEOMETRIES[args.robot], args.start, start, faults_config.motor_lag, faults_config.slip, args.encoders
     )
     with contextlib.ExitStack() as stack:
         try:

@@ -1,37 +1,95 @@
-"""The mock's physical robot: two wheels driven in speed units, integrated in real time.
+"""The mock's physical robot: two wheels driven in speed units, integrated in the mock's own clock.
 
-Between two commands a wheel speed is constant (or, with a motor lag, relaxes exponentially to the
-command), so the pose follows exact unicycle arcs. Encoders count wheel rotation in pulses, int32;
-with slip the ground travel is less than the rotation they count.
+Written independently of the application's odometry (the mock is what the odometry is tested
+against): the geometry presets are restated here from K-Team's figures, and the pose follows exact
+unicycle arcs while the wheel speeds are constant; with a motor lag the speeds relax exponentially to
+the command and the pose is integrated in short arcs. The motor controller regulates the encoder
+pulse rate (1 speed unit = 1 pulse per 10 ms, nominally), so the encoders count wheel rotation
+whatever the true wheel radius; with slip, the ground travel is less than the rotation they count.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, replace
 
-import numpy as np
+from drivers.protocol import FIRMWARE_MAX_SPEED, wrap_int16, wrap_int32
 
-from drivers.protocol import clamp_speed, wrap_int16, wrap_int32
-from khepera_rhc.odometry import arc_step
-from khepera_rhc.params import FIRMWARE_MAX_SPEED, RobotParams
+LAG_STEP = 0.002  # s: arc length of the sub-steps while the wheel speeds still relax to the command
 
-LAG_STEP = 0.005  # s: pose sub-step while the wheel speeds are still relaxing to the command
+
+@dataclass(frozen=True)
+class Geometry:
+    """A robot's TRUE geometry, as the mock moves it (the controller keeps its own belief)."""
+
+    name: str
+    wheel_radius: float  # m
+    wheel_distance: float  # m, axle length between the wheels' contact points
+    pulses_per_rev: int
+    nominal_speed_unit: float  # m/s of wheel rim per speed unit, with the nominal wheel radius
+    nominal_wheel_radius: float = 0.021  # m: the radius the speed unit was defined with
+
+    @property
+    def pulses_per_unit_second(self) -> float:
+        """Encoder pulses per second at one speed unit: fixed by the motor controller, not the tyre."""
+        return self.nominal_speed_unit * self.pulses_per_rev / (2.0 * math.pi * self.nominal_wheel_radius)
+
+    @property
+    def ground_per_pulse(self) -> float:
+        """Metres of ground under the TRUE wheel per encoder pulse."""
+        return 2.0 * math.pi * self.wheel_radius / self.pulses_per_rev
+
+    def with_true(self, wheel_distance: float | None = None, wheel_radius: float | None = None) -> Geometry:
+        """This preset with its true wheel distance and/or radius replaced (a badly calibrated robot)."""
+        return replace(
+            self,
+            wheel_distance=self.wheel_distance if wheel_distance is None else wheel_distance,
+            wheel_radius=self.wheel_radius if wheel_radius is None else wheel_radius,
+        )
+
+
+# K-Team's Khepera IV (kb_khepera4.h: KH4_WHEELS_DISTANCE 105.4 mm, KH4_SPEED_TO_MM_S 0.6781) and
+# the paper's figures (wheel distance 88.4 mm, 250 units = 8.0655 rad/s of a 21 mm wheel).
+GEOMETRIES: dict[str, Geometry] = {
+    "khepera4": Geometry("khepera4", 0.021, 0.1054, 19456, 0.00067810),
+    "paper": Geometry("paper", 0.021, 0.0884, 19456, 8.0655 * 0.021 / 250),
+}
 
 
 def lag_travel(v0: float, command: float, tau: float, dt: float) -> tuple[float, float]:
     """(speed at dt, integral of the speed over [0, dt]) of a first-order lag from v0 to `command`."""
-    if tau <= 0 or abs(v0 - command) < 1e-6:  # settled: no need to sub-step any longer
+    if tau <= 0 or abs(v0 - command) < 1e-9:
         return command, command * dt
     decay = math.exp(-dt / tau)
     return command + (v0 - command) * decay, command * dt + (v0 - command) * tau * (1 - decay)
 
 
+def arc(pose: tuple[float, float, float], left: float, right: float, axle: float) -> tuple[float, float, float]:
+    """The pose after the wheels' contact points travel `left` and `right` metres on one circular arc."""
+    x, y, theta = pose
+    distance = (left + right) / 2.0
+    turn = (right - left) / axle
+    if abs(turn) < 1e-9:  # straight: the chord formula's limit
+        heading = theta + turn / 2.0
+        return x + distance * math.cos(heading), y + distance * math.sin(heading), theta + turn
+    radius = distance / turn
+    return (
+        x + radius * (math.sin(theta + turn) - math.sin(theta)),
+        y - radius * (math.cos(theta + turn) - math.cos(theta)),
+        theta + turn,
+    )
+
+
+def _saturate(units: int) -> int:
+    return max(-FIRMWARE_MAX_SPEED, min(FIRMWARE_MAX_SPEED, units))
+
+
 class WheelRobot:
-    """True state of the mock robot. Times are time.monotonic() seconds passed in by the caller."""
+    """True state of the mock robot. Times are seconds of the caller's clock, passed in."""
 
     def __init__(
         self,
-        params: RobotParams,
+        geometry: Geometry,
         pose: tuple[float, float, float],
         now: float,
         motor_lag: float = 0.0,
@@ -40,20 +98,15 @@ class WheelRobot:
     ) -> None:
         if motor_lag < 0 or slip < 0:
             raise ValueError("motor lag and slip must be >= 0")
-        self.params = params
+        self.geometry = geometry
         self.motor_lag = motor_lag
         self.slip = slip
-        self.pose = np.array(pose, dtype=float)
-        self.command = (0, 0)  # speed units, as clamped by the motor controller
-        self._speeds = [0.0, 0.0]  # actual wheel speeds, speed units
+        self.pose = (float(pose[0]), float(pose[1]), float(pose[2]))
+        self.registers = (0, 0)  # the motor controller's int16 speed registers, speed units
+        self.command = (0, 0)  # the speeds the wheels are driven to: the registers within the motors' ceiling
+        self.speeds = [0.0, 0.0]  # actual wheel speeds, speed units
         self._counts = [float(encoders[0]), float(encoders[1])]  # pulses, unwrapped
         self._last = now
-
-    @property
-    def _pulses_per_unit_second(self) -> float:
-        # One speed unit is nominally 1 pulse / 10 ms; params' own figures keep the pose and counts
-        # consistent with the odometry that reads them.
-        return self.params.speed_unit / self.params.metres_per_pulse
 
     def advance(self, now: float) -> None:
         """Integrate the motion from the last call up to `now`."""
@@ -61,7 +114,7 @@ class WheelRobot:
         if dt <= 0:
             return
         self._last = now
-        lagging = self.motor_lag > 0 and any(s != c for s, c in zip(self._speeds, self.command))
+        lagging = self.motor_lag > 0 and any(s != c for s, c in zip(self.speeds, self.command))
         steps = max(1, math.ceil(dt / LAG_STEP)) if lagging else 1
         for _ in range(steps):
             self._hold(dt / steps)
@@ -69,18 +122,21 @@ class WheelRobot:
     def _hold(self, dt: float) -> None:
         travel = [0.0, 0.0]  # speed units x seconds
         for wheel in (0, 1):
-            self._speeds[wheel], travel[wheel] = lag_travel(
-                self._speeds[wheel], self.command[wheel], self.motor_lag, dt
-            )
-            self._counts[wheel] += travel[wheel] * self._pulses_per_unit_second
-        ground = [t * self.params.speed_unit / (1.0 + self.slip) for t in travel]  # metres
-        self.pose = arc_step(self.pose, ground[0], ground[1], self.params.wheel_distance)
+            self.speeds[wheel], travel[wheel] = lag_travel(self.speeds[wheel], self.command[wheel], self.motor_lag, dt)
+        g = self.geometry
+        pulses = [t * g.pulses_per_unit_second for t in travel]
+        self._counts = [c + p for c, p in zip(self._counts, pulses)]
+        ground = [p * g.ground_per_pulse / (1.0 + self.slip) for p in pulses]  # metres
+        self.pose = arc(self.pose, ground[0], ground[1], g.wheel_distance)
 
     def set_command(self, left: int, right: int, now: float) -> None:
+        """Speeds into the int16 registers (wrapped, not clamped); the motors top out at the ceiling."""
         self.advance(now)
-        self.command = (clamp_speed(left, FIRMWARE_MAX_SPEED), clamp_speed(right, FIRMWARE_MAX_SPEED))
+        self.registers = (wrap_int16(left), wrap_int16(right))
+        # The wheels cannot turn faster than the motors' top speed (inferred; the register keeps its value).
+        self.command = (_saturate(self.registers[0]), _saturate(self.registers[1]))
         if self.motor_lag <= 0:
-            self._speeds = [float(c) for c in self.command]
+            self.speeds = [float(c) for c in self.command]
 
     def reset_encoders(self, now: float) -> None:
         self.advance(now)
@@ -88,10 +144,8 @@ class WheelRobot:
 
     def encoders(self, now: float) -> tuple[int, int]:
         self.advance(now)
-        left, right = (wrap_int32(math.floor(c)) for c in self._counts)
-        return left, right
+        return wrap_int32(math.floor(self._counts[0])), wrap_int32(math.floor(self._counts[1]))
 
     def measured_speeds(self, now: float) -> tuple[int, int]:
         self.advance(now)
-        left, right = (wrap_int16(round(s)) for s in self._speeds)
-        return left, right
+        return wrap_int16(round(self.speeds[0])), wrap_int16(round(self.speeds[1]))

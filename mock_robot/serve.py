@@ -173,13 +173,13 @@ class Session:
         robot = self.server.robot
         robot.advance(now)  # the true pose at the request, answered or not
         if not plan.answer or reply is None:
-            self.log.write(now, request, None, robot.pose.tolist(), plan.fault)
+            self.log.write(now, request, None, list(robot.pose), plan.fault)
             return not plan.drop
         if plan.delay > 0:
             time.sleep(plan.delay)
         sent, damage = self.faults.corrupt(reply)
         # Logged before the reply goes out: a client holding the reply finds its entry in the log.
-        self.log.write(now, request, sent, robot.pose.tolist(), plan.fault or damage)
+        self.log.write(now, request, sent, list(robot.pose), plan.fault or damage)
         channel.discard_input()  # tcflush(TCIFLUSH) before every reply
         self.pending.clear()
         channel.write(sent)

@@ -372,3 +372,15 @@ def test_request_text() -> None:
     assert request_text(b"D,1,2\r") == b"D,1,2"
     assert request_text(b"B\rR") == b"B"
     assert request_text(b"x" * 100) == b"x" * 82
+
+
+def test_the_mock_imports_nothing_of_the_application() -> None:
+    # Its physics is what the odometry is checked against: it must not be the odometry.
+    code = (
+        "import sys, pkgutil, importlib, mock_robot\n"
+        "for m in pkgutil.iter_modules(mock_robot.__path__):\n    if m.name != '__main__': importlib.import_module('mock_robot.' + m.name)\n"
+        "bad = sorted(n for n in sys.modules if n.split('.')[0] in ('khepera_rhc', 'cvxpy', 'scipy'))\n"
+        "print(','.join(bad))\n"
+    )
+    result = subprocess.run([sys.executable, "-P", "-c", code], capture_output=True, text=True, check=True)
+    assert result.stdout.strip() == ""
