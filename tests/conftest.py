@@ -21,6 +21,7 @@ import pytest
 
 from drivers.device import Khepera4
 from khepera_rhc import link
+from khepera_rhc.params import DEFAULT_ROBOT
 
 HARDWARE_ENV = "KHEPERA_PORT"
 
@@ -65,7 +66,7 @@ def kh4mock(tmp_path: Path) -> Iterator[Callable[..., Khepera4]]:
     `kh4mock(latency=5, seed=3, timeout=0.3)`; each device is closed (without a stop) at the end."""
     opened: list[Khepera4] = []
 
-    def open_device(timeout: float = 0.3, max_speed: int = 250, **options: object) -> Khepera4:
+    def open_device(timeout: float = 0.3, max_speed: int = DEFAULT_ROBOT.max_speed, **options: object) -> Khepera4:
         device = Khepera4.open(kh4mock_url(tmp_path / "mock.jsonl", **options), max_speed=max_speed, timeout=timeout)
         opened.append(device)
         return device

@@ -26,9 +26,9 @@ from drivers.errors import (
     ServerNotRunning,
     UnexpectedReply,
 )
-from drivers.protocol import Version, encoder_delta
+from drivers.protocol import FIRMWARE_MAX_SPEED, Version, encoder_delta
 from khepera_rhc import link
-from khepera_rhc.params import PRESETS
+from khepera_rhc.params import DEFAULT_ROBOT, PRESETS
 
 P = PRESETS["khepera4"]
 PULSES_PER_UNIT_SECOND = P.speed_unit / P.metres_per_pulse  # 1 unit = 1 pulse / 10 ms
@@ -80,8 +80,10 @@ def test_encoders_advance_by_the_commanded_speed(robot: Khepera4) -> None:
 
 
 def test_set_speeds_clamps_and_takes_integers_only(robot: Khepera4) -> None:
-    assert robot.set_speeds(400, -1000) == (250, -250)
-    assert robot.read_speeds() == (250, -250)
+    limit = robot.max_speed
+    assert limit < 400
+    assert robot.set_speeds(400, -1000) == (limit, -limit)
+    assert robot.read_speeds() == (limit, -limit)
     sent = robot.stats.requests
     for bad in (1.5, True, "10"):
         with pytest.raises(TypeError):
@@ -91,8 +93,8 @@ def test_set_speeds_clamps_and_takes_integers_only(robot: Khepera4) -> None:
 
 
 def test_max_speed_never_exceeds_the_firmware_limit(kh4mock: Open) -> None:
-    device = kh4mock(max_speed=1200)
-    assert device.set_speeds(5000, -5000) == (1200, -1200)
+    device = kh4mock(max_speed=FIRMWARE_MAX_SPEED)
+    assert device.set_speeds(5000, -5000) == (FIRMWARE_MAX_SPEED, -FIRMWARE_MAX_SPEED)
     device.stop()
     for bad in (0, 1201, 2.5):
         with pytest.raises(ValueError):
@@ -353,7 +355,7 @@ def test_not_a_serial_device(tmp_path: Path, kind: str) -> None:
     else:
         port = Path("/dev/null") if kind == "devnull" else tmp_path
     with pytest.raises(LinkError) as info:
-        link.open_device(str(port), max_speed=250)
+        link.open_device(str(port), max_speed=DEFAULT_ROBOT.max_speed)
     assert_one_line(info.value, str(port), "serial device")
 
 
