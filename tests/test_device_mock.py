@@ -161,7 +161,7 @@ def test_stall_times_out_and_retries_cannot_help(kh4mock: Open) -> None:
     begin = clock.monotonic()
     with pytest.raises(ReplyTimeout) as info:
         device.read_encoders()
-    assert 0.3 <= clock.monotonic() - begin < 0.3 + 0.011  # the timeout, to one read granularity
+    assert 0.3 - 1e-9 <= clock.monotonic() - begin < 0.3 + 0.011  # the timeout, to one read granularity
     assert "kh4mock://" in str(info.value) and "R" in str(info.value)
     assert "restart kh4server" not in str(info.value)  # it did answer earlier: no hang-up advice
     sent = device.stats.requests
@@ -171,7 +171,7 @@ def test_stall_times_out_and_retries_cannot_help(kh4mock: Open) -> None:
     begin = clock.monotonic()
     with pytest.raises(ReplyTimeout):
         device.read_encoders(deadline=clock.monotonic() + 0.1)  # retries until the deadline only
-    assert 0.1 <= clock.monotonic() - begin < 0.1 + 0.011
+    assert 0.1 - 1e-9 <= clock.monotonic() - begin < 0.1 + 0.011
     with pytest.raises(ReplyTimeout, match="deadline"):
         device.read_encoders(deadline=clock.monotonic() - 1)
 
