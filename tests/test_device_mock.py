@@ -5,6 +5,7 @@ separate process behind a real pseudo-terminal or socket) where the real transpo
 from __future__ import annotations
 
 import errno
+import logging
 import os
 import socket
 import subprocess
@@ -228,6 +229,19 @@ def test_latency_within_the_timeout_is_fine(kh4mock: Open) -> None:
     begin = device.clock.monotonic()
     assert device.version() == Version("C", 2)
     assert device.clock.monotonic() - begin == pytest.approx(0.06)
+
+
+def test_link_events_are_logged_for_verbose_runs(kh4mock: Open, caplog: pytest.LogCaptureFixture) -> None:
+    caplog.set_level(logging.DEBUG, logger="drivers.device")
+    device = kh4mock(latency=400)  # every reply later than the 0.3 s timeout
+    with pytest.raises(ReplyTimeout):
+        device.version(retries=1)
+    events = [(r.levelno, r.getMessage()) for r in caplog.records if r.name == "drivers.device"]
+    assert any(level == logging.DEBUG and m.endswith(": opened") for level, m in events)
+    assert any(level == logging.INFO and "retrying B after: " in m and "no reply to B" in m for level, m in events)
+    assert any(level == logging.INFO and "giving up on B" in m for level, m in events)
+    # The late reply was still waiting when the retry went out: dropped, and said so.
+    assert any(level == logging.DEBUG and "discarding 7 bytes of stale input" in m for level, m in events)
 
 
 # --- an echoing tty: no kh4server (issue 14, section 1) ----------------------------------------

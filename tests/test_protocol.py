@@ -182,6 +182,37 @@ def test_parse_reply_refuses_unknown_request_letters() -> None:
         parse_reply(b"q\r\n", "Q")
 
 
+# --- an echoing tty: the request itself comes back (no kh4server) -----------------------------
+
+
+@pytest.mark.parametrize(
+    "request_line, line",
+    [
+        (b"B\n", b"B\r\n"),  # a robot tty in its default mode: echo, and \n sent as \r\n
+        (b"B\n", b"B\n"),  # a raw echo, as loop:// gives
+        (b"D,120,-40\n", b"D,120,-40\r\n"),
+        (b"R\n", b"R\r\r\n"),
+    ],
+)
+def test_an_echo_is_recognised(request_line: bytes, line: bytes) -> None:
+    assert protocol.is_echo(request_line, line)
+
+
+@pytest.mark.parametrize(
+    "request_line, line",
+    [
+        (b"B\n", b"b,C,2\r\n"),  # the real reply
+        (b"D,120,-40\n", b"d\r\n"),
+        (b"B\n", b"$\r\n"),
+        (b"B\n", b"B"),  # no end of line yet: not a whole echo
+        (b"D,120,-40\n", b"D,120,-4\r\n"),
+        (b"B\n", b"\r\n"),
+    ],
+)
+def test_a_reply_is_no_echo(request_line: bytes, line: bytes) -> None:
+    assert not protocol.is_echo(request_line, line)
+
+
 # --- counters ---------------------------------------------------------------------------------
 
 
