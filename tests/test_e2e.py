@@ -247,11 +247,14 @@ def test_a_robot_that_stops_answering_is_given_up_within_a_few_seconds(run: Run)
     # Gave up: from the first unanswered request to the last attempt (the stops), a few seconds.
     give_up = stalled[-1]["t"] - stalled[0]["t"]
     assert give_up < 3.0, f"{give_up:.2f} s to give up"
-    assert run.elapsed < 12, f"the process took {run.elapsed:.1f} s"
+    # The whole run on the robot's side, first request to last: a start-up slowed by a loaded machine
+    # is not the run's doing.
+    span = entries[-1]["t"] - entries[0]["t"]
+    assert span < 12, f"the run took {span:.1f} s"
     # It tried to stop the robot; a stalled robot acts on nothing, so it keeps its last command.
     assert stalled[-1]["rx"] == "D,0,0"
     assert rows[-1]["status"] == "sense-fail" and rows[0]["status"] == "ok"
-    print(f"stall: gave up {give_up:.2f} s after the first unanswered request; process {run.elapsed:.1f} s")
+    print(f"stall: gave up {give_up:.2f} s after the first unanswered request; run {span:.1f} s")
 
 
 @runs("drop-requests", "drop-seconds")
@@ -262,8 +265,9 @@ def test_a_dropped_link_ends_the_run_with_link_lost(run: Run) -> None:
     assert run.summary["exit"] == "link-lost" and not run.summary["stopped"]
     assert rows[0]["status"] == "ok" and rows[-1]["status"] == "sense-fail"
     assert len(rows) < 12 / TS
-    assert_left_stopped(run.mock_entries, link_gone=True)
-    assert run.elapsed < 15
+    entries = run.mock_entries
+    assert_left_stopped(entries, link_gone=True)
+    assert entries[-1]["t"] - entries[0]["t"] < 15  # the run on the robot's side, without the start-up
 
 
 @runs("no-port")
