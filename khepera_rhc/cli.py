@@ -7,15 +7,20 @@ Heavy modules (cvxpy, matplotlib, the controllers) are imported inside the comma
 
 from __future__ import annotations
 
+import sys
+from collections.abc import Callable
 from enum import StrEnum
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated, Any, TextIO
 
 import typer
 
 from drivers.protocol import FIRMWARE_MAX_SPEED
 from khepera_rhc.errors import RunFailed, UsageError
 from khepera_rhc.params import DEFAULT_ROBOT
+
+if TYPE_CHECKING:
+    from khepera_rhc.run import RunOptions
 
 app = typer.Typer(
     help="Input-constrained receding-horizon trajectory tracking for the K-Team Khepera IV.",
@@ -25,6 +30,59 @@ app = typer.Typer(
 )
 
 EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 1, 2, 130
+LOGGERS = ("drivers", "khepera_rhc")  # the link's events are logged under `drivers`
+
+
+def configure_logging(verbosity: int) -> None:
+    """Diagnostics on stderr: warnings always; -v adds the link's events (retries, timeouts, reconnects);
+    -vv everything (each request's details)."""
+    import logging  # here: `--help` does not pay for it
+
+    class StderrHandler(logging.StreamHandler[TextIO]):
+        """Writes to whatever sys.stderr is at the time (a test runner swaps it between invocations)."""
+
+        @property
+        def stream(self) -> TextIO:
+            return sys.stderr
+
+        @stream.setter
+        def stream(self, value: TextIO) -> None:
+            pass
+
+    level = logging.WARNING if verbosity <= 0 else logging.INFO if verbosity == 1 else logging.DEBUG
+    for name in LOGGERS:
+        logger = logging.getLogger(name)
+        logger.setLevel(level)
+        if not any(getattr(h, "khepera_rhc_cli", False) for h in logger.handlers):
+            handler = StderrHandler()
+            handler.khepera_rhc_cli = True  # type: ignore[attr-defined]  # installed once per process
+            handler.setFormatter(logging.Formatter("khepera-rhc: %(name)s: %(message)s"))
+            logger.addHandler(handler)
+        logger.propagate = False
+
+
+def _print_version(value: bool) -> None:
+    if value:
+        from importlib.metadata import version
+
+        typer.echo(f"khepera-rhc {version('khepera-rhc')}")
+        raise typer.Exit()
+
+
+@app.callback()
+def global_options(
+    verbose: int = typer.Option(
+        0,
+        "--verbose",
+        "-v",
+        count=True,
+        help="diagnostics on stderr: -v the link's events (retries, timeouts, reconnects), -vv every detail",
+    ),
+    version: bool = typer.Option(
+        False, "--version", is_eager=True, callback=_print_version, help="print the version and exit"
+    ),
+) -> None:
+    configure_logging(verbose)
 
 
 class Robot(StrEnum):
@@ -37,7 +95,7 @@ def _fail(message: str, code: int) -> None:
     raise typer.Exit(code)
 
 
-def _guarded(action):
+def _guarded(action: Callable[[], Any]) -> Any:
     """Run a command body, turning the project's errors into one line and an exit code."""
     try:
         return action()
@@ -89,7 +147,7 @@ LogOpt = Annotated[
 ExperimentOpt = Annotated[int, typer.Option(help="1: the reference and its derivatives known ahead; 2: only r(k)")]
 
 
-def _run(options, live: bool | None) -> None:
+def _run(options: RunOptions, live: bool | None) -> None:
     from khepera_rhc.interrupts import interrupts
     from khepera_rhc.run import execute, prepare
     from khepera_rhc.telemetry import make_telemetry

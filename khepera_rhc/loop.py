@@ -88,7 +88,7 @@ class InvalidCommand(Exception):
 
 # Inside a step, a numeric overflow or an invalid operation (inf - inf, 0 * inf) anywhere upstream of
 # the command raises instead of warning, and stops the run like a NaN would; underflow is harmless.
-FLOAT_ERRORS = {"over": "raise", "invalid": "raise", "divide": "raise", "under": "ignore"}
+FLOAT_ERRORS: dict[str, Any] = {"over": "raise", "invalid": "raise", "divide": "raise", "under": "ignore"}
 
 
 def checked(window: ReferenceWindow) -> ReferenceWindow:
@@ -285,7 +285,8 @@ class ControlLoop:
             status = StepStatus.sense_fail  # the robot keeps its last command; odometry catches up next read
         pose = self.odometry.update(enc) if enc is not None else self.odometry.pose
         ref = np.full(2, math.nan)  # until the window is known to be finite
-        solve_ms, demand, clamped = None, (None, None), 0
+        solve_ms, clamped = None, 0
+        demand: tuple[float | None, float | None] = (None, None)
         target: tuple[int, int] | None = None  # set once a command has passed every check
         try:
             with np.errstate(**FLOAT_ERRORS):
@@ -308,7 +309,7 @@ class ControlLoop:
             if target is not None:
                 clamped = int(any(abs(round(w) - c) > 1 for w, c in zip(wanted, target)))
                 stats.clamps += clamped
-                stats.violations += any(math.isfinite(d) and abs(d) > limit + 0.5 for d in demand)
+                stats.violations += any(d is not None and math.isfinite(d) and abs(d) > limit + 0.5 for d in demand)
                 stats.fallbacks += status == StepStatus.fallback
                 stats.commanded = True  # from here the robot may have received it, acknowledged or not
                 try:

@@ -222,7 +222,7 @@ def _unstopped(stats: Any) -> str:
 
 def _controller_params(controller: Any) -> dict[str, Any] | None:
     params = getattr(controller, "params", None)
-    return dataclasses.asdict(params) if dataclasses.is_dataclass(params) else None
+    return dataclasses.asdict(params) if dataclasses.is_dataclass(params) and not isinstance(params, type) else None
 
 
 @contextlib.contextmanager
@@ -244,6 +244,7 @@ def _default_device(prepared: Prepared) -> Iterator[tuple[Any, Any]]:
             port = stack.enter_context(
                 link.start_mock(options.robot, prepared.start_pose, log_path=mock_log, extra_args=options.mock_args)
             )
+        assert port is not None  # prepare: a track run has --port or --mock
         device = link.open_device(port, robot.max_speed)
         stack.callback(device.close)
         # A robot left moving by an earlier run that died would move through the set-up and spoil the

@@ -144,4 +144,4 @@ def parse_pose(text: str, where: str = "--start") -> tuple[float, float, float]:
         values = ()
     if len(values) != 3 or not all(math.isfinite(v) for v in values):
         raise UsageError(f"{where} must be three numbers x,y,theta (m, m, rad), got {text.strip()!r}")
-    return values  # type: ignore[return-value]
+    return values

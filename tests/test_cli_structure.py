@@ -1,0 +1,40 @@
+"""The CLI's global options: the version declared once, diagnostics through logging with -v."""
+
+from __future__ import annotations
+
+import tomllib
+from importlib.metadata import version
+from pathlib import Path
+
+from typer.testing import CliRunner
+
+import khepera_rhc
+from khepera_rhc.cli import app
+
+# A seeded mock whose error replies ($) make the driver retry; the in-process port, no subprocess.
+FLAKY = "kh4mock://?error_rate=0.5&seed=1"
+
+
+def test_the_version_is_declared_once_in_pyproject():
+    declared = tomllib.loads((Path(__file__).parents[1] / "pyproject.toml").read_text())["project"]["version"]
+    result = CliRunner().invoke(app, ["--version"])
+    assert result.exit_code == 0, result.output
+    assert result.stdout.strip() == f"khepera-rhc {declared}"
+    assert khepera_rhc.__version__ == version("khepera-rhc") == declared
+
+
+def test_verbose_shows_the_link_retries_on_stderr_and_quiet_does_not():
+    quiet = CliRunner().invoke(app, ["ping", "--port", FLAKY])
+    loud = CliRunner().invoke(app, ["-v", "ping", "--port", FLAKY])
+    assert quiet.exit_code == loud.exit_code == 0, (quiet.output, loud.output)
+    assert quiet.stdout == loud.stdout and quiet.stdout.startswith("firmware C.2")
+    assert "retrying" not in quiet.stderr
+    retries = [line for line in loud.stderr.splitlines() if "retrying" in line]
+    assert retries and all(line.startswith("khepera-rhc: drivers.") for line in retries)
+    assert "retrying" not in loud.stdout  # diagnostics never mix into the output
+
+
+def test_very_verbose_adds_the_details():
+    result = CliRunner().invoke(app, ["-vv", "ping", "--port", "kh4mock://?seed=1"])
+    assert result.exit_code == 0, result.output
+    assert "opened" in result.stderr and "retrying" not in result.stderr
