@@ -15,6 +15,7 @@ from khepera_rhc import compare
 from khepera_rhc.cli import app
 from khepera_rhc.controllers import REGISTRY
 from khepera_rhc.errors import UsageError
+from khepera_rhc.experiments import claims, paper
 from khepera_rhc.params import DEFAULT_ROBOT, robot_preset
 
 PNG = b"\x89PNG\r\n\x1a\n"
@@ -40,21 +41,21 @@ def by_case(records):
 
 
 def test_paper_table_v_is_the_average_of_tables_i_to_iv():
-    paper = compare.paper_results()
-    for controller, printed in compare.PAPER_TABLES["V"]["rows"].items():
-        mean = compare.average(paper, controller)
+    tables = paper.paper_results()
+    for controller, printed in paper.PAPER_TABLES["V"]["rows"].items():
+        mean = paper.average(tables, controller)
         for index, value in zip(INDICES, printed):
             assert mean[index] == pytest.approx(value, abs=0.0011), (controller, index)
 
 
 def test_the_claim_checks_hold_on_the_papers_own_tables():
-    paper = compare.paper_results()
-    assert compare._beats(paper, "rhc", ["rhc-offline"], (1, 2))[0] == "holds"
-    assert compare._beats(paper, "rhc", ["kuhne-mpc", "fl-pd", "klancar-mpc", "rhc-offline"], (2,))[0] == "holds"
-    assert compare._beats(paper, "rhc", ["blazic"], (2,))[0] == "does not hold"
-    assert compare.claim_degrade(paper, compare.DEGRADING)[0] == "holds"
-    assert compare.claim_identical(paper)[0] == "holds"
-    assert compare.claim_blazic(paper)[0] == "holds"
+    tables = paper.paper_results()
+    assert claims.beats(tables, "rhc", ["rhc-offline"], (1, 2))[0] == "holds"
+    assert claims.beats(tables, "rhc", ["kuhne-mpc", "fl-pd", "klancar-mpc", "rhc-offline"], (2,))[0] == "holds"
+    assert claims.beats(tables, "rhc", ["blazic"], (2,))[0] == "does not hold"
+    assert claims.claim_degrade(tables, claims.DEGRADING)[0] == "holds"
+    assert claims.claim_identical(tables)[0] == "holds"
+    assert claims.claim_blazic(tables)[0] == "holds"
 
 
 # ------------------------------------------------------------------------------------------ compare
@@ -78,7 +79,7 @@ def test_rhc_respects_the_limit_and_uses_it(subset):
     for r in records:
         if r["controller"] == "rhc":
             assert r["violations"] == 0
-            assert r["max_abs_cmd"] == robot_preset(compare.PRESET).max_speed  # at the limit, never beyond
+            assert r["max_abs_cmd"] == robot_preset(paper.PRESET).max_speed  # at the limit, never beyond
 
 
 def test_rhc_is_identical_in_both_experiments_and_beats_offline(subset):
@@ -195,7 +196,7 @@ def test_report_cli_prints_indices_and_draws_the_figure(subset, tmp_path):
     result = CliRunner().invoke(app, ["report", str(log), "--plot", str(png)])
     assert result.exit_code == 0, result.output
     assert f"IAE {summary['metrics']['IAE']:.3f}" in result.stdout
-    limit = robot_preset(compare.PRESET).max_speed
+    limit = robot_preset(paper.PRESET).max_speed
     assert f"max |cmd| {limit} of limit {limit}" in result.stdout
     assert "statuses: ok" in result.stdout
     assert png.read_bytes()[:8] == PNG

@@ -1,0 +1,143 @@
+"""The comparison's runs: every (controller, trajectory, experiment) simulated with the paper preset."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from khepera_rhc.errors import RunFailed, UsageError
+from khepera_rhc.experiments.paper import EXPERIMENTS, INDICES, PAPER_ORDER, PRESET, TRAJECTORIES, Case
+
+
+@dataclass
+class RunResult:
+    controller: str
+    trajectory: str
+    experiment: int
+    status: str  # completed | failed | not-available
+    metrics: dict[str, float] | None = None
+    max_abs_cmd: int | None = None
+    violations: int | None = None
+    reason: str | None = None
+    summary: dict[str, Any] = field(default_factory=dict)
+    log: Path | None = None
+    plot: Path | None = None
+    wall_s: float = 0.0
+
+    @property
+    def case(self) -> Case:
+        return (self.controller, self.trajectory, self.experiment)
+
+    def as_json(self, keep_log: bool) -> dict[str, Any]:
+        m = self.metrics or {}
+        s = self.summary
+        return {
+            "controller": self.controller,
+            "trajectory": self.trajectory,
+            "experiment": self.experiment,
+            **{i: m.get(i) for i in INDICES},
+            "max_abs_cmd": self.max_abs_cmd,
+            "violations": self.violations,
+            "status": self.status,
+            "reason": self.reason,
+            "steps": s.get("steps"),
+            "fallbacks": s.get("fallbacks"),
+            "clamps": s.get("clamps"),
+            "limit": (s.get("robot") or {}).get("max_speed"),
+            "solve_ms_median": (s.get("solve_ms") or {}).get("median"),
+            "wall_s": round(self.wall_s, 3),
+            "log": str(self.log) if keep_log and self.log else None,
+            "plot": str(self.plot) if self.plot else None,
+        }
+
+
+def parse_controllers(spec: str | None) -> list[str]:
+    from khepera_rhc.controllers import REGISTRY
+
+    if spec is None:
+        return list(PAPER_ORDER)
+    names = [n.strip() for n in spec.split(",") if n.strip()]
+    if not names:
+        raise UsageError("--controllers needs at least one name, e.g. --controllers rhc,rhc-offline")
+    unknown = [n for n in names if n not in REGISTRY]
+    if unknown:
+        raise UsageError(f"unknown controller(s) {', '.join(unknown)}; choose from: {', '.join(REGISTRY)}")
+    return list(dict.fromkeys(names))
+
+
+def check_available(name: str) -> str | None:
+    """None when the controller can be built with the paper preset, else why not."""
+    from khepera_rhc.controllers import REGISTRY, make_controller
+    from khepera_rhc.params import load_config
+
+    config = load_config(PRESET, None, known_controllers=REGISTRY)
+    try:
+        make_controller(name, config.robot, config.controllers.get(name, {}))
+    except UsageError as exc:
+        return str(exc)
+    except Exception as exc:  # noqa: BLE001 - a module being written may fail in any way on import
+        return f"controller {name!r} cannot be built: {type(exc).__name__}: {exc}"
+    return None
+
+
+def simulate_case(controller: str, trajectory: str, experiment: int, log_path: Path) -> RunResult:
+    from khepera_rhc.run import RunOptions, execute, prepare
+
+    result = RunResult(controller, trajectory, experiment, "failed", log=log_path)
+    tick = time.perf_counter()
+    try:
+        prepared = prepare(
+            RunOptions(trajectory=trajectory, controller=controller, robot=PRESET, experiment=experiment, log=log_path)
+        )
+        summary = execute(prepared)
+    except RunFailed as exc:
+        result.reason = str(exc)
+        from khepera_rhc.plots import summary_beside
+
+        result.summary = summary_beside(log_path) or {}
+    except (KeyboardInterrupt, UsageError):
+        raise
+    except Exception as exc:  # noqa: BLE001 - a competitor's bug must not stop the comparison
+        result.reason = f"{type(exc).__name__}: {exc}"
+    else:
+        result.status = "completed"
+        result.summary = summary.as_dict()
+        result.metrics = dict(summary.metrics)
+        result.max_abs_cmd = summary.max_abs_cmd
+        result.violations = summary.violations
+    result.wall_s = time.perf_counter() - tick
+    return result
+
+
+def run_all(
+    controllers: list[str],
+    log_dir: Path,
+    plots_dir: Path | None,
+    on_start: Callable[[str], None] | None = None,
+    on_done: Callable[[RunResult], None] | None = None,
+) -> list[RunResult]:
+    results: list[RunResult] = []
+    unavailable = {name: check_available(name) for name in controllers}
+    for controller in controllers:
+        for trajectory in TRAJECTORIES:
+            for experiment in EXPERIMENTS:
+                stem = f"{trajectory}-exp{experiment}-{controller}"
+                if on_start:
+                    on_start(f"{trajectory} · exp {experiment} · {controller}")
+                if unavailable[controller]:
+                    result = RunResult(
+                        controller, trajectory, experiment, "not-available", reason=unavailable[controller]
+                    )
+                else:
+                    result = simulate_case(controller, trajectory, experiment, log_dir / f"{stem}.csv")
+                    if plots_dir is not None and result.status == "completed":
+                        from khepera_rhc.plots import draw_log
+
+                        result.plot = draw_log(log_dir / f"{stem}.csv", plots_dir / f"{stem}.png")
+                results.append(result)
+                if on_done:
+                    on_done(result)
+    return results
