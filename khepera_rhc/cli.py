@@ -1,7 +1,7 @@
 """`khepera-rhc`: track, simulate, compare, report, bench, ping.
 
 Heavy modules (cvxpy, matplotlib, the controllers) are imported inside the commands, so `--help`,
-`ping` and `report` start fast. Exit codes (interface.md): 0 done, 1 run failed, 2 bad usage or input,
+`ping` and `report` start fast. Exit codes (docs/interface.md): 0 done, 1 run failed, 2 bad usage or input,
 130 interrupted.
 """
 
@@ -135,7 +135,7 @@ MaxSpeedOpt = Annotated[
     int | None,
     typer.Option(
         help=f"wheel speed limit in speed units (1 to {FIRMWARE_MAX_SPEED}); "
-        f"default: the config's [robot] max_speed, else {DEFAULT_ROBOT.max_speed}"
+        f"default: the config's \\[robot] max_speed, else {DEFAULT_ROBOT.max_speed}"
     ),
 ]
 LogOpt = Annotated[

@@ -44,7 +44,7 @@ class ReferenceWindow:
 
 
 def unicycle_reference(velocity: Array, acceleration: Array, previous_heading: float) -> tuple[Array, Array, Array]:
-    """v_r, omega_r and an unwrapped theta_r continuing from previous_heading (method.md, section 6)."""
+    """v_r, omega_r and an unwrapped theta_r continuing from previous_heading (docs/method.md, section 6)."""
     vx, vy = velocity[:, 0], velocity[:, 1]
     ax, ay = acceleration[:, 0], acceleration[:, 1]
     speed_sq = vx**2 + vy**2

@@ -1,4 +1,4 @@
-"""The ideal in-process robot of `simulate` (interface.md): integer speed-unit commands held constant,
+"""The ideal in-process robot of `simulate` (docs/interface.md): integer speed-unit commands held constant,
 exact unicycle arcs, int32 encoder counts. It offers the device methods the loop uses."""
 
 from __future__ import annotations

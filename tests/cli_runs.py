@@ -1,7 +1,7 @@
 """Helpers for the end-to-end tests: run the installed commands in subprocesses and read what a run
 left on disk (the CSV log, its JSON summary, the mock robot's request log).
 
-Expectations come from interface.md (columns, exit codes, summary keys) and from the mock's own log
+Expectations come from docs/interface.md (columns, exit codes, summary keys) and from the mock's own log
 (the robot's side of the wire), never from the loop's internals.
 """
 

@@ -1,6 +1,6 @@
 """The mock robot as a client sees it: raw bytes through a real pseudo-terminal (or TCP), no driver.
 
-Expectations come from kh4server's documented behaviour (khepera-iv.md) and from closed-form
+Expectations come from kh4server's documented behaviour (firmware_protocol.md) and from closed-form
 kinematics with the preset geometry, never from the mock's own code.
 """
 

@@ -62,7 +62,7 @@ def test_rhombus_vertices_match_the_paper():
 
 def test_offline_solution_is_admissible():
     gain = OFFLINE.gain
-    # Sign check of method.md: Y Q^-1 negative definite, so -Y Q^-1 xi points at the reference.
+    # Sign check of docs/method.md (section 5): Y Q^-1 negative definite, so -Y Q^-1 xi points at the reference.
     assert np.all(np.linalg.eigvals((gain + gain.T) / 2) < 0)
     assert np.min(np.linalg.eigvalsh(OFFLINE.Q)) >= PARAMS.vision_radius**2 * (1 - TOL)
     # Closed loop xi+ = (I + Ts K0) xi contracts.

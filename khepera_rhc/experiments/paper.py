@@ -24,7 +24,7 @@ PAPER_TAG = {
     "rhc-offline": "[31]",
 }
 
-# The paper's Tables I-V (real Khepera IV; method.md section 6): IAE, ISE, ITAE, ITSE per controller.
+# The paper's Tables I-V (real Khepera IV; docs/method.md section 6): IAE, ISE, ITAE, ITSE per controller.
 # Table V is the paper's own average of Tables I-IV, as printed.
 PAPER_TABLES: dict[str, dict[str, Any]] = {
     "I": {
