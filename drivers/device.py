@@ -187,9 +187,10 @@ class Khepera4:
         # The server sometimes ignores the first request after the port opens: send a harmless one
         # and drop whatever comes back (a reply, garbage or nothing), so the next request is clean.
         request = protocol.encode_version()
+        sent_at = self.clock.monotonic()
         self._write(request)
         try:
-            line = self._read_line(self.clock.monotonic() + self.timeout, "B")
+            line = self._read_line(sent_at + self.timeout, "B", sent_at)
         except ReplyError as exc:
             log.debug("%s: first request not answered (%s); going on", self.name, exc)
         else:
@@ -210,19 +211,20 @@ class Khepera4:
             raise LinkError(self.name, f"link lost: {exc}", hint) from exc
 
     def _discard_input(self) -> None:
-        if log.isEnabledFor(logging.DEBUG):
-            waiting = self._io(lambda: self._port.in_waiting)
-            if waiting:
-                log.debug("%s: discarding %d bytes of stale input", self.name, waiting)
+        waiting = self._io(lambda: self._port.in_waiting)
+        if waiting:
+            self._answered = True  # late, but something is there: the server does answer
+            log.debug("%s: discarding %d bytes of stale input", self.name, waiting)
         self._io(self._port.reset_input_buffer)
 
     def _write(self, line: bytes) -> None:
         self.stats.requests += 1
         self._io(lambda: self._port.write(line))
 
-    def _read_line(self, until: float, letter: str) -> bytes:
-        """Bytes up to and including the first `\\n`, or a ReplyError once `until` has passed."""
-        started = self.clock.monotonic()
+    def _read_line(self, until: float, letter: str, started: float) -> bytes:
+        """Bytes up to and including the first `\\n`, or a ReplyError once `until` has passed.
+
+        `started`: when the request was written, for the timeout's message."""
         line = bytearray()
         while b"\n" not in line:
             if len(line) > MAX_REPLY:
@@ -238,8 +240,9 @@ class Khepera4:
 
     def _exchange(self, request: bytes, letter: str, until: float) -> Reply:
         self._discard_input()  # a late reply to an earlier request must not be read as this one's
+        sent_at = self.clock.monotonic()
         self._write(request)
-        line = self._read_line(until, letter)
+        line = self._read_line(until, letter, sent_at)
         self._check_echo(request, line)
         return protocol.parse_reply(line, letter)
 

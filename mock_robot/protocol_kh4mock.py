@@ -24,7 +24,7 @@ import time
 import urllib.parse
 from typing import IO, Any, NoReturn
 
-from serial.serialutil import PortNotOpenError, SerialBase, SerialException, to_bytes
+from serial.serialutil import PortNotOpenError, SerialBase, SerialException
 
 from mock_robot import cli
 from mock_robot.faults import Faults
@@ -163,11 +163,11 @@ class Serial(SerialBase):
     def open(self) -> None:
         if self.is_open:
             raise SerialException("Port is already open.")
-        if self._port is None:
+        if self.port is None:
             raise SerialException("Port must be configured before it can be used.")
-        parts = urllib.parse.urlsplit(str(self._port))
+        parts = urllib.parse.urlsplit(str(self.port))
         if parts.scheme != SCHEME:
-            raise SerialException(f"expected {SCHEME}://?OPTIONS, got {self._port!r}")
+            raise SerialException(f"expected {SCHEME}://?OPTIONS, got {self.port!r}")
         try:
             self._session, self.clock, self._log = build_session(parts.query)
         except OSError as exc:
@@ -193,8 +193,9 @@ class Serial(SerialBase):
     def read(self, size: int = 1) -> bytes:
         """Up to `size` bytes; waits (on the port's clock) up to the timeout for the first of them."""
         self._check()
-        if not self._received and self._timeout != 0:
-            until = None if self._timeout is None else self.clock.monotonic() + self._timeout
+        timeout = self.timeout
+        if not self._received and timeout != 0:
+            until = None if timeout is None else self.clock.monotonic() + timeout
             drop_at = self._drop_time()
             wake = until if drop_at is None else drop_at if until is None else min(until, drop_at)
             if wake is None:
@@ -207,7 +208,7 @@ class Serial(SerialBase):
 
     def write(self, data: Any) -> int:
         self._check()
-        payload = to_bytes(data)
+        payload = bytes(data)
         assert self._session is not None
         if not self._session.feed(_Wire(self._received), payload):
             self._hang_up()  # a drop fault: the device closes as the request arrives

@@ -187,6 +187,14 @@ def test_a_server_that_never_answers_says_to_restart_kh4server(kh4mock: Open) ->
     assert "no reply to B" in text and "restart kh4server on the robot" in text
 
 
+def test_replies_that_come_too_late_are_no_hang_up(kh4mock: Open) -> None:
+    device = kh4mock(latency=400)  # the server answers, after the 0.3 s timeout
+    with pytest.raises(ReplyTimeout) as info:
+        device.version(retries=1)
+    assert "no reply to B: within 0.30 s" in str(info.value)
+    assert "restart kh4server" not in str(info.value)
+
+
 def test_drop_after_requests_is_a_link_error(kh4mock: Open) -> None:
     device = kh4mock(drop_after_requests=2)
     device.version()
