@@ -54,9 +54,22 @@ def _add_fault_options(f: argparse._ActionsContainer) -> None:
     f.add_argument("--garble", type=float, default=0.0, metavar="P", help="probability a reply is garbled")
     f.add_argument("--truncate", type=float, default=0.0, metavar="P", help="probability a reply is cut short")
     f.add_argument("--error-rate", type=float, default=0.0, metavar="P", help="probability of a $ reply")
-    f.add_argument("--latency", dest="latency_ms", type=float, default=0.0, metavar="MS", help="fixed reply delay")
     f.add_argument(
-        "--jitter", dest="jitter_ms", type=float, default=0.0, metavar="MS", help="plus a uniform random delay up to MS"
+        "--latency",
+        dest="latency_ms",
+        type=float,
+        default=0.0,
+        metavar="MS",
+        help="one-way link delay EACH way: a request acts (and samples the encoders) MS after it is written, "
+        "its reply reaches the PC MS later",
+    )
+    f.add_argument(
+        "--jitter",
+        dest="jitter_ms",
+        type=float,
+        default=0.0,
+        metavar="MS",
+        help="plus a uniform random 0..MS, drawn per direction (seeded)",
     )
     f.add_argument("--ignore-first", action="store_true", help="ignore the first request (the real quirk)")
     f.add_argument("--motor-lag", type=float, default=0.0, metavar="TAU", help="wheel speed lag time constant, s")
@@ -66,6 +79,28 @@ def _add_fault_options(f: argparse._ActionsContainer) -> None:
         default=0.0,
         metavar="FRACTION",
         help="encoders over-report ground travel by this fraction",
+    )
+    f.add_argument(
+        "--wheel-distance",
+        type=float,
+        metavar="M",
+        help="the robot's TRUE axle length, m (the controller keeps its own): rehearse a badly calibrated robot",
+    )
+    f.add_argument("--wheel-radius", type=float, metavar="M", help="the robot's TRUE wheel radius, m (default 0.021)")
+    f.add_argument(
+        "--raw-tty",
+        action="store_true",
+        help="the robot's port with raw input flags (as rfcomm -r gives): a lone \\r ends no line",
+    )
+    f.add_argument(
+        "--hangup",
+        action="store_true",
+        help="as kh4server: once the link is hung up (the client closes the port) nothing is answered again",
+    )
+    f.add_argument(
+        "--no-server",
+        action="store_true",
+        help="kh4server not running: the robot's tty only echoes what it receives",
     )
 
 
@@ -136,6 +171,12 @@ def _exit_with_parent() -> None:
         os.kill(os.getpid(), signal.SIGTERM)
 
 
+def build_robot(args: argparse.Namespace, config: FaultConfig, start: float) -> WheelRobot:
+    """The robot the options describe: the preset's geometry with the true distance/radius given."""
+    geometry = GEOMETRIES[args.robot].with_true(config.wheel_distance, config.wheel_radius)
+    return WheelRobot(geometry, args.start, start, config.motor_lag, config.slip, args.encoders)
+
+
 def _ready(target: str) -> None:
     print(f"READY {target}", flush=True)
 
@@ -154,15 +195,13 @@ def main(argv: Sequence[str] | None = None) -> None:
     stopper = Stopper()  # before READY: a SIGTERM right after it must still end us cleanly
     _exit_with_parent()
     start = time.monotonic()
-    robot = WheelRobot(
-        GEOMETRIES[args.robot], args.start, start, faults_config.motor_lag, faults_config.slip, args.encoders
-    )
+    robot = build_robot(args, faults_config, start)
     with contextlib.ExitStack() as stack:
         try:
             stream = stack.enter_context(open(args.log, "w", encoding="utf-8")) if args.log else None
         except OSError as exc:
             parser.error(f"--log {args.log}: cannot write: {exc.strerror or exc}")
-        session = Session(Kh4Server(robot), Faults(faults_config, start), RequestLog(stream, start), bytearray())
+        session = Session(Kh4Server(robot), Faults(faults_config, start), RequestLog(stream, start))
         try:
             if args.tcp:
                 listener = stack.enter_context(socket.create_server(args.tcp, reuse_port=False))
@@ -170,7 +209,7 @@ def main(argv: Sequence[str] | None = None) -> None:
                 _ready(f"socket://{host}:{port}")
                 serve_tcp(listener, session, stopper)
             else:
-                channel = PtyChannel(args.link)
+                channel = PtyChannel(args.link, hold_slave=not faults_config.hangup)
                 stack.callback(channel.close)
                 _ready(channel.path)
                 serve_pty(channel, session, stopper)

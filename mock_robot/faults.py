@@ -2,8 +2,10 @@
 
 All link faults are decided here, per request, from seeded random streams: with the same `seed`, the
 same options and the same requests, a run misbehaves the same way. Each fault draws from its own stream,
-so switching one fault on does not change when another strikes. The physical faults (motor lag, slip)
-are parameters of the kinematics; they are parsed with the rest here.
+so switching one fault on does not change when another strikes. The link delay is one-way EACH way:
+`latency_ms` plus a uniform random extra up to `jitter_ms`, drawn per direction. The physical faults
+(motor lag, slip, a true geometry unlike the nominal one) are parameters of the kinematics; they are
+parsed with the rest here, and so are the server behaviours (raw tty, hang-up, no server).
 """
 
 from __future__ import annotations
@@ -25,11 +27,16 @@ class FaultConfig:
     garble: float = 0.0  # probability that a reply is garbled
     truncate: float = 0.0  # probability that a reply is cut short, without its end of line
     error_rate: float = 0.0  # probability that a request is answered `$` (and not executed)
-    latency_ms: float = 0.0  # fixed reply delay
-    jitter_ms: float = 0.0  # plus a uniform random delay in [0, jitter]
+    latency_ms: float = 0.0  # one-way link delay, each way: PC -> robot and robot -> PC
+    jitter_ms: float = 0.0  # plus a uniform random delay in [0, jitter], drawn per direction
     ignore_first: bool = False  # the first request of a connection gets no reply (the real quirk)
     motor_lag: float = 0.0  # s: first-order lag of wheel speed to command
     slip: float = 0.0  # encoders over-report ground travel by this fraction
+    wheel_distance: float | None = None  # m: the TRUE axle length, if not the preset's
+    wheel_radius: float | None = None  # m: the TRUE wheel radius, if not the preset's
+    raw_tty: bool = False  # the robot's port with raw input flags (rfcomm -r): a lone \r ends no line
+    hangup: bool = False  # once the link is hung up the server never answers again (kh4server's way)
+    no_server: bool = False  # kh4server is not running: the robot's tty echoes what it receives
 
     def validate(self) -> None:
         for name in ("garble", "truncate", "error_rate"):
@@ -39,6 +46,10 @@ class FaultConfig:
             value = getattr(self, name)
             if value is not None and value < 0:
                 raise ValueError(f"--{name.removesuffix('_ms').replace('_', '-')} must be >= 0")
+        for name, top in (("wheel_distance", 1.0), ("wheel_radius", 0.5)):
+            value = getattr(self, name)
+            if value is not None and not 0 < value <= top:
+                raise ValueError(f"--{name.replace('_', '-')} is in metres, in (0, {top:g}]; got {value:g}")
         for name in ("drop_after_requests", "stall_after_requests"):
             value = getattr(self, name)
             if value is not None and value < 0:
@@ -52,7 +63,6 @@ class Plan:
     execute: bool = True  # the robot acts on it
     answer: bool = True  # a reply is written
     error: bool = False  # the reply is `$`
-    delay: float = 0.0  # s before the reply
     drop: bool = False  # close the device after this request
     fault: str | None = None  # name of the fault, for the log
 
@@ -67,7 +77,8 @@ class Faults:
         self.dropped = False
         self._fresh_connection = True
         self._streams = {
-            name: random.Random(f"{config.seed}:{name}") for name in ("error", "garble", "truncate", "jitter")
+            name: random.Random(f"{config.seed}:{name}")
+            for name in ("error", "garble", "truncate", "jitter-up", "jitter-down")
         }
 
     def _chance(self, name: str, probability: float) -> bool:
@@ -88,7 +99,6 @@ class Faults:
         self.requests += 1
         first, self._fresh_connection = self._fresh_connection, False
         error = self._chance("error", c.error_rate)
-        delay = (c.latency_ms + self._streams["jitter"].uniform(0.0, c.jitter_ms)) / 1000.0
         # The drop strikes when request N+1 arrives: closing right after reply N would hang up the
         # pty before the client read that reply (a hangup flushes the slave's input).
         if c.drop_after_requests is not None and self.requests > c.drop_after_requests:
@@ -98,8 +108,15 @@ class Faults:
         if c.ignore_first and first:
             return Plan(execute=False, answer=False, fault="ignore-first")
         if error:
-            return Plan(execute=False, error=True, delay=delay, fault="error")
-        return Plan(delay=delay)
+            return Plan(execute=False, error=True, fault="error")
+        return Plan()
+
+    def link_delay(self, direction: str) -> float:
+        """s: one crossing of the link, `up` (PC to robot) or `down` (robot to PC)."""
+        extra = (
+            self._streams[f"jitter-{direction}"].uniform(0.0, self.config.jitter_ms) if self.config.jitter_ms else 0.0
+        )
+        return (self.config.latency_ms + extra) / 1000.0
 
     def corrupt(self, reply: bytes) -> tuple[bytes, str | None]:
         """The reply as it reaches the client, and the fault's name if it was damaged."""

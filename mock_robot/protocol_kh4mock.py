@@ -29,7 +29,6 @@ from serial.serialutil import PortNotOpenError, SerialBase, SerialException, to_
 from mock_robot import cli
 from mock_robot.faults import Faults
 from mock_robot.kh4server import Kh4Server
-from mock_robot.kinematics import GEOMETRIES, WheelRobot
 from mock_robot.serve import Channel, RequestLog, Session
 
 SCHEME = "kh4mock"
@@ -134,7 +133,7 @@ def build_session(query: str) -> tuple[Session, Clock, IO[str] | None]:
     config.validate()
     clock: Clock = VirtualClock() if own.get("clock") == "virtual" else WallClock()
     start = clock.monotonic()
-    robot = WheelRobot(GEOMETRIES[args.robot], args.start, start, config.motor_lag, config.slip, args.encoders)
+    robot = cli.build_robot(args, config, start)
     stream = open(own["log"], "w", encoding="utf-8") if own.get("log") else None  # noqa: SIM115 - the port owns it
     session = Session(
         Kh4Server(robot),

@@ -1,9 +1,18 @@
-"""The mock robot's serving loop: a pseudo-terminal or a TCP socket, line framing, faults, the log.
+"""The mock robot's serving loop: the link, the robot's tty, the server, faults, the log.
 
-The real server's port is in canonical mode: a request reaches it only when its `\\n` arrives, and
-before each reply it discards everything still waiting in its input (tcflush). The pty here is raw
-(no echo, no translation), so both are emulated in user space: bytes are buffered until a `\\n`, and
-the buffer and the device's pending input are dropped before every reply.
+`Session` is the whole robot side as a pure function of time: `receive(data, now)` takes the bytes
+the PC wrote at `now`, `advance(now)` returns the bytes that have reached the PC by `now`, and `due()`
+says when something next happens. The pty and TCP loops below, and the in-process `kh4mock://` port
+(protocol_kh4mock.py), are transports around it. What happens in between, as on the real robot:
+
+1. the link delays the bytes (one way, `--latency` plus jitter); the request takes effect, and the
+   encoders are sampled, when it ARRIVES;
+2. the robot's tty (canonical mode, kernel default input flags: ICRNL turns a `\\r` into a `\\n`, so
+   a lone `\\r` ends a line; `--raw-tty` as `rfcomm -r` leaves it an ordinary character) delivers
+   whole lines, and kh4server's readLine takes bytes from them up to a `\\r` or `\\n` (an empty
+   line: nothing answered, the next line is served);
+3. before each reply the server discards all the input waiting in its tty (tcflush), not what is
+   still in flight on the link; the reply crosses the link back (the same delay, drawn anew).
 """
 
 from __future__ import annotations
@@ -16,13 +25,14 @@ import socket
 import time
 import tty
 from abc import ABC, abstractmethod
+from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO
 
 from mock_robot.faults import Faults
-from mock_robot.kh4server import ERROR, Kh4Server, request_text
+from mock_robot.kh4server import ERROR, MAX_LINE, Kh4Server
 
 READ_CHUNK = 4096
 
@@ -43,20 +53,35 @@ class Channel(ABC):
     @abstractmethod
     def close(self) -> None: ...
 
-    def discard_input(self) -> None:
-        while self.read():
-            pass
+    def read_waiting(self) -> bytes | None:
+        """Everything waiting now; None if nothing after all, b"" if the client went away."""
+        data = self.read()
+        if not data:
+            return data
+        chunks = [data]
+        while more := self.read():
+            chunks.append(more)
+        return b"".join(chunks)
 
 
 class PtyChannel(Channel):
-    """The master side of a raw pseudo-terminal; clients open the slave (`path`)."""
+    """The master side of a raw pseudo-terminal; clients open the slave (`path`).
 
-    def __init__(self, link: Path | None = None) -> None:
-        self.master, self._slave = os.openpty()
-        tty.setraw(self._slave)  # no echo of requests back to us, no \r\n translation
+    The robot's tty itself (line framing, ICRNL, the echo) is emulated by the Session: this pty is
+    raw so that the client's bytes reach it untouched.
+    """
+
+    def __init__(self, link: Path | None = None, hold_slave: bool = True) -> None:
+        self.master, slave = os.openpty()
+        tty.setraw(slave)  # no echo of requests back to us, no \r\n translation
         os.set_blocking(self.master, False)  # a client that never reads must not hang us
-        # Keeping our own slave fd open means a client closing it is no hangup for the master.
-        self.path = os.ttyname(self._slave)
+        self.path = os.ttyname(slave)
+        # Holding our own slave fd, a client closing it is no hangup for the master; without it (to
+        # see hang-ups), the master reads EIO whenever no client has the port open.
+        self._slave: int | None = slave
+        if not hold_slave:
+            os.close(slave)
+            self._slave = None
         self.link = link
         self._closed = False
         if link is not None:
@@ -70,8 +95,10 @@ class PtyChannel(Channel):
     def read(self) -> bytes | None:
         try:
             return os.read(self.master, READ_CHUNK)
-        except OSError:  # EAGAIN; EIO would mean no slave open, which our own slave fd prevents
+        except BlockingIOError:
             return None
+        except OSError:  # EIO: no client holds the slave open (only possible without hold_slave)
+            return b""
 
     def write(self, data: bytes) -> None:
         try:
@@ -85,6 +112,8 @@ class PtyChannel(Channel):
             return
         self._closed = True
         for fd in (self.master, self._slave):
+            if fd is None:
+                continue
             try:
                 os.close(fd)
             except OSError:
@@ -121,20 +150,36 @@ class TcpChannel(Channel):
 
 
 class RequestLog:
-    """One JSON object per request, flushed per line: {"t", "rx", "tx", "pose"[, "fault"]}."""
+    """One JSON object per request, flushed per line.
+
+    {"t": when the request took effect on the robot, "rx", "tx", "pose": the true pose at t,
+     "t_write": when the PC wrote it, "t_reply": when its reply reaches the PC (null: none)[, "fault"]};
+    times in s since the mock's start.
+    """
 
     def __init__(self, stream: IO[str] | None, start: float) -> None:
         self.stream = stream
         self.start = start
 
-    def write(self, now: float, rx: bytes, tx: bytes | None, pose: list[float], fault: str | None) -> None:
+    def write(
+        self,
+        now: float,
+        rx: bytes,
+        tx: bytes | None,
+        pose: list[float],
+        fault: str | None,
+        written: float | None = None,
+        replied: float | None = None,
+    ) -> None:
         if self.stream is None:
             return
-        entry = {
+        entry: dict[str, object] = {
             "t": round(now - self.start, 9),
             "rx": rx.decode("latin-1"),
             "tx": None if tx is None else tx.removesuffix(b"\r\n").decode("latin-1"),
             "pose": [round(v, 9) for v in pose],
+            "t_write": round((now if written is None else written) - self.start, 9),
+            "t_reply": None if replied is None else round(replied - self.start, 9),
         }
         if fault:
             entry["fault"] = fault
@@ -142,34 +187,144 @@ class RequestLog:
         self.stream.flush()
 
 
+class RobotTty:
+    """The robot-side port's input in canonical mode: a line is readable once its end has arrived."""
+
+    def __init__(self, icrnl: bool = True) -> None:
+        self.icrnl = icrnl
+        self.readable = bytearray()  # delivered lines, what readLine can take
+        self.editing = bytearray()  # the line still being received
+
+    def receive(self, data: bytes) -> None:
+        for byte in data:
+            if self.icrnl and byte == 13:
+                byte = 10
+            self.editing.append(byte)
+            if byte == 10:
+                self.readable += self.editing
+                self.editing.clear()
+
+    def read_line(self) -> bytes | None:
+        """kh4server's readLine: up to 82 bytes, ending at `\\r` or `\\n` (consumed, not kept); None: no line."""
+        if not self.readable:
+            return None
+        line = bytearray()
+        while self.readable and len(line) < MAX_LINE:
+            byte = self.readable.pop(0)
+            if byte in (10, 13):
+                break
+            line.append(byte)
+        return bytes(line)
+
+    def flush(self) -> None:
+        """tcflush(TCIFLUSH)."""
+        self.readable.clear()
+        self.editing.clear()
+
+
+def tty_echo(data: bytes, icrnl: bool = True) -> bytes:
+    """What a default tty with no program reading it sends back: its echo (ICRNL in, ONLCR out)."""
+    out = bytearray()
+    for byte in data:
+        if icrnl and byte == 13:
+            byte = 10
+        out += b"\r\n" if byte == 10 else bytes([byte])
+    return bytes(out)
+
+
 @dataclass
 class Session:
-    """The request pipeline: framing, faults, the command interpreter, the log."""
+    """The robot side of the link: delays, the robot's tty, faults, the command interpreter, the log."""
 
     server: Kh4Server
     faults: Faults
     log: RequestLog
-    pending: bytearray
+    pending: bytearray = field(default_factory=bytearray)  # unused, kept for callers that pass one
     # The mock's time. Wall time for the pty and TCP mock; kh4mock:// (protocol_kh4mock.py) hands in
     # a virtual clock whose sleep jumps ahead, so fault and loop tests run without real-time waits.
     clock: Callable[[], float] = time.monotonic
     sleep: Callable[[float], None] = time.sleep
+    close_requested: bool = False  # a drop fault struck: the transport must close the device
+    dead: bool = False  # hung up with --hangup: the server reads nothing, ever again
+    _uplink: deque[tuple[float, float, bytes]] = field(default_factory=deque)  # (arrival, written, bytes)
+    _downlink: deque[tuple[float, bytes]] = field(default_factory=deque)  # (reaches the PC, bytes)
+    _tty: RobotTty | None = None
+
+    @property
+    def tty(self) -> RobotTty:
+        if self._tty is None:
+            self._tty = RobotTty(icrnl=not self.faults.config.raw_tty)
+        return self._tty
+
+    # --- the seam: bytes in at a time, bytes out by a time ------------------------------------------
+
+    def receive(self, data: bytes, now: float) -> None:
+        """The PC wrote `data` at `now`: it reaches the robot one link delay later (never overtaking)."""
+        if not data:
+            return
+        last = self._uplink[-1][0] if self._uplink else now
+        self._uplink.append((max(now + self.faults.link_delay("up"), last), now, data))
+
+    def due(self) -> float | None:
+        """When the next byte reaches the robot or the PC (None: nothing in flight)."""
+        times = [q[0][0] for q in (self._uplink, self._downlink) if q]
+        return min(times) if times else None
+
+    def advance(self, now: float) -> bytes:
+        """Let everything due by `now` happen, in time order; the bytes that reached the PC meanwhile."""
+        out = bytearray()
+        while True:
+            up = self._uplink[0][0] if self._uplink else None
+            down = self._downlink[0][0] if self._downlink else None
+            if down is not None and down <= now and (up is None or down <= up):
+                out += self._downlink.popleft()[1]
+            elif up is not None and up <= now and not self.close_requested:
+                arrival, written, data = self._uplink.popleft()
+                self._arrive(arrival, written, data)
+            else:
+                return bytes(out)
+
+    def hang_up(self) -> None:
+        """The link was closed (the PC closed its port; Bluetooth dropped): what was in flight is lost."""
+        self._uplink.clear()
+        self._downlink.clear()
+        self.tty.flush()
+        self.faults.new_connection()
+        if self.faults.config.hangup:
+            self.dead = True  # kh4server's read returns 0 forever: it never serves the port again
 
     def feed(self, channel: Channel, data: bytes) -> bool:
-        """Handle what arrived; False if the device must now close (a drop fault)."""
-        self.pending += data
-        while b"\n" in self.pending:
-            line, _, rest = bytes(self.pending).partition(b"\n")
-            self.pending = bytearray(rest)
-            request = request_text(line)
-            if not request:
-                continue  # the server's line reader returns 0 and nothing is answered
-            if not self._serve(channel, request):
-                return False
-        return True
+        """Blocking form for a transport that answers within its write: receive `data` now, wait (on
+        the session's clock) until nothing is in flight, writing what reaches the PC to `channel`.
+        False if the device must now close (a drop fault)."""
+        self.receive(data, self.clock())
+        while (due := self.due()) is not None and not self.close_requested:
+            self.sleep(max(0.0, due - self.clock()))
+            out = self.advance(max(due, self.clock()))
+            if out:
+                channel.write(out)
+        return not self.close_requested
 
-    def _serve(self, channel: Channel, request: bytes) -> bool:
-        now = self.clock()
+    # --- the robot ----------------------------------------------------------------------------------
+
+    def _send(self, now: float, data: bytes) -> float:
+        last = self._downlink[-1][0] if self._downlink else now
+        at = max(now + self.faults.link_delay("down"), last)
+        self._downlink.append((at, data))
+        return at
+
+    def _arrive(self, now: float, written: float, data: bytes) -> None:
+        if self.dead:
+            return
+        if self.faults.config.no_server:
+            self._send(now, tty_echo(data, icrnl=not self.faults.config.raw_tty))
+            return
+        self.tty.receive(data)
+        while not self.close_requested and (line := self.tty.read_line()) is not None:
+            if line:  # an empty line: readLine returns 0, nothing is answered
+                self._serve(now, written, line)
+
+    def _serve(self, now: float, written: float, request: bytes) -> None:
         plan = self.faults.plan()
         if plan.error:
             reply: bytes | None = ERROR
@@ -177,18 +332,16 @@ class Session:
             reply = self.server.handle(request, now) if plan.execute else None
         robot = self.server.robot
         robot.advance(now)  # the true pose at the request, answered or not
+        if plan.drop:
+            self.close_requested = True
         if not plan.answer or reply is None:
-            self.log.write(now, request, None, list(robot.pose), plan.fault)
-            return not plan.drop
-        if plan.delay > 0:
-            self.sleep(plan.delay)
+            self.log.write(now, request, None, list(robot.pose), plan.fault, written)
+            return
         sent, damage = self.faults.corrupt(reply)
-        # Logged before the reply goes out: a client holding the reply finds its entry in the log.
-        self.log.write(now, request, sent, list(robot.pose), plan.fault or damage)
-        channel.discard_input()  # tcflush(TCIFLUSH) before every reply
-        self.pending.clear()
-        channel.write(sent)
-        return not plan.drop
+        self.tty.flush()  # tcflush(TCIFLUSH) before every reply
+        replied = self._send(now, sent)
+        # Logged as the reply leaves: a client holding the reply finds its entry in the log.
+        self.log.write(now, request, sent, list(robot.pose), plan.fault or damage, written, replied)
 
 
 class Stopper:
@@ -222,22 +375,41 @@ def _drop(channel: Channel, session: Session) -> None:
     session.faults.dropped = True
 
 
+def _earliest(*times: float | None) -> float | None:
+    known = [t for t in times if t is not None]
+    return min(known) if known else None
+
+
+HUNG_UP_POLL = 0.02  # s: how often a pty that no client holds open is looked at (it always polls readable)
+
+
 def serve_pty(channel: PtyChannel, session: Session, stopper: Stopper) -> None:
     """Serve until stopped. After a drop the pty is gone for good; the process waits for its signal."""
     is_open = True
+    connected = False  # a client wrote since the port was last hung up (seen only if the slave is not held)
     while not stopper.stopped:
         drop_at = session.faults.drop_time()
-        ready = _wait([channel.master] if is_open else [], drop_at, stopper)
+        ready = _wait([channel.master] if is_open else [], _earliest(drop_at, session.due()), stopper)
         if is_open and drop_at is not None and time.monotonic() >= drop_at:
             _drop(channel, session)
             is_open = False
-        elif ready:
-            data = channel.read()
-            if data is None:
-                time.sleep(0.01)  # readable but nothing to read: do not spin
-            elif data and not session.feed(channel, data):
-                _drop(channel, session)
-                is_open = False
+            continue
+        if is_open and ready:
+            data = channel.read_waiting()
+            if data == b"":  # no client holds the port open: hung up
+                if connected:
+                    session.hang_up()
+                    connected = False
+                time.sleep(HUNG_UP_POLL)
+            elif data:
+                connected = True
+                session.receive(data, time.monotonic())
+        out = session.advance(time.monotonic())
+        if is_open and out:
+            channel.write(out)
+        if is_open and session.close_requested:
+            _drop(channel, session)
+            is_open = False
 
 
 def serve_tcp(listener: socket.socket, session: Session, stopper: Stopper) -> None:
@@ -245,21 +417,32 @@ def serve_tcp(listener: socket.socket, session: Session, stopper: Stopper) -> No
     client: TcpChannel | None = None
     while not stopper.stopped:
         drop_at = session.faults.drop_time() if client else None
-        ready = _wait([client.fileno() if client else listener.fileno()], drop_at, stopper)
+        wake = _earliest(drop_at, session.due() if client else None)
+        ready = _wait([client.fileno() if client else listener.fileno()], wake, stopper)
         if client is not None and drop_at is not None and time.monotonic() >= drop_at:
             _drop(client, session)
             client = None
-        elif client is None and ready:
+            continue
+        if client is None and ready:
             client = TcpChannel(listener.accept()[0])
-            session.pending.clear()
-            session.faults.new_connection()
-        elif client is not None and ready:
-            data = client.read()
+            session.close_requested = False
+            continue
+        if client is not None and ready:
+            data = client.read_waiting()
             if data == b"":
                 client.close()
                 client = None
-            elif data and not session.feed(client, data):
+                session.hang_up()
+                continue
+            if data:
+                session.receive(data, time.monotonic())
+        if client is not None:
+            out = session.advance(time.monotonic())
+            if out:
+                client.write(out)
+            if session.close_requested:
                 _drop(client, session)
                 client = None
+                session.hang_up()
     if client is not None:
         client.close()

@@ -241,17 +241,20 @@ def test_retries_ride_through_random_faults(tmp_path: Path) -> None:
 
 
 def test_late_replies_are_not_taken_for_the_next_request(tmp_path: Path) -> None:
-    # Replies take 0.4 s, the driver waits 0.3 s: each reply lands during the next request, whose
-    # own line the server discarded before writing that late reply.
-    with faulty(tmp_path, "--latency", "400") as port:
-        device = Khepera4.open(port, timeout=0.3)
-        with pytest.raises(UnexpectedReply, match="got 'b'"):  # the connect request's late reply
+    # 200 ms each way (a 0.4 s round trip), the driver waits 0.25 s after connecting: each late reply
+    # lands during a later request, which still reaches the robot (the server discards only the input
+    # that has arrived when it replies).
+    with faulty(tmp_path, "--latency", "200") as port:
+        device = Khepera4.open(port, timeout=0.3)  # B at 0 s, its reply due at 0.4 s: missed
+        device.timeout = 0.25
+        with pytest.raises(UnexpectedReply, match="got 'b'"):  # R at 0.3 s meets B's reply at 0.4 s
             device.read_encoders()
-        with pytest.raises(ReplyTimeout):  # R was discarded; E is answered too late
+        with pytest.raises(ReplyTimeout):  # E at 0.4 s: R's reply is due at 0.7 s, past 0.65 s
             device.read_speeds()
-        with pytest.raises(UnexpectedReply, match="got 'e'"):
-            device.read_encoders()
+        with pytest.raises(UnexpectedReply, match="got 'r'"):  # E again at 0.65 s meets R's reply at 0.7 s
+            device.read_speeds()
         device.close(stop=False)
+    assert [e["rx"] for e in log_entries(tmp_path / "mock.jsonl")][:3] == ["B", "R", "E"]  # all served
 
 
 def test_latency_within_the_timeout_is_fine(tmp_path: Path) -> None:

@@ -7,6 +7,7 @@ kinematics with the preset geometry, never from the mock's own code.
 from __future__ import annotations
 
 import contextlib
+import io
 import json
 import math
 import os
@@ -23,7 +24,10 @@ import serial
 
 from khepera_rhc.link import mock_process
 from khepera_rhc.params import PRESETS
-from mock_robot.kh4server import c_atoi, request_text, split_args
+from mock_robot import cli
+from mock_robot.faults import Faults
+from mock_robot.kh4server import Kh4Server, ParseBuffer, c_atoi
+from mock_robot.serve import RequestLog, RobotTty, Session, tty_echo
 
 QUIET = 0.3  # s: how long "no reply" is waited for
 
@@ -60,35 +64,80 @@ def log_entries(log: Path) -> list[dict]:
 # --- the line discipline ----------------------------------------------------------------------
 
 
-def test_framing_is_canonical(tmp_path: Path) -> None:
+def test_framing_on_a_default_tty(tmp_path: Path) -> None:
+    # ICRNL on (the kernel's default input flags): a lone \r ends a line.
     with raw_mock(tmp_path) as (port, log):
-        assert ask(port, b"B") == b""  # no newline: not delivered
+        assert ask(port, b"B") == b""  # no end of line: not delivered
         assert ask(port, b"\n") == b"b,C,2\r\n"  # the newline completes the line
-        assert ask(port, b"B\r") == b""  # a lone \r is not a delivery
-        assert ask(port, b"\n") == b"b,C,2\r\n"  # ... reading stopped at the \r
-        assert ask(port, b"R\r\n") == b"r,0,0\r\n"
+        assert ask(port, b"B\r") == b"b,C,2\r\n"  # answered at once
+        assert ask(port, b"R\r\n") == b"r,0,0\r\n"  # its \n, an empty line, was flushed with the reply
         assert ask(port, b"\n") == b""  # an empty line gets no reply
+        assert ask(port, b"\rB\n") == b"b,C,2\r\n"  # an empty line, then the rest served as the next request
         assert ask(port, b"b\n") == b"$\r\n"  # lowercase
         assert ask(port, b"Q\n") == b"$\r\n"  # unknown
         assert ask(port, b"A,1\n") == b"$\r\n"  # the Braitenberg demo is not emulated
-        assert [e["rx"] for e in log_entries(log)] == ["B", "B", "R", "b", "Q", "A,1"]
+        assert [e["rx"] for e in log_entries(log)] == ["B", "B", "R", "B", "b", "Q", "A,1"]
+
+
+def test_framing_on_a_raw_tty(tmp_path: Path) -> None:
+    # rfcomm -r: raw input flags, \r is an ordinary character; only \n ends a line.
+    with raw_mock(tmp_path, "--raw-tty") as (port, log):
+        assert ask(port, b"B\r") == b""  # held
+        assert ask(port, b"\n") == b"b,C,2\r\n"  # ... readLine stopped at the \r
+        assert ask(port, b"\rB\n") == b"b,C,2\r\n"  # readLine: empty at the \r, then B from the same line
+        assert ask(port, b"B\rR\n") == b"b,C,2\r\n"  # the R after the \r is flushed with B's reply
+        assert [e["rx"] for e in log_entries(log)] == ["B", "B", "B"]
+
+
+def speeds(port: serial.SerialBase) -> bytes:
+    return ask(port, b"E\n")
 
 
 def test_arguments_are_read_with_atoi(tmp_path: Path) -> None:
     with raw_mock(tmp_path) as (port, _):
         assert ask(port, b"D,12.7,abc\n") == b"d\r\n"
-        assert ask(port, b"E\n") == b"e,12,0\r\n"  # cut at the dot; garbage -> 0
+        assert speeds(port) == b"e,12,0\r\n"  # cut at the dot; garbage -> 0
         assert ask(port, b"D, -30,+5x\n") == b"d\r\n"
-        assert ask(port, b"E\n") == b"e,-30,5\r\n"  # leading space, signs, stop at a non-digit
-        assert ask(port, b"D,50\n") == b"d\r\n"  # no count check for D: the missing one reads 0
-        assert ask(port, b"E\n") == b"e,50,0\r\n"
-        assert ask(port, b"D,,-20\n") == b"d\r\n"  # strtok: an empty field vanishes
-        assert ask(port, b"E\n") == b"e,-20,0\r\n"
-        assert ask(port, b"D,5000,-9999\n") == b"d\r\n"
-        assert ask(port, b"E\n") == b"e,1200,-1200\r\n"  # the motor controller's ceiling
-        long_line = b"D," + b"0" * 85 + b"5,7\n"  # past 82 characters the line is not read
+        assert speeds(port) == b"e,-30,5\r\n"  # leading space, signs, stop at a non-digit
+        assert ask(port, b"D,,-20,\n") == b"d\r\n"  # strtok: empty fields vanish; the missing 2nd is stale
+        assert speeds(port) == b"e,-20,5\r\n"
+        long_line = b"D," + b"0" * 85 + b"5,7\n"  # readLine keeps 82 characters: D, and 80 zeros
         assert ask(port, long_line) == b"d\r\n"
-        assert ask(port, b"E\n") == b"e,0,0\r\n"  # not 5,7
+        assert speeds(port) == b"e,0,0\r\n"  # not 5,7; the 80 zeros ran over the second cell too
+        assert ask(port, b"D,0,0\n") == b"d\r\n"
+
+
+def test_missing_arguments_read_what_the_previous_line_left(tmp_path: Path) -> None:
+    with raw_mock(tmp_path) as (port, _):
+        assert ask(port, b"D\n") == b"d\r\n"  # nothing left yet: the mock's memory starts zeroed
+        assert speeds(port) == b"e,0,0\r\n"
+        assert ask(port, b"V\n") == b"$\r\n"  # no argument split yet: a count of 0
+        assert ask(port, b"D,77,88\n") == b"d\r\n"
+        assert ask(port, b"D\n") == b"d\r\n"  # no split: the cells keep 77 and 88
+        assert speeds(port) == b"e,77,88\r\n"
+        assert ask(port, b"D,5\n") == b"d\r\n"  # one argument: the second cell still holds 88
+        assert speeds(port) == b"e,5,88\r\n"
+        assert ask(port, b"V\n") == b"v,86\r\n"  # D,5's count (1) and cell ("5"): battery index 5, not $
+        assert ask(port, b"V,0\n") == b"v,7412\r\n"
+        assert ask(port, b"V\n") == b"v,7412\r\n"
+        assert ask(port, b"E\n") == b"e,5,88\r\n"  # E has no arguments: nothing split
+        assert ask(port, b"D,1,2\n") == b"d\r\n"
+        assert ask(port, b"V\n") == b"$\r\n"  # a count of 2 now
+        assert ask(port, b"K,1,2,3,4,5,6,7,8,9\n") == b"k\r\n"
+        assert ask(port, b"K\n") == b"k\r\n"  # the count of 9 is stale too
+        assert ask(port, b"D,0,0\n") == b"d\r\n"
+
+
+def test_speeds_go_into_int16_registers(tmp_path: Path) -> None:
+    with raw_mock(tmp_path) as (port, log):
+        assert ask(port, b"D,40000,-40000\n") == b"d\r\n"  # registers -25536 and 25536: wrapped, not clamped
+        assert speeds(port) == b"e,-1200,1200\r\n"  # the motors then run flat out (inferred)
+        assert ask(port, b"D,65636,-65636\n") == b"d\r\n"  # 100 and -100 once wrapped
+        assert speeds(port) == b"e,100,-100\r\n"
+        # 11 characters run over their char[10] into the next cell, which the "5" then overwrites:
+        # the first reads 99999999995, a 32-bit atol saturates at 2^31-1, the register holds -1.
+        assert ask(port, b"D,99999999999,5\n") == b"d\r\n"
+        assert speeds(port) == b"e,-1,5\r\n"
         assert ask(port, b"D,0,0\n") == b"d\r\n"
 
 
@@ -188,21 +237,6 @@ def test_encoders_wrap_at_int32(tmp_path: Path) -> None:
     left, right = map(int, counts.strip().split(b",")[1:])
     assert -(2**31) <= left < -(2**31) + 6000  # ~6000 pulses forward: past the top, wrapped
     assert 2**31 - 6000 < right <= 2**31 - 1
-
-
-def test_motor_lag_is_first_order(tmp_path: Path) -> None:
-    tau = 0.1
-    with raw_mock(tmp_path, "--motor-lag", str(tau)) as (port, log):
-        assert ask(port, b"D,200,200\n") == b"d\r\n"
-        early = ask(port, b"E\n")
-        time.sleep(0.5)
-        late = ask(port, b"E\n")
-    command, first, second = log_entries(log)
-    for reply, entry in ((early, first), (late, second)):
-        expected = 200 * (1 - math.exp(-(entry["t"] - command["t"]) / tau))
-        speed = int(reply.split(b",")[1])
-        assert abs(speed - expected) <= 1
-    assert int(early.split(b",")[1]) < 100 and int(late.split(b",")[1]) >= 198
 
 
 def test_slip_makes_the_robot_travel_less_than_its_encoders_say(tmp_path: Path) -> None:
@@ -310,12 +344,15 @@ def test_drop_hangs_up(tmp_path: Path, fault: tuple[str, str]) -> None:
             ask(port, b"B\n")
 
 
-def test_latency_and_jitter_delay_replies(tmp_path: Path) -> None:
-    with raw_mock(tmp_path, "--latency", "80", "--jitter", "40") as (port, _):
+def test_latency_delays_both_ways_on_the_pty(tmp_path: Path) -> None:
+    with raw_mock(tmp_path, "--latency", "60", "--jitter", "20") as (port, log):
         for _ in range(3):
             begin = time.monotonic()
             assert ask(port, b"B\n", wait=1.0) == b"b,C,2\r\n"
-            assert 0.08 <= time.monotonic() - begin < 0.3
+            assert 0.12 <= time.monotonic() - begin < 0.5  # 60 ms there, 60 ms back, jitter on top
+    for entry in log_entries(log):
+        assert 0.06 <= entry["t"] - entry["t_write"] <= 0.08 + 0.01  # took effect on arrival
+        assert 0.06 <= entry["t_reply"] - entry["t"] <= 0.08 + 0.01
 
 
 def run_faulty(tmp_path: Path, seed: int) -> list[tuple[str | None, str | None]]:
@@ -358,20 +395,33 @@ def test_c_atoi(text: bytes, value: int) -> None:
     assert c_atoi(text) == value
 
 
-def test_split_args_like_strtok_into_char10_cells() -> None:
-    assert split_args(b"D,120,-40") == [b"120", b"-40"]
-    assert split_args(b"D") == [] and split_args(b"D,") == []
-    assert split_args(b"D,,5,") == [b"5"]
-    assert split_args(b"D 7,8") == [b"7", b"8"]  # the second character is skipped, whatever it is
-    assert len(split_args(b"K," + b"1," * 20)) == 16
+def test_parse_buffer_is_one_memory_overwritten_in_place() -> None:
+    memory = ParseBuffer()
+    assert memory.parse(b"D,77,88") == (ord("D"), 2)
+    assert bytes(memory.line[:8]) == b"D,77\x0088\x00"  # strtok ended the first token in place
+    assert memory.parse(b"D") == (ord("D"), 2)  # no split: the count and the cells stay
+    assert bytes(memory.line[:8]) == b"D\x0077\x0088\x00"
+    assert [memory.arg(0), memory.arg(1)] == [b"77", b"88"]
+    assert memory.parse(b"D,5") == (ord("D"), 1)
+    assert [memory.arg(0), memory.arg(1)] == [b"5", b"88"]
+    assert memory.parse(b"D 7,8")[1] == 2 and memory.arg(0) == b"7"  # the second character is skipped
+    assert memory.parse(b"D,,5,")[1] == 1 and memory.arg(0) == b"5"
+    assert memory.parse(b"K," + b"1," * 20)[1] == 16
     # 12 characters run into the next cell, which the next argument then overwrites.
-    assert split_args(b"D,123456789012,5") == [b"12345678905", b"5"]
+    assert memory.parse(b"D,123456789012,5")[1] == 2
+    assert [memory.arg(0), memory.arg(1)] == [b"12345678905", b"5"]
 
 
-def test_request_text() -> None:
-    assert request_text(b"D,1,2\r") == b"D,1,2"
-    assert request_text(b"B\rR") == b"B"
-    assert request_text(b"x" * 100) == b"x" * 82
+def test_robot_tty_lines() -> None:
+    tty = RobotTty(icrnl=True)
+    tty.receive(b"D,1")
+    assert tty.read_line() is None  # not delivered yet
+    tty.receive(b",2\rB\n")
+    assert [tty.read_line(), tty.read_line(), tty.read_line()] == [b"D,1,2", b"B", None]
+    raw = RobotTty(icrnl=False)
+    raw.receive(b"\rB\n" + b"x" * 100 + b"\n")
+    assert [raw.read_line(), raw.read_line(), raw.read_line(), raw.read_line()] == [b"", b"B", b"x" * 82, b"x" * 18]
+    assert tty_echo(b"B\n") == b"B\r\n" and tty_echo(b"R\r") == b"R\r\n"
 
 
 def test_the_mock_imports_nothing_of_the_application() -> None:
@@ -384,3 +434,197 @@ def test_the_mock_imports_nothing_of_the_application() -> None:
     )
     result = subprocess.run([sys.executable, "-P", "-c", code], capture_output=True, text=True, check=True)
     assert result.stdout.strip() == ""
+
+
+# --- the robot side as a function of time (in-process, exact times) ----------------------------
+
+
+class Wire:
+    """A Session driven by hand: the PC writes at given times and collects what reached it."""
+
+    def __init__(self, *options: str, robot: str = "khepera4") -> None:
+        args = cli.build_parser().parse_args(["--robot", robot, *options])
+        config = cli.fault_config(args)
+        self.stream = io.StringIO()
+        self.session = Session(
+            Kh4Server(cli.build_robot(args, config, 0.0)), Faults(config, 0.0), RequestLog(self.stream, 0.0)
+        )
+
+    def write(self, t: float, data: bytes) -> None:
+        self.session.receive(data, t)
+
+    def until(self, t: float) -> bytes:
+        return self.session.advance(t)
+
+    def ask(self, t: float, data: bytes) -> tuple[float, bytes]:
+        """Write at t; (when the reply reached the PC, the reply)."""
+        self.write(t, data)
+        due = self.session.due()
+        reply = b""
+        while due is not None and b"\n" not in reply:
+            reply += self.until(due)
+            at, due = due, self.session.due()
+        return at, reply
+
+    def entries(self) -> list[dict]:
+        return [json.loads(line) for line in self.stream.getvalue().splitlines()]
+
+
+def pulses_per_unit_second() -> float:
+    # 1 speed unit = 1 pulse per 10 ms nominally: 0.6781 mm/s over (2 pi 21 mm / 19456) per pulse.
+    p = PRESETS["khepera4"]
+    return p.speed_unit / p.metres_per_pulse
+
+
+def test_a_request_takes_effect_one_latency_after_it_is_written() -> None:
+    latency = 0.030
+    wire = Wire("--latency", "30")
+    wire.write(0.0, b"D,100,100\n")
+    assert wire.until(0.059) == b""  # the reply is still on its way back
+    assert wire.until(0.060) == b"d\r\n"
+    at, reply = wire.ask(1.0, b"R\n")
+    assert at == pytest.approx(1.0 + 2 * latency)
+    left, right = map(int, reply.strip().split(b",")[1:])
+    # The wheels turned from 0.03 (the D arrived) to 1.03 (the R arrived and sampled the encoders).
+    assert left == right == math.floor(100 * pulses_per_unit_second() * 1.0)
+    command, read = wire.entries()
+    assert (command["t_write"], command["t"], command["t_reply"]) == pytest.approx((0.0, 0.03, 0.06))
+    assert (read["t_write"], read["t"], read["t_reply"]) == pytest.approx((1.0, 1.03, 1.06))
+    assert read["pose"][0] == pytest.approx(100 * PRESETS["khepera4"].speed_unit * 1.0, rel=1e-4)
+
+
+def test_tcflush_drops_what_arrived_not_what_is_in_flight() -> None:
+    wire = Wire("--latency", "50")
+    wire.write(0.00, b"B\n")
+    wire.write(0.01, b"R\n")  # arrives at 0.06, after B was answered at 0.05: served
+    assert wire.until(1.0) == b"b,C,2\r\nr,0,0\r\n"
+    no_delay = Wire()
+    no_delay.write(0.0, b"B\nR\n")  # both waiting when B is answered: R is discarded
+    assert no_delay.until(1.0) == b"b,C,2\r\n"
+
+
+def test_jitter_is_uniform_per_direction_seeded_and_never_reorders() -> None:
+    def delays(seed: str) -> list[tuple[float, float]]:
+        wire = Wire("--latency", "20", "--jitter", "10", "--seed", seed)
+        for k in range(200):
+            wire.ask(k * 0.15, b"B\n")
+        return [(e["t"] - e["t_write"], e["t_reply"] - e["t"]) for e in wire.entries()]
+
+    first = delays("1")
+    assert first == delays("1") and first != delays("2")
+    up, down = zip(*first)
+    for one_way in (up, down):
+        assert 0.020 - 1e-9 <= min(one_way) < 0.0215 and 0.0285 < max(one_way) <= 0.030 + 1e-9
+        assert sum(one_way) / len(one_way) == pytest.approx(0.025, abs=0.001)
+    assert up != down  # drawn independently
+    wire = Wire("--latency", "0", "--jitter", "30", "--seed", "4")
+    for k in range(50):
+        wire.write(k * 0.001, b"B\n")  # 1 ms apart, jitter 30 ms: a link still keeps their order
+    assert wire.until(10.0) == b"b,C,2\r\n" * 50  # each arrived after the previous reply: all served
+    arrivals = [e["t"] for e in wire.entries()]
+    assert len(arrivals) == 50 and arrivals == sorted(arrivals)
+
+
+def test_motor_lag_is_first_order() -> None:
+    tau = 0.1
+    wire = Wire("--motor-lag", str(tau))
+    wire.ask(0.0, b"D,200,200\n")
+    for t in (0.05, 0.1, 0.3, 0.5):
+        _, speed = wire.ask(t, b"E\n")
+        assert int(speed.split(b",")[1]) == round(200 * (1 - math.exp(-t / tau)))
+        _, counts = wire.ask(t, b"R\n")
+        travel = 200 * (t - tau * (1 - math.exp(-t / tau)))  # unit-seconds: the integral of the speed
+        assert abs(int(counts.split(b",")[1]) - travel * pulses_per_unit_second()) <= 1
+    x = wire.entries()[-1]["pose"][0]
+    assert x == pytest.approx(200 * (0.5 - tau * (1 - math.exp(-5))) * PRESETS["khepera4"].speed_unit, rel=1e-6)
+
+
+def test_true_wheel_radius_moves_the_robot_further_than_its_encoders_say() -> None:
+    wire = Wire("--wheel-radius", "0.025")
+    wire.ask(0.0, b"D,150,150\n")
+    _, counts = wire.ask(2.0, b"R\n")
+    left = int(counts.split(b",")[1])
+    assert abs(left - 150 * pulses_per_unit_second() * 2.0) <= 1  # the motor controller regulates pulses
+    x, y, theta = wire.entries()[-1]["pose"]
+    assert x == pytest.approx(left * 2 * math.pi * 0.025 / 19456, abs=1e-5)  # ground under a 25 mm wheel
+    assert (y, theta) == pytest.approx((0.0, 0.0), abs=1e-12)
+
+
+def test_true_wheel_distance_sets_the_circle() -> None:
+    p = PRESETS["khepera4"]
+    axle = 0.0884  # the paper's figure, on a robot whose controller believes 105.4 mm
+    wire = Wire("--wheel-distance", str(axle))
+    wire.ask(0.0, b"D,100,300\n")
+    wire.ask(3.0, b"R\n")
+    vl, vr = 100 * p.speed_unit, 300 * p.speed_unit
+    omega = (vr - vl) / axle
+    radius = (vl + vr) / 2 / omega
+    turn = omega * 3.0
+    expected = [radius * math.sin(turn), radius * (1 - math.cos(turn)), turn]
+    assert wire.entries()[-1]["pose"] == pytest.approx(expected, abs=1e-6)
+
+
+def test_a_drop_closes_after_the_request_that_triggers_it() -> None:
+    wire = Wire("--drop-after-requests", "1", "--latency", "10")
+    assert wire.ask(0.0, b"B\n")[1] == b"b,C,2\r\n"
+    wire.write(0.1, b"D,100,100\n")
+    wire.until(1.0)
+    assert wire.session.close_requested
+    assert [e.get("fault") for e in wire.entries()] == [None, "drop"]
+
+
+# --- the server's hang-up and a robot with no server ---------------------------------------------
+
+
+def test_hangup_leaves_the_server_deaf_even_after_a_reconnect(tmp_path: Path) -> None:
+    with mock_process(["--pty", "--hangup"]) as device:
+        first = serial.serial_for_url(device, timeout=0.01)
+        assert ask(first, b"B\n") == b"b,C,2\r\n"
+        first.close()  # the Bluetooth link closes: the robot's tty is hung up
+        time.sleep(0.2)
+        again = serial.serial_for_url(device, timeout=0.01)
+        try:
+            assert ask(again, b"B\n") == b""
+            assert ask(again, b"R\n") == b""
+        finally:
+            again.close()
+    with mock_process(["--pty"]) as device:  # without the option a reconnect is served
+        for _ in range(2):
+            port = serial.serial_for_url(device, timeout=0.01)
+            assert ask(port, b"B\n") == b"b,C,2\r\n"
+            port.close()
+    wire = Wire("--hangup")
+    assert wire.ask(0.0, b"B\n")[1] == b"b,C,2\r\n"
+    wire.session.hang_up()
+    wire.write(1.0, b"B\n")
+    assert wire.until(5.0) == b"" and wire.session.due() is None
+
+
+def test_no_server_the_tty_echoes(tmp_path: Path) -> None:
+    with raw_mock(tmp_path, "--no-server") as (port, log):
+        assert ask(port, b"B\n") == b"B\r\n"  # what ping then reports as a malformed reply to B
+        assert ask(port, b"R\r") == b"R\r\n"
+        assert ask(port, b"D,0,0\n") == b"D,0,0\r\n"
+        assert log.read_text() == ""  # nothing was served
+
+
+def test_geometry_and_server_options_pass_through_mock_args() -> None:
+    config = cli.parse_fault_args(["--wheel-distance", "0.0884", "--wheel-radius=0.0205", "--raw-tty", "--hangup"])
+    assert (config.wheel_distance, config.wheel_radius, config.raw_tty, config.hangup) == (0.0884, 0.0205, True, True)
+    for bad in (["--wheel-distance", "0"], ["--wheel-radius=-0.02"], ["--wheel-distance", "3"]):
+        with pytest.raises(ValueError, match="metres"):
+            cli.parse_fault_args(bad)
+
+
+def test_the_driver_names_both_server_failures(tmp_path: Path) -> None:
+    from drivers.device import Khepera4
+    from drivers.errors import ReplyTimeout, ServerNotRunning
+
+    with mock_process(["--pty", "--no-server"]) as device, pytest.raises(ServerNotRunning, match="kh4server"):
+        Khepera4.open(device).close(stop=False)
+    with mock_process(["--pty", "--hangup"]) as device:
+        with Khepera4.open(device) as robot:
+            robot.version()
+        time.sleep(0.1)
+        with Khepera4.open(device) as robot, pytest.raises(ReplyTimeout, match="restart kh4server"):
+            robot.version()
