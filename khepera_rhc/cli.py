@@ -1,19 +1,26 @@
 """`khepera-rhc`: track, simulate, compare, report, bench, ping.
 
 Heavy modules (cvxpy, matplotlib, the controllers) are imported inside the commands, so `--help`,
-`ping` and `report` start fast. Exit codes (interface.md): 0 done, 1 run failed, 2 bad usage or input,
+`ping` and `report` start fast. Exit codes (docs/interface.md): 0 done, 1 run failed, 2 bad usage or input,
 130 interrupted.
 """
 
 from __future__ import annotations
 
+import sys
+from collections.abc import Callable
 from enum import StrEnum
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated, Any, TextIO
 
 import typer
 
+from drivers.protocol import FIRMWARE_MAX_SPEED
 from khepera_rhc.errors import RunFailed, UsageError
+from khepera_rhc.params import DEFAULT_ROBOT
+
+if TYPE_CHECKING:
+    from khepera_rhc.run import RunOptions
 
 app = typer.Typer(
     help="Input-constrained receding-horizon trajectory tracking for the K-Team Khepera IV.",
@@ -23,6 +30,59 @@ app = typer.Typer(
 )
 
 EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 1, 2, 130
+LOGGERS = ("drivers", "khepera_rhc")  # the link's events are logged under `drivers`
+
+
+def configure_logging(verbosity: int) -> None:
+    """Diagnostics on stderr: warnings always; -v adds the link's events (retries, timeouts, reconnects);
+    -vv everything (each request's details)."""
+    import logging  # here: `--help` does not pay for it
+
+    class StderrHandler(logging.StreamHandler[TextIO]):
+        """Writes to whatever sys.stderr is at the time (a test runner swaps it between invocations)."""
+
+        @property
+        def stream(self) -> TextIO:
+            return sys.stderr
+
+        @stream.setter
+        def stream(self, value: TextIO) -> None:
+            pass
+
+    level = logging.WARNING if verbosity <= 0 else logging.INFO if verbosity == 1 else logging.DEBUG
+    for name in LOGGERS:
+        logger = logging.getLogger(name)
+        logger.setLevel(level)
+        if not any(getattr(h, "khepera_rhc_cli", False) for h in logger.handlers):
+            handler = StderrHandler()
+            handler.khepera_rhc_cli = True  # type: ignore[attr-defined]  # installed once per process
+            handler.setFormatter(logging.Formatter("khepera-rhc: %(name)s: %(message)s"))
+            logger.addHandler(handler)
+        logger.propagate = False
+
+
+def _print_version(value: bool) -> None:
+    if value:
+        from importlib.metadata import version
+
+        typer.echo(f"khepera-rhc {version('khepera-rhc')}")
+        raise typer.Exit()
+
+
+@app.callback()
+def global_options(
+    verbose: int = typer.Option(
+        0,
+        "--verbose",
+        "-v",
+        count=True,
+        help="diagnostics on stderr: -v the link's events (retries, timeouts, reconnects), -vv every detail",
+    ),
+    version: bool = typer.Option(
+        False, "--version", is_eager=True, callback=_print_version, help="print the version and exit"
+    ),
+) -> None:
+    configure_logging(verbose)
 
 
 class Robot(StrEnum):
@@ -35,7 +95,7 @@ def _fail(message: str, code: int) -> None:
     raise typer.Exit(code)
 
 
-def _guarded(action):
+def _guarded(action: Callable[[], Any]) -> Any:
     """Run a command body, turning the project's errors into one line and an exit code."""
     try:
         return action()
@@ -74,7 +134,8 @@ DurationOpt = Annotated[float | None, typer.Option(help="seconds to run; default
 MaxSpeedOpt = Annotated[
     int | None,
     typer.Option(
-        help="wheel speed limit in speed units (1 to 1200); default: the config's [robot] max_speed, else 250"
+        help=f"wheel speed limit in speed units (1 to {FIRMWARE_MAX_SPEED}); "
+        f"default: the config's \\[robot] max_speed, else {DEFAULT_ROBOT.max_speed}"
     ),
 ]
 LogOpt = Annotated[
@@ -86,7 +147,7 @@ LogOpt = Annotated[
 ExperimentOpt = Annotated[int, typer.Option(help="1: the reference and its derivatives known ahead; 2: only r(k)")]
 
 
-def _run(options, live: bool | None) -> None:
+def _run(options: RunOptions, live: bool | None) -> None:
     from khepera_rhc.interrupts import interrupts
     from khepera_rhc.run import execute, prepare
     from khepera_rhc.telemetry import make_telemetry
@@ -102,16 +163,18 @@ def _run(options, live: bool | None) -> None:
     )
     with telemetry:
         summary = execute(prepared, on_step=telemetry)
-    m = summary["metrics"]
+    m = summary.metrics
     typer.echo(
-        f"{summary['exit']}: {summary['steps']} steps, IAE {m['IAE']:.3f} ISE {m['ISE']:.3f} "
-        f"ITAE {m['ITAE']:.3f} ITSE {m['ITSE']:.3f}, max |cmd| {summary['max_abs_cmd']}, "
-        f"misses {summary['deadline_misses']}, fallbacks {summary['fallbacks']}\n"
-        f"log: {summary['log']}"
+        f"{summary.exit}: {summary.steps} steps, IAE {m['IAE']:.3f} ISE {m['ISE']:.3f} "
+        f"ITAE {m['ITAE']:.3f} ITSE {m['ITSE']:.3f}, max |cmd| {summary.max_abs_cmd}, "
+        f"misses {summary.deadline_misses}, fallbacks {summary.fallbacks}\n"
+        f"log: {summary.log}"
     )
 
 
-@app.command()
+@app.command(
+    help=f"Track a trajectory on the robot (or on the mock robot with --mock) at Ts = {DEFAULT_ROBOT.sample_time:g} s."
+)
 def track(
     trajectory: TrajectoryArg,
     port: str = typer.Option(
@@ -143,11 +206,12 @@ def track(
         "e.g. --mock-args '--garble 0.01 --latency 5 --seed 3' (see mock-robot --help)",
     ),
 ) -> None:
-    """Track a trajectory on the robot (or on the mock robot with --mock) at Ts = 0.15 s."""
+    from khepera_rhc.results import RunMode
     from khepera_rhc.run import RunOptions, split_mock_args
 
     def action() -> None:
         options = RunOptions(
+            mode=RunMode.track,
             trajectory=trajectory,
             controller=controller,
             robot=robot.value,
@@ -183,9 +247,11 @@ def simulate(
     experiment: ExperimentOpt = 1,
 ) -> None:
     """Run the same loop against an ideal kinematic robot, as fast as the computer allows."""
+    from khepera_rhc.results import RunMode
     from khepera_rhc.run import RunOptions
 
     options = RunOptions(
+        mode=RunMode.simulate,
         trajectory=trajectory,
         controller=controller,
         robot=robot.value,

@@ -1,13 +1,13 @@
-"""The ideal in-process robot of `simulate` (interface.md): integer speed-unit commands held constant,
+"""The ideal in-process robot of `simulate` (docs/interface.md): integer speed-unit commands held constant,
 exact unicycle arcs, int32 encoder counts. It offers the device methods the loop uses."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from drivers.protocol import clamp_speed, wrap_int32
+from drivers.protocol import FIRMWARE_MAX_SPEED, clamp_speed, wrap_int32
 from khepera_rhc.odometry import arc_step
-from khepera_rhc.params import FIRMWARE_MAX_SPEED, RobotParams
+from khepera_rhc.params import RobotParams
 
 
 class SimClock:

@@ -15,7 +15,7 @@ import signal
 import socket
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from mock_robot.faults import FaultConfig, Faults
@@ -24,8 +24,8 @@ from mock_robot.kinematics import GEOMETRIES, WheelRobot
 from mock_robot.serve import PtyChannel, RequestLog, Session, Stopper, serve_pty, serve_tcp
 
 
-def _floats(count: int, kind: type = float):
-    def parse(text: str) -> tuple:
+def _floats(count: int, kind: type = float) -> Callable[[str], tuple[float, ...]]:
+    def parse(text: str) -> tuple[float, ...]:
         try:
             values = tuple(kind(v) for v in text.split(","))
         except ValueError:
@@ -126,7 +126,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="initial encoder counts, e.g. near 2**31 to exercise wrap-around",
     )
 
-    _add_fault_options(p.add_argument_group("fault injection (seeded, repeatable)"))
+    _add_fault_options(
+        p.add_argument_group("faults, true geometry, server behaviour (what --mock-args takes; random faults seeded)")
+    )
     return p
 
 

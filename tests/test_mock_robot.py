@@ -1,6 +1,6 @@
 """The mock robot as a client sees it: raw bytes through a real pseudo-terminal (or TCP), no driver.
 
-Expectations come from kh4server's documented behaviour (khepera-iv.md) and from closed-form
+Expectations come from kh4server's documented behaviour (firmware_protocol.md) and from closed-form
 kinematics with the preset geometry, never from the mock's own code.
 """
 
@@ -22,6 +22,7 @@ from pathlib import Path
 import pytest
 import serial
 
+from drivers.protocol import FIRMWARE_MAX_SPEED
 from khepera_rhc.link import mock_process
 from khepera_rhc.params import PRESETS
 from mock_robot import cli
@@ -131,7 +132,8 @@ def test_missing_arguments_read_what_the_previous_line_left(tmp_path: Path) -> N
 def test_speeds_go_into_int16_registers(tmp_path: Path) -> None:
     with raw_mock(tmp_path) as (port, log):
         assert ask(port, b"D,40000,-40000\n") == b"d\r\n"  # registers -25536 and 25536: wrapped, not clamped
-        assert speeds(port) == b"e,-1200,1200\r\n"  # the motors then run flat out (inferred)
+        top = FIRMWARE_MAX_SPEED
+        assert speeds(port) == f"e,-{top},{top}\r\n".encode()  # the motors then run flat out (inferred)
         assert ask(port, b"D,65636,-65636\n") == b"d\r\n"  # 100 and -100 once wrapped
         assert speeds(port) == b"e,100,-100\r\n"
         # 11 characters run over their char[10] into the next cell, which the "5" then overwrites:
