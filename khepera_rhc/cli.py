@@ -57,7 +57,10 @@ def _guarded(action):
         raise
 
 
-TRAJECTORY_HELP = "'eight', 'circle' (the paper's, with their start poses) or a CSV file with header t,x,y (s, m)"
+TRAJECTORY_HELP = (
+    "'eight', 'circle' (the paper's, with their start poses), a CSV file with header t,x,y (s, m), "
+    "or 'zenoh': points streamed on khepera/NAME/reference (needs --start)"
+)
 CONTROLLER_HELP = "rhc (the paper's online law), rhc-offline, fl-pd, blazic, kuhne-mpc, klancar-mpc"
 
 # The options track and simulate share, declared once.
@@ -84,6 +87,52 @@ LogOpt = Annotated[
     ),
 ]
 ExperimentOpt = Annotated[int, typer.Option(help="1: the reference and its derivatives known ahead; 2: only r(k)")]
+ZENOH_PANEL = "Zenoh"
+ZenohOpt = Annotated[
+    bool,
+    typer.Option(
+        "--zenoh",
+        rich_help_panel=ZENOH_PANEL,
+        help="open a Zenoh peer session: state on khepera/NAME/state, summary on khepera/NAME/summary, "
+        'a {"stop": true} on khepera/NAME/cmd stops the run (needs the zenoh extra)',
+    ),
+]
+ZenohConnectOpt = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--zenoh-connect",
+        metavar="ENDPOINT",
+        rich_help_panel=ZENOH_PANEL,
+        help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable; turns multicast scouting off)",
+    ),
+]
+ZenohListenOpt = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--zenoh-listen",
+        metavar="ENDPOINT",
+        rich_help_panel=ZENOH_PANEL,
+        help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable; turns multicast scouting off)",
+    ),
+]
+NameOpt = Annotated[str, typer.Option(rich_help_panel=ZENOH_PANEL, help="the robot's name in every Zenoh key")]
+ReferenceTimeoutOpt = Annotated[
+    float,
+    typer.Option(
+        rich_help_panel=ZENOH_PANEL,
+        help="with the trajectory zenoh: seconds without a fresh point before the robot is held stopped",
+    ),
+]
+
+
+def _zenoh_options(zenoh: bool, connect: list[str] | None, listen: list[str] | None, name: str, timeout: float):
+    return {
+        "zenoh": zenoh,
+        "zenoh_connect": tuple(connect or ()),
+        "zenoh_listen": tuple(listen or ()),
+        "name": name,
+        "reference_timeout": timeout,
+    }
 
 
 def _run(options, live: bool | None) -> None:
@@ -142,6 +191,11 @@ def track(
         help="with --mock: mock-robot fault-injection options, quoted as one argument, "
         "e.g. --mock-args '--garble 0.01 --latency 5 --seed 3' (see mock-robot --help)",
     ),
+    zenoh: ZenohOpt = False,
+    zenoh_connect: ZenohConnectOpt = None,
+    zenoh_listen: ZenohListenOpt = None,
+    name: NameOpt = "khepera",
+    reference_timeout: ReferenceTimeoutOpt = 0.5,
 ) -> None:
     """Track a trajectory on the robot (or on the mock robot with --mock) at Ts = 0.15 s."""
     from khepera_rhc.run import RunOptions, split_mock_args
@@ -161,6 +215,7 @@ def track(
             mock=mock,
             dead_time=dead_time,
             mock_args=split_mock_args(mock_args),
+            **_zenoh_options(zenoh, zenoh_connect, zenoh_listen, name, reference_timeout),
         )
         _run(options, live)
 
@@ -181,8 +236,14 @@ def simulate(
         False, "--live/--no-live", help="console telemetry (off by default: it runs faster than real time)"
     ),
     experiment: ExperimentOpt = 1,
+    zenoh: ZenohOpt = False,
+    zenoh_connect: ZenohConnectOpt = None,
+    zenoh_listen: ZenohListenOpt = None,
+    name: NameOpt = "khepera",
+    reference_timeout: ReferenceTimeoutOpt = 0.5,
 ) -> None:
-    """Run the same loop against an ideal kinematic robot, as fast as the computer allows."""
+    """Run the same loop against an ideal kinematic robot, as fast as the computer allows (in real time
+    with the trajectory zenoh: it waits for the streamed points)."""
     from khepera_rhc.run import RunOptions
 
     options = RunOptions(
@@ -195,6 +256,7 @@ def simulate(
         max_speed=max_speed,
         log=log,
         experiment=experiment,
+        **_zenoh_options(zenoh, zenoh_connect, zenoh_listen, name, reference_timeout),
     )
     _guarded(lambda: _run(options, live))
 

@@ -81,6 +81,10 @@ class LoopStats:
     last_row: StepRow | None = None
 
 
+class RemoteStop(Exception):
+    """A stop asked for over the network (Zenoh `khepera/NAME/cmd`): the run ends as `remote-stop`."""
+
+
 class InvalidCommand(Exception):
     """A non-finite pose, reference or command: nothing unchecked is ever sent."""
 
@@ -132,6 +136,7 @@ class LoopConfig:
     start_pose: tuple[float, float, float]
     dead_time: float = 1.0  # s without a good reply before the link counts as lost
     stop_requested: Callable[[], bool] = lambda: False  # polled at step boundaries (Ctrl-C, SIGTERM)
+    remote_stop: Callable[[], bool] = lambda: False  # polled at step boundaries: a stop over Zenoh
 
 
 def run_loop(
@@ -194,7 +199,8 @@ class ControlLoop:
             counts = self.device.read_encoders(deadline=self.clock.monotonic() + self.config.dead_time)
             self.odometry = Odometry(self.robot, self.config.start_pose, counts)
             with np.errstate(**FLOAT_ERRORS):
-                self.start_window = checked(self.source.window(0, self.controller.horizon))
+                window = self.source.window(0, self.controller.horizon)  # None: a stream with no point yet
+                self.start_window = None if window is None else checked(window)
             return True
 
         return self._guarded(begin)
@@ -219,6 +225,8 @@ class ControlLoop:
                 return True
         except KeyboardInterrupt:
             stats.exit = "interrupted"
+        except RemoteStop:
+            stats.exit = "remote-stop"
         except (InvalidCommand, FloatingPointError, OverflowError) as exc:  # also at the start, before step 0
             stats.exit, stats.error = "invalid-command", _invalid_reason(exc)
         except self.link_errors as exc:
@@ -232,6 +240,8 @@ class ControlLoop:
     def _check_stop_request(self) -> None:
         if self.config.stop_requested():
             raise KeyboardInterrupt
+        if self.config.remote_stop():
+            raise RemoteStop
 
     def _step_at(self, k: int, deadline: float) -> bool:
         if k == 0:
@@ -240,6 +250,9 @@ class ControlLoop:
             self.last_sensed = self.last_actuated = deadline
         self.clock.sleep_until(deadline)
         self._check_stop_request()
+        if getattr(self.source, "ended", False):  # a streamed reference said {"end": true}
+            self.stats.exit = "completed"
+            return False
         step_start = self.clock.monotonic()
         row = self._step(k, deadline, step_start, self.previous_start)
         self.previous_start = step_start
@@ -289,8 +302,12 @@ class ControlLoop:
         try:
             with np.errstate(**FLOAT_ERRORS):
                 # The window is computed every step, so Experiment 2's differences see every point.
-                window = self.start_window if k == 0 else checked(self.source.window(k, self.controller.horizon))
-                ref = window.current
+                window = self.start_window if k == 0 else self.source.window(k, self.controller.horizon)
+                if window is None:  # a streamed reference with no fresh point: hold the robot stopped
+                    status, wanted, target = "no-reference", (0.0, 0.0), (0, 0)
+                else:
+                    window = checked(window)
+                    ref = window.current
                 if status == "ok":
                     if not np.all(np.isfinite(pose)):
                         raise InvalidCommand(f"non-finite pose estimate {pose.tolist()}")
@@ -307,7 +324,7 @@ class ControlLoop:
             if target is not None:
                 clamped = int(any(abs(round(w) - c) > 1 for w, c in zip(wanted, target)))
                 stats.clamps += clamped
-                stats.violations += any(math.isfinite(d) and abs(d) > limit + 0.5 for d in demand)
+                stats.violations += any(d is not None and math.isfinite(d) and abs(d) > limit + 0.5 for d in demand)
                 stats.fallbacks += status == "fallback"
                 stats.commanded = True  # from here the robot may have received it, acknowledged or not
                 try:
@@ -365,8 +382,9 @@ def stop_robot(device: Device, budget: float = STOP_BUDGET) -> bool:
 
 def _record(stats: LoopStats, row: StepRow) -> None:
     stats.steps += 1
-    stats.t.append(row.t)
-    stats.errors.append(row.error)
+    if row.status != "no-reference":  # a robot held for want of a streamed point tracks nothing
+        stats.t.append(row.t)
+        stats.errors.append(row.error)
     if row.solve_ms is not None:
         stats.solve_ms.append(row.solve_ms)
     if row.period_ms is not None:
@@ -378,7 +396,9 @@ def summarize(stats: LoopStats, **context: Any) -> dict[str, Any]:
     p50, p99, pmax = percentiles(stats.period_ms, 50, 99, 100)
     s50, s99, smax = percentiles(stats.solve_ms, 50, 99, 100)
     with np.errstate(all="ignore"):  # the indices of a run that blew up are inf: say so, quietly
-        metrics = tracking_indices(stats.t, stats.errors)
+        # Timed from the first step with a reference (k = 0 unless a stream started late), so the
+        # wait for a planner does not weight the initial error in ITAE and ITSE.
+        metrics = tracking_indices(np.asarray(stats.t) - (stats.t[0] if stats.t else 0.0), stats.errors)
     return {
         **context,
         "steps": stats.steps,

@@ -7,8 +7,13 @@ backward differences of the points seen so far and the preview is held at the cu
 
 from __future__ import annotations
 
+import json
+import logging
 import math
+import threading
+import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -16,6 +21,7 @@ import numpy as np
 from khepera_rhc.trajectories import Trajectory
 
 Array = np.ndarray
+log = logging.getLogger(__name__)
 _STILL = 1e-9  # m/s: below this the reference heading is undefined and held
 
 
@@ -95,3 +101,152 @@ class ReferenceSource:
         speed, turn_rate, heading = unicycle_reference(velocity, acceleration, self._heading)
         self._heading = float(heading[0])
         return ReferenceWindow(times, position, velocity, acceleration, heading, speed, turn_rate)
+
+
+def held_window(position: Array, heading: float, t: float, horizon: int) -> ReferenceWindow:
+    """The reference standing still at `position`: what a streamed run knows before its first point."""
+    rows = horizon + 1
+    zeros = np.zeros((rows, 2))
+    return ReferenceWindow(
+        t + np.zeros(rows),
+        np.tile(np.asarray(position, dtype=float), (rows, 1)),
+        zeros,
+        zeros.copy(),
+        np.full(rows, heading),
+        np.zeros(rows),
+        np.zeros(rows),
+    )
+
+
+class HeldReference:
+    """A source that always serves the start pose standing still: the controller's offline stage of a
+    streamed run, which has no point yet."""
+
+    def __init__(self, start_pose: tuple[float, float, float], sample_time: float):
+        self.start_pose = start_pose
+        self.sample_time = sample_time
+
+    def window(self, k: int, horizon: int = 0) -> ReferenceWindow:
+        return held_window(np.array(self.start_pose[:2]), self.start_pose[2], k * self.sample_time, horizon)
+
+
+STREAM_RANGE = 10.0  # m from the start pose: a point farther away is a planner's bug, not a lab's arena
+
+
+class StreamedReference:
+    """Experiment 2 with r(k) produced online (a planner, a joystick): the latest point received before
+    step k is r(k); velocity and acceleration are backward differences of the distinct points received,
+    over their own times (the message's "t" when given, else its arrival time), so a step that sees no new
+    point or two new points still gets the planner's velocity.
+
+    `offer()` is called from the transport's thread with the raw message; `window()` from the loop.
+    `window()` returns None when there is no fresh point (none yet, or none for `timeout` s): the loop
+    then holds the robot stopped. Malformed and out-of-range messages are counted and ignored.
+    """
+
+    def __init__(
+        self,
+        start_pose: tuple[float, float, float],
+        sample_time: float,
+        timeout: float = 0.5,
+        clock: Callable[[], float] = time.monotonic,
+        max_range: float = STREAM_RANGE,
+    ):
+        self.start = np.array(start_pose[:2], dtype=float)
+        self.sample_time = sample_time
+        self.timeout = timeout
+        self.clock = clock
+        self.max_range = max_range
+        self._lock = threading.Lock()
+        self._latest: tuple[float, Array, float] | None = None  # (time, xy, arrival)
+        self._received = 0
+        self._ended = False
+        self.rejected = 0  # malformed or out-of-range messages
+        self.first_rejection: str | None = None  # the first one's reason, for the log and the summary
+        self._seen: deque[tuple[float, Array]] = deque(maxlen=3)
+        self._used = 0  # the count of points received at the previous step
+        self._heading = float(start_pose[2])
+        self._last_k = -1
+
+    @property
+    def ended(self) -> bool:
+        """{"end": true} was received: the run is complete."""
+        with self._lock:
+            return self._ended
+
+    @property
+    def received(self) -> int:
+        with self._lock:
+            return self._received
+
+    def offer(self, payload: bytes | str) -> str | None:
+        """Take one message; returns why it was rejected (None when it was accepted)."""
+        arrival = self.clock()
+        reason = self._parse(payload, arrival)
+        if reason is not None:
+            with self._lock:
+                self.rejected += 1
+                first = self.first_rejection is None
+                if first:
+                    self.first_rejection = reason
+            if first:
+                log.warning("streamed reference: ignored a message: %s (further ones are only counted)", reason)
+        return reason
+
+    def _parse(self, payload: bytes | str, arrival: float) -> str | None:
+        try:
+            message = json.loads(payload)
+        except (ValueError, UnicodeDecodeError) as exc:
+            return f"not JSON ({exc})"
+        if not isinstance(message, dict):
+            return f"not a JSON object: {str(message)[:60]}"
+        if message.get("end") is True:
+            with self._lock:
+                self._ended = True
+            return None
+        try:
+            x, y = float(message["x"]), float(message["y"])
+            t = float(message["t"]) if message.get("t") is not None else arrival
+        except (KeyError, TypeError, ValueError):
+            return f'needs numbers "x" and "y" (m), optional "t" (s): {json.dumps(message)[:80]}'
+        if not all(math.isfinite(v) for v in (x, y, t)):
+            return f"non-finite value in {json.dumps(message)[:80]}"
+        point = np.array([x, y])
+        distance = float(np.hypot(*(point - self.start)))
+        if distance > self.max_range:
+            return f"point ({x:g}, {y:g}) is {distance:.4g} m from the start, over {self.max_range:g} m"
+        with self._lock:
+            if self._latest is not None and t <= self._latest[0]:
+                return f"t = {t:g} s does not follow the previous point's {self._latest[0]:g} s"
+            self._latest = (t, point, arrival)
+            self._received += 1
+        return None
+
+    def window(self, k: int, horizon: int = 0) -> ReferenceWindow | None:
+        if k != self._last_k + 1:
+            raise ValueError(f"reference steps must be asked in order: expected {self._last_k + 1}, got {k}")
+        self._last_k = k
+        with self._lock:
+            latest, received = self._latest, self._received
+        now = self.clock()
+        if latest is None or now - latest[2] > self.timeout:
+            self._seen.clear()  # after a gap the differences start afresh, not across it
+            return None
+        t_point, current, _ = latest
+        if received != self._used and (not self._seen or t_point > self._seen[-1][0]):
+            self._seen.append((t_point, current))
+        self._used = received
+        seen = list(self._seen)
+        v, a = np.zeros(2), np.zeros(2)
+        if len(seen) >= 2:
+            (t1, p1), (t2, p2) = seen[-2], seen[-1]
+            v = (p2 - p1) / (t2 - t1)
+        if len(seen) >= 3:
+            (t0, p0), (t1, p1), (t2, p2) = seen
+            a = 2 * ((p2 - p1) / (t2 - t1) - (p1 - p0) / (t1 - t0)) / (t2 - t0)
+        rows = horizon + 1
+        times = (k + np.arange(rows)) * self.sample_time
+        velocity, acceleration = np.tile(v, (rows, 1)), np.tile(a, (rows, 1))
+        speed, turn_rate, heading = unicycle_reference(velocity, acceleration, self._heading)
+        self._heading = float(heading[0])
+        return ReferenceWindow(times, np.tile(current, (rows, 1)), velocity, acceleration, heading, speed, turn_rate)

@@ -36,6 +36,14 @@ class RunOptions:
     dead_time: float = 1.0
     mock_args: tuple[str, ...] = ()
     name: str = DEFAULT_NAME  # the robot's name in published keys and recorded channels
+    zenoh: bool = False  # a Zenoh session: state out, remote stop in (implied by the trajectory `zenoh`)
+    zenoh_connect: tuple[str, ...] = ()
+    zenoh_listen: tuple[str, ...] = ()
+    reference_timeout: float = 0.5  # s without a fresh streamed point before the robot is held stopped
+
+
+STREAMED = "zenoh"  # the trajectory argument of a reference streamed on khepera/NAME/reference
+STREAMED_DURATION = 3600.0  # s: a streamed run's length unless --duration, {"end": true} or a stop ends it
 
 
 @dataclass
@@ -47,6 +55,14 @@ class Prepared:
     steps: int
     log_path: Path
 
+    @property
+    def streamed(self) -> bool:
+        return self.options.trajectory == STREAMED
+
+    @property
+    def uses_zenoh(self) -> bool:
+        return self.options.zenoh or self.streamed
+
 
 def prepare(options: RunOptions) -> Prepared:
     """Validate every input before anything moves; raises UsageError with one clear line."""
@@ -54,7 +70,10 @@ def prepare(options: RunOptions) -> Prepared:
         raise UsageError(f"--max-speed must be from 1 to 1200 speed units, got {options.max_speed}")
     if options.experiment not in (1, 2):
         raise UsageError(f"--experiment must be 1 or 2, got {options.experiment}")
-    trajectory = load_trajectory(options.trajectory)
+    if options.trajectory == STREAMED:
+        trajectory = _streamed_trajectory(options)
+    else:
+        trajectory = load_trajectory(options.trajectory)
     config = load_config(options.robot, options.config, options.max_speed)
     if options.start is not None:
         start_pose = parse_pose(options.start)
@@ -71,6 +90,7 @@ def prepare(options: RunOptions) -> Prepared:
     if not (math.isfinite(options.dead_time) and options.dead_time > 0):
         raise UsageError(f"--dead-time must be a positive number of seconds, got {options.dead_time}")
     _check_mock_args(options)
+    _check_zenoh(options)
     ts = config.robot.sample_time
     steps = int(math.floor(duration / ts + 1e-9)) + 1
     log_path = Path(options.log or default_log_path(trajectory.name, options.controller))
@@ -79,6 +99,90 @@ def prepare(options: RunOptions) -> Prepared:
             f"--log {log_path}: the JSON summary is written beside the log as <stem>.json; give a .csv path"
         )
     return Prepared(options, config, trajectory, start_pose, steps, log_path)
+
+
+def _streamed_trajectory(options: RunOptions) -> Trajectory:
+    """A stand-in that names the run and gives it a length; the points come over Zenoh."""
+    if options.start is None:
+        raise UsageError("the trajectory zenoh (streamed on khepera/NAME/reference) needs --start x,y,theta")
+
+    def no_samples(times):
+        raise RuntimeError("a streamed reference has no samples ahead of time")
+
+    return Trajectory(STREAMED, STREAMED_DURATION, None, no_samples)
+
+
+def _check_zenoh(options: RunOptions) -> None:
+    if not (math.isfinite(options.reference_timeout) and options.reference_timeout > 0):
+        raise UsageError(f"--reference-timeout must be a positive number of seconds, got {options.reference_timeout}")
+    if (options.zenoh_connect or options.zenoh_listen) and not (options.zenoh or options.trajectory == STREAMED):
+        raise UsageError("--zenoh-connect and --zenoh-listen need --zenoh (or the trajectory zenoh)")
+    if options.zenoh or options.trajectory == STREAMED:
+        from khepera_rhc.zenoh_io import check_endpoint, check_name
+
+        check_name(options.name)
+        for endpoint in (*options.zenoh_connect, *options.zenoh_listen):
+            check_endpoint(endpoint)
+
+
+def make_source(prepared: Prepared) -> Any:
+    """The reference as the loop asks for it: from the trajectory, or streamed (then also the one
+    `zenoh_io.RobotEndpoints` feeds)."""
+    from khepera_rhc.reference import ReferenceSource, StreamedReference
+
+    robot = prepared.config.robot
+    if prepared.streamed:
+        return StreamedReference(prepared.start_pose, robot.sample_time, prepared.options.reference_timeout)
+    return ReferenceSource(prepared.trajectory, robot.sample_time, prepared.options.experiment)
+
+
+def start_source(prepared: Prepared) -> Any:
+    """What the controller's offline stage sees as r(0): a streamed run has no point yet, so the start
+    pose standing still."""
+    from khepera_rhc.reference import HeldReference, ReferenceSource
+
+    robot = prepared.config.robot
+    if prepared.streamed:
+        return HeldReference(prepared.start_pose, robot.sample_time)
+    return ReferenceSource(prepared.trajectory, robot.sample_time, prepared.options.experiment)
+
+
+def run_context(prepared: Prepared, controller: Any, log: RunLog) -> dict[str, Any]:
+    """The summary's description of the run, before its results."""
+    options = prepared.options
+    context = {
+        "trajectory": prepared.trajectory.name,
+        "controller": options.controller,
+        "experiment": 2 if prepared.streamed else options.experiment,
+        "robot": dataclasses.asdict(prepared.config.robot),
+        "controller_params": _controller_params(controller),
+        "start_pose": list(prepared.start_pose),
+        "port": options.port if not options.mock else "mock",
+        "mode": "simulate" if options.port is None and not options.mock else "track",
+        "log": str(log.path),
+        "started_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+    }
+    if options.mock_args:
+        context["mock_args"] = list(options.mock_args)
+    if prepared.uses_zenoh:
+        context["name"] = options.name
+    return context
+
+
+def run_info(prepared: Prepared) -> RunInfo:
+    options, robot = prepared.options, prepared.config.robot
+    return RunInfo(
+        name=options.name,
+        trajectory=prepared.trajectory.name,
+        controller=options.controller,
+        sample_time=robot.sample_time,
+        max_speed=robot.max_speed,
+        total_steps=prepared.steps,
+        reference_path=None if prepared.streamed else prepared.trajectory.path_xy(),
+    )
+
+
+ENDED_WELL = ("completed", "remote-stop")  # exits of a run that did what it was asked (exit code 0)
 
 
 def split_mock_args(text: str | None) -> tuple[str, ...]:
@@ -115,54 +219,42 @@ def execute(
     Ctrl-C/SIGTERM after stopping the robot and writing the summary; RunFailed when the run failed."""
     from khepera_rhc.controllers import make_controller
     from khepera_rhc.loop import LoopConfig, LoopStats, link_errors, run_loop, start_controller, summarize
-    from khepera_rhc.reference import ReferenceSource
 
     options = prepared.options
     robot = prepared.config.robot
     controller = make_controller(options.controller, robot, prepared.config.controllers.get(options.controller, {}))
     # The offline stage (the RHC's SDP (20)) before connecting: a problem there is bad input, and
     # nothing has moved.
-    start_controller(
-        controller, ReferenceSource(prepared.trajectory, robot.sample_time, options.experiment), prepared.start_pose
-    )
-    log = RunLog(prepared.log_path)
-    source = ReferenceSource(prepared.trajectory, robot.sample_time, options.experiment)
+    start_controller(controller, start_source(prepared), prepared.start_pose)
+    source = make_source(prepared)
+    zenoh_stack = contextlib.ExitStack()
+    endpoints = None
+    if prepared.uses_zenoh:  # a session that cannot open is bad input, before anything moves
+        from khepera_rhc import zenoh_io
+
+        session = zenoh_io.open_session(zenoh_io.ZenohSettings(options.zenoh_connect, options.zenoh_listen))
+        zenoh_stack.callback(session.close)
+        endpoints = zenoh_io.RobotEndpoints(session, options.name, source if prepared.streamed else None)
+        observers = [*observers, endpoints.publisher]
+    try:
+        log = RunLog(prepared.log_path)
+    except BaseException:
+        zenoh_stack.close()
+        raise
     loop_config = LoopConfig(
         steps=prepared.steps,
         start_pose=prepared.start_pose,
         dead_time=options.dead_time,
         stop_requested=interrupts.stop_requested,
+        remote_stop=endpoints.commands.stop_requested if endpoints else (lambda: False),
     )
-    context = {
-        "trajectory": prepared.trajectory.name,
-        "controller": options.controller,
-        "experiment": options.experiment,
-        "robot": dataclasses.asdict(robot),
-        "controller_params": _controller_params(controller),
-        "start_pose": list(prepared.start_pose),
-        "port": options.port if not options.mock else "mock",
-        "mode": "simulate" if options.port is None and not options.mock else "track",
-        "log": str(log.path),
-        "started_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-    }
-    if options.mock_args:
-        context["mock_args"] = list(options.mock_args)
+    context = run_context(prepared, controller, log)
     watchers = Observers([*observers, *([_CallbackObserver(on_step)] if on_step else [])])
-    watchers.on_start(
-        RunInfo(
-            name=options.name,
-            trajectory=prepared.trajectory.name,
-            controller=options.controller,
-            sample_time=robot.sample_time,
-            max_speed=robot.max_speed,
-            total_steps=prepared.steps,
-            reference_path=prepared.trajectory.path_xy(),
-        )
-    )
+    watchers.on_start(run_info(prepared))
     cpu_start = time.process_time()
     stats = LoopStats(total_steps=prepared.steps, exit="error")
     link_stats: Any = None
-    with interrupts.installed():
+    with zenoh_stack, interrupts.installed():
         try:
             if interrupts.stop_requested():  # during the set-up: do not even connect
                 raise KeyboardInterrupt
@@ -186,11 +278,13 @@ def execute(
             summary["cpu_s"] = time.process_time() - cpu_start
             if watchers.errors:
                 summary["observer_errors"] = watchers.errors
+            if endpoints is not None:
+                summary.update(endpoints.summary_fields())
             log.write_summary(summary)
             watchers.on_end(summary)
     if stats.exit == "interrupted":
         raise Interrupted(stats.stopped or not stats.commanded)
-    if stats.exit != "completed":
+    if stats.exit not in ENDED_WELL:
         raise RunFailed(f"run ended: {stats.exit}: {stats.error}{_unstopped(stats)} (log: {log.path})")
     return summary
 
@@ -225,9 +319,11 @@ def _default_device(prepared: Prepared) -> Iterator[tuple[Any, Any]]:
     options = prepared.options
     robot = prepared.config.robot
     if options.port is None and not options.mock:
+        from khepera_rhc.loop import RealClock
         from khepera_rhc.sim import IdealRobot, SimClock
 
-        clock = SimClock()
+        # A streamed reference arrives in real time: the simulation waits for it, step by step.
+        clock = RealClock() if prepared.streamed else SimClock()
         yield IdealRobot(robot, prepared.start_pose, clock, robot.max_speed), clock
         return
     from khepera_rhc import link

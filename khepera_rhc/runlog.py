@@ -46,6 +46,7 @@ STATUS_DOC = {
     "sense-fail": "the encoders could not be read within the step; the last command stays on the robot",
     "actuate-fail": "the wheel command could not be sent within the step",
     "invalid": "a non-finite pose or command appeared; the run stops",
+    "no-reference": "a streamed reference had no fresh point: the robot is held stopped (D,0,0)",
 }
 
 

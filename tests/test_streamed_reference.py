@@ -1,0 +1,178 @@
+"""The streamed reference (trajectory `zenoh`) without the network: what a planner's messages become.
+
+Experiment 2's backward differences of received points, the hold when no fresh point is there, and
+bad messages (NaN, a point 1 km away, junk) that are counted and never move the robot.
+"""
+
+import json
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from khepera_rhc.controllers import make_controller
+from khepera_rhc.loop import ControlLoop, LoopConfig, start_controller
+from khepera_rhc.params import PRESETS
+from khepera_rhc.reference import HeldReference, ReferenceSource, StreamedReference
+from khepera_rhc.runlog import RunLog, read_log
+from khepera_rhc.sim import IdealRobot, SimClock
+from khepera_rhc.trajectories import EIGHT
+from khepera_rhc.zenoh_io import jsonable, to_json
+
+TS = 0.15
+START = (0.6, 0.0, math.pi)
+
+
+def point(x, y, t=None):
+    return json.dumps({"x": x, "y": y, **({} if t is None else {"t": t})})
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.integers(3, 40))
+def test_one_point_per_step_gives_experiment_2_of_the_file(steps):
+    """Streamed r(k Ts) one per step: the windows are Experiment 2's on the same trajectory."""
+    clock = SimClock()
+    streamed = StreamedReference(START, TS, clock=clock.monotonic)
+    on_file = ReferenceSource(EIGHT, TS, experiment=2, initial_heading=START[2])
+    for k in range(steps):
+        clock.now = k * TS
+        x, y = EIGHT.position(k * TS)
+        assert streamed.offer(point(x, y, k * TS)) is None
+        got, want = streamed.window(k, 5), on_file.window(k, 5)
+        for name in ("position", "velocity", "acceleration", "heading", "speed", "turn_rate"):
+            np.testing.assert_allclose(getattr(got, name), getattr(want, name), atol=1e-9, err_msg=name)
+
+
+def test_a_step_with_no_new_point_or_two_keeps_the_planners_velocity():
+    """Each step takes the latest point; differences run over the points' own times (0.1 m/s along x)."""
+    clock = SimClock()
+    streamed = StreamedReference((0.0, 0.0, 0.0), TS, clock=clock.monotonic)
+    streamed.offer(point(0.0, 0.0, 0.0))
+    np.testing.assert_allclose(streamed.window(0).velocity[0], [0.0, 0.0])
+    streamed.offer(point(0.015, 0.0, 0.15))
+    np.testing.assert_allclose(streamed.window(1).velocity[0], [0.1, 0.0])
+    window = streamed.window(2)  # no new point, still fresh: the last point, the same velocity
+    np.testing.assert_allclose(window.position[0], [0.015, 0.0])
+    np.testing.assert_allclose(window.velocity[0], [0.1, 0.0])
+    streamed.offer(point(0.03, 0.0, 0.3))
+    streamed.offer(point(0.045, 0.0, 0.45))
+    window = streamed.window(3)
+    np.testing.assert_allclose(window.position[0], [0.045, 0.0])
+    np.testing.assert_allclose(window.velocity[0], [0.1, 0.0])
+    np.testing.assert_allclose(window.acceleration[0], [0.0, 0.0], atol=1e-9)
+
+
+def test_no_point_yet_and_a_stale_point_hold_and_differences_restart_after_a_gap():
+    clock = SimClock()
+    streamed = StreamedReference((0.0, 0.0, 0.0), TS, timeout=0.5, clock=clock.monotonic)
+    assert streamed.window(0) is None
+    streamed.offer(point(0.0, 0.0, 0.0))
+    streamed.offer(point(0.015, 0.0, 0.15))
+    assert streamed.window(1) is not None
+    clock.now = 0.51  # the last point arrived at 0: stale now
+    assert streamed.window(2) is None
+    streamed.offer(point(0.5, 0.0, 3.0))  # resumes far along: no velocity across the gap
+    window = streamed.window(3)
+    np.testing.assert_allclose(window.position[0], [0.5, 0.0])
+    np.testing.assert_allclose(window.velocity[0], [0.0, 0.0])
+
+
+@pytest.mark.parametrize(
+    "message, reason",
+    [
+        ('{"x": NaN, "y": 0.0}', "non-finite"),
+        (point(1000.0, 0.0), "999.4 m from the start, over 10 m"),
+        (point(0.1, 0.0, float("inf")), "non-finite"),
+        ("not json", "not JSON"),
+        ("[1, 2]", "not a JSON object"),
+        ('{"x": 0.1}', '"x" and "y"'),
+        ('{"x": "a", "y": 0}', '"x" and "y"'),
+        (b"\xff\xfe", "not JSON"),
+    ],
+)
+def test_a_bad_message_is_counted_and_ignored(message, reason):
+    streamed = StreamedReference(START, TS, clock=lambda: 0.0)
+    assert reason in streamed.offer(message)
+    assert streamed.rejected == 1 and streamed.received == 0 and not streamed.ended
+    assert reason in streamed.first_rejection
+    assert streamed.window(0) is None
+
+
+def test_a_point_from_the_past_is_refused_and_end_ends():
+    streamed = StreamedReference(START, TS, clock=lambda: 0.0)
+    assert streamed.offer(point(0.6, 0.0, 1.0)) is None
+    assert "does not follow" in streamed.offer(point(0.6, 0.01, 0.5))
+    assert not streamed.ended
+    assert streamed.offer('{"end": true}') is None and streamed.ended
+
+
+def _loop(tmp_path, source, clock, steps=12):
+    robot = PRESETS["khepera4"]
+    controller = make_controller("fl-pd", robot, {})
+    start_controller(controller, HeldReference(START, TS), START)
+    device = IdealRobot(robot, START, clock)
+    log = RunLog(tmp_path / "run.csv")
+    return ControlLoop(device, controller, source, robot, LoopConfig(steps, START), log, clock, None), device
+
+
+def test_bad_points_never_move_the_robot_and_a_good_one_does(tmp_path):
+    clock = SimClock()
+    source = StreamedReference(START, TS, clock=clock.monotonic)
+    loop, device = _loop(tmp_path, source, clock)
+    assert loop.begin()
+    for k in range(12):
+        if k < 8:  # a NaN, a point 1 km away and junk, every step
+            for bad in ('{"x": NaN, "y": 0}', point(1000.0, 0.0), "junk"):
+                source.offer(bad)
+        else:
+            source.offer(point(0.0, 0.01 * k))
+        assert loop.step(k, k * TS) == (k < 11)
+    loop.finish()
+    loop.log.close()
+    rows = read_log(loop.log.path)
+    assert [r["status"] for r in rows[:8]] == ["no-reference"] * 8
+    assert {(r["cmd_left"], r["cmd_right"]) for r in rows[:8]} == {("0", "0")}
+    assert device.commands[:8] == [(0, 0)] * 8
+    assert rows[8]["status"] == "ok" and device.commands[8] != (0, 0)
+    assert source.rejected == 24 and source.received == 4
+    assert loop.stats.exit == "completed"
+    # The indices cover the steps with a reference only, timed from the first of them.
+    assert loop.stats.t == [k * TS for k in range(8, 12)]
+
+
+def test_end_ends_at_the_next_step_boundary_and_the_robot_is_stopped(tmp_path):
+    clock = SimClock()
+    source = StreamedReference(START, TS, clock=clock.monotonic)
+    loop, device = _loop(tmp_path, source, clock)
+    assert loop.begin()
+    source.offer(point(0.0, 0.0))
+    assert loop.step(0, 0.0) and loop.step(1, TS)
+    source.offer('{"end": true}')
+    assert not loop.step(2, 2 * TS)
+    stats = loop.finish()
+    assert stats.exit == "completed" and stats.steps == 2 and stats.stopped
+    assert device.commands[0] == (0, 0)  # step 0 has the window begin() saw: none yet
+    assert device.commands[1] != (0, 0) and device.commands[-1] == (0, 0)
+
+
+def test_a_remote_stop_ends_any_run_as_remote_stop(tmp_path):
+    clock = SimClock()
+    source = ReferenceSource(EIGHT, TS)
+    loop, device = _loop(tmp_path, source, clock)
+    asked = []
+    loop.config.remote_stop = lambda: len(asked) >= 3
+    assert loop.begin()
+    k = 0
+    while loop.step(k, k * TS):
+        asked.append(k)
+        k += 1
+    stats = loop.finish()
+    assert stats.exit == "remote-stop" and stats.steps == 3 and device.commands[-1] == (0, 0)
+
+
+def test_state_json_has_numbers_as_numbers_and_null_for_nan():
+    row = {"k": 3, "x": 0.5, "x_ref": float("nan"), "enc_left": None, "status": "no-reference"}
+    assert json.loads(to_json(row)) == {"k": 3, "x": 0.5, "x_ref": None, "enc_left": None, "status": "no-reference"}
+    assert jsonable({"a": [np.float64(1.5), float("inf")]}) == {"a": [1.5, None]}
