@@ -16,6 +16,7 @@ from khepera_rhc.errors import Interrupted, RunFailed, UsageError
 from khepera_rhc.interrupts import interrupts
 from khepera_rhc.observers import DEFAULT_NAME, Observers, RunInfo, RunObserver
 from khepera_rhc.params import Config, load_config
+from khepera_rhc.results import RunExit, RunMode, RunSummary
 from khepera_rhc.runlog import RunLog, default_log_path
 from khepera_rhc.trajectories import Trajectory, load_trajectory, parse_pose
 
@@ -28,10 +29,11 @@ class RunOptions:
     config: Path | None = None
     start: str | None = None
     duration: float | None = None
-    max_speed: int | None = None  # None: the preset's or the config file's limit (250 by default)
+    max_speed: int | None = None  # None: the preset's or the config file's limit (RobotParams' by default)
     log: Path | None = None
     experiment: int = 1
-    port: str | None = None  # None: simulate with the ideal robot
+    mode: RunMode = RunMode.simulate  # simulate: the ideal robot; track: a robot over the serial stack
+    port: str | None = None  # with track: the serial device or URL (ignored with mock)
     mock: bool = False
     dead_time: float = 1.0
     mock_args: tuple[str, ...] = ()
@@ -66,15 +68,19 @@ class Prepared:
 
 def prepare(options: RunOptions) -> Prepared:
     """Validate every input before anything moves; raises UsageError with one clear line."""
-    if options.max_speed is not None and not 1 <= options.max_speed <= 1200:
-        raise UsageError(f"--max-speed must be from 1 to 1200 speed units, got {options.max_speed}")
+    if options.mode == RunMode.track and options.port is None and not options.mock:
+        raise UsageError("a track run needs --port or --mock")
+    if options.mode == RunMode.simulate and (options.port is not None or options.mock):
+        raise UsageError("a simulated run drives the ideal robot: --port and --mock belong to track")
     if options.experiment not in (1, 2):
         raise UsageError(f"--experiment must be 1 or 2, got {options.experiment}")
     if options.trajectory == STREAMED:
         trajectory = _streamed_trajectory(options)
     else:
         trajectory = load_trajectory(options.trajectory)
-    config = load_config(options.robot, options.config, options.max_speed)
+    from khepera_rhc.controllers import REGISTRY  # the registry imports no controller module
+
+    config = load_config(options.robot, options.config, options.max_speed, known_controllers=REGISTRY)
     if options.start is not None:
         start_pose = parse_pose(options.start)
     elif trajectory.start_pose is not None:
@@ -158,14 +164,12 @@ def run_context(prepared: Prepared, controller: Any, log: RunLog) -> dict[str, A
         "controller_params": _controller_params(controller),
         "start_pose": list(prepared.start_pose),
         "port": options.port if not options.mock else "mock",
-        "mode": "simulate" if options.port is None and not options.mock else "track",
+        "mode": options.mode,
         "log": str(log.path),
         "started_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     }
     if options.mock_args:
         context["mock_args"] = list(options.mock_args)
-    if prepared.uses_zenoh:
-        context["name"] = options.name
     return context
 
 
@@ -182,7 +186,7 @@ def run_info(prepared: Prepared) -> RunInfo:
     )
 
 
-ENDED_WELL = ("completed", "remote-stop")  # exits of a run that did what it was asked (exit code 0)
+ENDED_WELL = (RunExit.completed, RunExit.remote_stop)  # exits of a run that did what it was asked (exit code 0)
 
 
 def split_mock_args(text: str | None) -> tuple[str, ...]:
@@ -214,7 +218,7 @@ def execute(
     on_step: Callable | None = None,
     observers: Sequence[RunObserver] = (),
     device_factory: Callable[[Prepared], contextlib.AbstractContextManager] | None = None,
-) -> dict[str, Any]:
+) -> RunSummary:
     """Run to the end; returns the summary (also written beside the log). Raises KeyboardInterrupt on
     Ctrl-C/SIGTERM after stopping the robot and writing the summary; RunFailed when the run failed."""
     from khepera_rhc.controllers import make_controller
@@ -252,7 +256,7 @@ def execute(
     watchers = Observers([*observers, *([_CallbackObserver(on_step)] if on_step else [])])
     watchers.on_start(run_info(prepared))
     cpu_start = time.process_time()
-    stats = LoopStats(total_steps=prepared.steps, exit="error")
+    stats = LoopStats(total_steps=prepared.steps, exit=RunExit.error)
     link_stats: Any = None
     with zenoh_stack, interrupts.installed():
         try:
@@ -266,23 +270,21 @@ def execute(
                 finally:
                     interrupts.disarm()  # the robot has been stopped; nothing may cut the rest short
         except KeyboardInterrupt:  # while connecting or starting the mock: nothing moved yet
-            stats.exit = "interrupted"
+            stats.exit = RunExit.interrupted
         except link_errors() as exc:  # the link failed while connecting: nothing moved yet
-            stats.exit, stats.error = "link-lost", str(exc)
+            stats.exit, stats.error = RunExit.link_lost, str(exc)
         finally:
             interrupts.disarm()  # also when connecting failed
             log.close()
             summary = summarize(stats, **context)
-            if dataclasses.is_dataclass(link_stats):
-                summary["link"] = dataclasses.asdict(link_stats)
-            summary["cpu_s"] = time.process_time() - cpu_start
-            if watchers.errors:
-                summary["observer_errors"] = watchers.errors
-            if endpoints is not None:
-                summary.update(endpoints.summary_fields())
+            if dataclasses.is_dataclass(link_stats) and not isinstance(link_stats, type):
+                summary.link = dataclasses.asdict(link_stats)
+            summary.cpu_s = time.process_time() - cpu_start
+            summary.observer_errors = list(watchers.errors) or None
+            summary.zenoh = endpoints.summary_fields() if endpoints is not None else None
             log.write_summary(summary)
             watchers.on_end(summary)
-    if stats.exit == "interrupted":
+    if stats.exit == RunExit.interrupted:
         raise Interrupted(stats.stopped or not stats.commanded)
     if stats.exit not in ENDED_WELL:
         raise RunFailed(f"run ended: {stats.exit}: {stats.error}{_unstopped(stats)} (log: {log.path})")
@@ -298,7 +300,7 @@ class _CallbackObserver:
     def on_start(self, info: RunInfo) -> None:
         pass
 
-    def on_end(self, summary: Any) -> None:
+    def on_end(self, summary: RunSummary) -> None:
         pass
 
 
@@ -318,7 +320,7 @@ def _controller_params(controller: Any) -> dict[str, Any] | None:
 def _default_device(prepared: Prepared) -> Iterator[tuple[Any, Any]]:
     options = prepared.options
     robot = prepared.config.robot
-    if options.port is None and not options.mock:
+    if options.mode == RunMode.simulate:
         from khepera_rhc.loop import RealClock
         from khepera_rhc.sim import IdealRobot, SimClock
 

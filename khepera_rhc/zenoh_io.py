@@ -28,6 +28,7 @@ from khepera_rhc.observers import RunInfo
 if TYPE_CHECKING:
     from khepera_rhc.loop import LoopStats
     from khepera_rhc.reference import StreamedReference
+    from khepera_rhc.results import RunSummary
     from khepera_rhc.runlog import StepRow
 
 log = logging.getLogger(__name__)
@@ -88,6 +89,8 @@ def jsonable(value: Any) -> Any:
     """Numbers as numbers; NaN, infinities and None as null (JSON has no NaN)."""
     if isinstance(value, float):
         return value if math.isfinite(value) else None
+    if hasattr(value, "as_dict"):  # the RunSummary
+        return jsonable(value.as_dict())
     if isinstance(value, Mapping):
         return {str(k): jsonable(v) for k, v in value.items()}
     if isinstance(value, list | tuple):
@@ -116,7 +119,7 @@ class StatePublisher:
     def on_step(self, row: StepRow, stats: LoopStats) -> None:
         self._state.put(to_json(dataclasses.asdict(row)))
 
-    def on_end(self, summary: Mapping[str, Any]) -> None:
+    def on_end(self, summary: RunSummary) -> None:
         self._summary.put(to_json(summary))
 
 
@@ -166,9 +169,10 @@ class RobotEndpoints:
             )
 
     def summary_fields(self) -> dict[str, Any]:
-        fields: dict[str, Any] = {"zenoh": {"name": self.name, "rejected_commands": self.commands.rejected}}
+        """The summary's `zenoh` entry: the name, and what came in that was counted and ignored."""
+        fields: dict[str, Any] = {"name": self.name, "rejected_commands": self.commands.rejected}
         if self.reference is not None:
-            fields["zenoh"].update(
+            fields.update(
                 received_points=self.reference.received,
                 rejected_points=self.reference.rejected,
                 first_rejection=self.reference.first_rejection,

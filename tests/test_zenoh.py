@@ -103,8 +103,8 @@ def test_a_streamed_eight_tracks_as_experiment_2_on_the_file(tmp_path):
     assert len(tracked) == points and all(r["status"] in ("ok", "fallback") for r in tracked)
 
     on_file = execute(prepare(RunOptions("eight", experiment=2, duration=(points - 1) * TS, log=tmp_path / "file.csv")))
-    assert on_file["steps"] == points
-    for index, value in on_file["metrics"].items():
+    assert on_file.steps == points
+    for index, value in on_file.metrics.items():
         assert summary["metrics"][index] == pytest.approx(value, rel=0.02), index
 
 
