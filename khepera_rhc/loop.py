@@ -92,7 +92,7 @@ class InvalidCommand(Exception):
 
 # Inside a step, a numeric overflow or an invalid operation (inf - inf, 0 * inf) anywhere upstream of
 # the command raises instead of warning, and stops the run like a NaN would; underflow is harmless.
-FLOAT_ERRORS = {"over": "raise", "invalid": "raise", "divide": "raise", "under": "ignore"}
+FLOAT_ERRORS: dict[str, Any] = {"over": "raise", "invalid": "raise", "divide": "raise", "under": "ignore"}
 
 
 def checked(window: ReferenceWindow) -> ReferenceWindow:
@@ -298,7 +298,8 @@ class ControlLoop:
             status = StepStatus.sense_fail  # the robot keeps its last command; odometry catches up next read
         pose = self.odometry.update(enc) if enc is not None else self.odometry.pose
         ref = np.full(2, math.nan)  # until the window is known to be finite
-        solve_ms, demand, clamped = None, (None, None), 0
+        solve_ms, clamped = None, 0
+        demand: tuple[float | None, float | None] = (None, None)
         target: tuple[int, int] | None = None  # set once a command has passed every check
         try:
             with np.errstate(**FLOAT_ERRORS):
