@@ -325,7 +325,7 @@ def _default_device(prepared: Prepared) -> Iterator[tuple[Any, Any]]:
         from khepera_rhc.sim import IdealRobot, SimClock
 
         # A streamed reference arrives in real time: the simulation waits for it, step by step.
-        clock = RealClock() if prepared.streamed else SimClock()
+        clock: Any = RealClock() if prepared.streamed else SimClock()  # the robot reads only monotonic()
         yield IdealRobot(robot, prepared.start_pose, clock, robot.max_speed), clock
         return
     from khepera_rhc import link
