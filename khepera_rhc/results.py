@@ -45,7 +45,7 @@ class RunMode(StrEnum):
 
 
 # Keys written only when they have a value; every other key is always there (null when unknown).
-_OPTIONAL = frozenset({"mock_args", "traceback", "telemetry_error", "link", "observer_errors"})
+_OPTIONAL = frozenset({"mock_args", "traceback", "telemetry_error", "link", "observer_errors", "zenoh"})
 
 
 @dataclass
@@ -82,6 +82,7 @@ class RunSummary:
     link: dict[str, Any] | None = None
     cpu_s: float = 0.0
     observer_errors: list[str] | None = None
+    zenoh: dict[str, Any] | None = None  # name, received/rejected points and commands (with --zenoh)
 
     def as_dict(self) -> dict[str, Any]:
         """The summary as plain JSON values (enums as their strings), optional keys only when set."""
