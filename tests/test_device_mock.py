@@ -233,10 +233,10 @@ def test_retries_ride_through_random_faults(kh4mock: Open) -> None:
 
 
 def test_latency_within_the_timeout_is_fine(kh4mock: Open) -> None:
-    device = kh4mock(latency=60)
+    device = kh4mock(latency=60)  # each way
     begin = device.clock.monotonic()
     assert device.version() == Version("C", 2)
-    assert device.clock.monotonic() - begin == pytest.approx(0.06)
+    assert device.clock.monotonic() - begin == pytest.approx(0.12)  # the round trip, on the port's clock
 
 
 def test_link_events_are_logged_for_verbose_runs(kh4mock: Open, caplog: pytest.LogCaptureFixture) -> None:
@@ -352,7 +352,7 @@ def test_late_replies_are_not_taken_for_the_next_request(tmp_path: Path) -> None
         with pytest.raises(UnexpectedReply, match="got 'r'"):  # E again at 0.65 s meets R's reply at 0.7 s
             device.read_speeds()
         device.close(stop=False)
-    assert [e["rx"] for e in log_entries(tmp_path / "mock.jsonl")][:3] == ["B", "R", "E"]  # all served
+    assert [e["rx"] for e in mock_entries(tmp_path / "mock.jsonl")][:3] == ["B", "R", "E"]  # all served
 
 
 # --- ports that cannot be opened --------------------------------------------------------------
