@@ -406,14 +406,39 @@ BAD_INPUTS: dict[str, tuple[Callable[[Path], list[str]], str]] = {
 }
 
 
+def track_in_process(workdir: Path, name: str, *args: str, capsys: pytest.CaptureFixture[str]) -> Run:
+    """What `track` (cli_runs.track) does, by the CLI's own entry point in this process: no interpreter
+    to start for an input that is refused before anything moves."""
+    from khepera_rhc.cli import app
+
+    log = workdir / f"{name}.csv"
+    argv = ["track", *args, "--no-live", "--log", str(log), "--mock"]
+    started = time.monotonic()
+    with pytest.raises(SystemExit) as ended:
+        app(argv, prog_name="khepera-rhc")
+    out, err = capsys.readouterr()
+    code = ended.value.code if isinstance(ended.value.code, int) else 1
+    return Run(argv, code, out, err, time.monotonic() - started, log, log.with_suffix(".mock.jsonl"))
+
+
 @pytest.mark.parametrize("case", list(BAD_INPUTS))
-def test_bad_input_is_one_line_exit_2_and_nothing_moves(case: str, tmp_path: Path) -> None:
+def test_bad_input_is_one_line_exit_2_and_nothing_moves(
+    case: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     make_args, message = BAD_INPUTS[case]
-    run = track(tmp_path, "bad", *make_args(tmp_path), timeout=60)
+    run = track_in_process(tmp_path, "bad", *make_args(tmp_path), capsys=capsys)
     assert run.returncode == 2, run.describe()
     assert_one_line_error(run, message)
     assert not run.log.exists() or run.rows == []
     assert all(e["rx"] == "D,0,0" for e in wheel_commands(run.mock_entries))
+
+
+def test_bad_input_through_the_installed_command(tmp_path: Path) -> None:
+    # The cases above call the CLI in this process; one goes through the console script as a user's does.
+    run = track(tmp_path, "bad", "octagon", timeout=60)
+    assert run.returncode == 2, run.describe()
+    assert_one_line_error(run, "unknown trajectory")
+    assert not run.log.exists() and not run.mock_log.exists()
 
 
 def test_an_unwritable_log_location_fails_before_the_robot_moves(tmp_path: Path) -> None:
