@@ -84,6 +84,15 @@ LogOpt = Annotated[
     ),
 ]
 ExperimentOpt = Annotated[int, typer.Option(help="1: the reference and its derivatives known ahead; 2: only r(k)")]
+CompensateOpt = Annotated[
+    bool,
+    typer.Option(
+        "--compensate/--no-compensate",
+        help="delay-compensated control: the pose and the reference predicted to when the command takes effect "
+        "(estimated from the link's round trips), the command shaped for [robot] motor_lag; "
+        "a no-op without delay or lag",
+    ),
+]
 
 
 def _run(options, live: bool | None) -> None:
@@ -133,6 +142,7 @@ def track(
         None, "--live/--no-live", help="live console telemetry; default: when stdout is a terminal"
     ),
     experiment: ExperimentOpt = 1,
+    compensate: CompensateOpt = True,
     dead_time: float = typer.Option(1.0, help="seconds without a good reply before the link counts as lost"),
     mock_args: str | None = typer.Option(
         None,
@@ -161,6 +171,7 @@ def track(
             mock=mock,
             dead_time=dead_time,
             mock_args=split_mock_args(mock_args),
+            compensate=compensate,
         )
         _run(options, live)
 
@@ -181,8 +192,22 @@ def simulate(
         False, "--live/--no-live", help="console telemetry (off by default: it runs faster than real time)"
     ),
     experiment: ExperimentOpt = 1,
+    compensate: CompensateOpt = True,
+    latency: float = typer.Option(
+        0.0, "--latency", metavar="MS", help="simulated link: one-way delay each way, ms (as mock-robot --latency)"
+    ),
+    jitter: float = typer.Option(
+        0.0, "--jitter", metavar="MS", help="simulated link: U(0, MS) more delay, drawn for each direction"
+    ),
+    motor_lag: float = typer.Option(
+        0.0,
+        "--motor-lag",
+        metavar="S",
+        help="simulated motors' first-order lag, s (tell the controller with [robot] motor_lag in --config)",
+    ),
 ) -> None:
-    """Run the same loop against an ideal kinematic robot, as fast as the computer allows."""
+    """Run the same loop against an ideal kinematic robot (optionally behind a delayed link, with lagging
+    motors), as fast as the computer allows."""
     from khepera_rhc.run import RunOptions
 
     options = RunOptions(
@@ -195,6 +220,10 @@ def simulate(
         max_speed=max_speed,
         log=log,
         experiment=experiment,
+        compensate=compensate,
+        latency_ms=latency,
+        jitter_ms=jitter,
+        motor_lag=motor_lag,
     )
     _guarded(lambda: _run(options, live))
 

@@ -17,6 +17,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from drivers.protocol import clamp_speed
+from khepera_rhc.compensation import LinkTiming, WheelModel, shape
 from khepera_rhc.controllers.base import Controller
 from khepera_rhc.metrics import percentiles, tracking_indices
 from khepera_rhc.odometry import Odometry
@@ -24,8 +25,10 @@ from khepera_rhc.params import RobotParams
 from khepera_rhc.reference import ReferenceSource, ReferenceWindow
 from khepera_rhc.runlog import RunLog, StepRow
 
-SENSE_SHARE = 0.45  # of Ts: the encoder read and its retries end by then
-ACTUATE_SHARE = 0.9  # of Ts: the wheel command and its retries end by then
+SENSE_SHARE = 0.45  # of Ts: the encoder read and its retries end by then (later on a slow link, see below)
+ACTUATE_SHARE = 0.97  # of Ts: the wheel command and its retries end by then; the rest logs the step
+ROUND_TRIP_PROBES = 5  # B requests timed at connect
+COMPUTE_ALLOWANCE = 0.005  # s of computation per step assumed by the round-trip check (rhc p99: 3 ms)
 STOP_BUDGET = 1.0  # s of retries for the final D,0,0: a stalled robot costs ~3 timeouts, a flaky one many tries
 
 
@@ -74,7 +77,9 @@ class LoopStats:
     telemetry_error: str | None = None  # telemetry that failed was switched off; control went on
     error: str | None = None
     traceback: str | None = None
-    t: list[float] = field(default_factory=list)
+    t: list[float] = field(default_factory=list)  # the steps' t_sample: the indices integrate over it
+    delay_ms: list[float] = field(default_factory=list)
+    round_trip_ms: float | None = None  # measured at connect
     errors: list[float] = field(default_factory=list)
     solve_ms: list[float] = field(default_factory=list)
     period_ms: list[float] = field(default_factory=list)
@@ -83,6 +88,15 @@ class LoopStats:
 
 class InvalidCommand(Exception):
     """A non-finite pose, reference or command: nothing unchecked is ever sent."""
+
+
+class LinkTooSlow(Exception):
+    """Two round trips and the step's computation do not fit in Ts: refused before anything moves."""
+
+
+def smallest_workable_ts(round_trip: float) -> float:
+    """s: the shortest Ts in which a read, the computation and a command fit in the actuation share."""
+    return (2 * round_trip + COMPUTE_ALLOWANCE) / ACTUATE_SHARE
 
 
 # Inside a step, a numeric overflow or an invalid operation (inf - inf, 0 * inf) anywhere upstream of
@@ -95,6 +109,12 @@ def checked(window: ReferenceWindow) -> ReferenceWindow:
         if not np.all(np.isfinite(getattr(window, name))):
             raise InvalidCommand(f"non-finite reference {name} at t = {window.t[0]:g} s")
     return window
+
+
+def checked_point(point: np.ndarray, t: float) -> np.ndarray:
+    if not np.all(np.isfinite(point)):
+        raise InvalidCommand(f"non-finite reference position at t = {t:g} s")
+    return point
 
 
 def _invalid_reason(exc: Exception) -> str:
@@ -131,6 +151,7 @@ class LoopConfig:
     steps: int
     start_pose: tuple[float, float, float]
     dead_time: float = 1.0  # s without a good reply before the link counts as lost
+    compensate: bool = True  # predict the pose and the reference to the actuation instant; shape for the lag
     stop_requested: Callable[[], bool] = lambda: False  # polled at step boundaries (Ctrl-C, SIGTERM)
 
 
@@ -161,6 +182,9 @@ class ControlLoop:
         self.link_errors = link_errors()
         self.stats = LoopStats(total_steps=config.steps)
         self.sent = (0, 0)  # the last command the robot acknowledged
+        self.timing = LinkTiming()
+        self.wheels = WheelModel(robot, robot.motor_lag)
+        self.round_trip = 0.0  # s, measured at connect
 
     def run(self) -> LoopStats:
         stats = self.stats
@@ -172,6 +196,8 @@ class ControlLoop:
             stats.exit, stats.error = "invalid-command", _invalid_reason(exc)
         except self.link_errors as exc:
             stats.exit, stats.error = "link-lost", str(exc)
+        except LinkTooSlow as exc:
+            stats.exit, stats.error = "link-too-slow", str(exc)
         except Exception as exc:  # noqa: BLE001 - a robot must stop whatever broke; the CLI shows one line
             stats.exit, stats.error = "error", f"{type(exc).__name__}: {exc}"
             stats.traceback = traceback.format_exc()
@@ -187,6 +213,7 @@ class ControlLoop:
         """The controller has been started (its offline stage) by the caller, before connecting."""
         ts = self.robot.sample_time
         self._check_stop_request()
+        self._check_round_trip()
         # Retried for up to the dead time, as a read in the loop would be: one glitch must not end a run.
         counts = self.device.read_encoders(deadline=self.clock.monotonic() + self.config.dead_time)
         self.odometry = Odometry(self.robot, self.config.start_pose, counts)
@@ -197,6 +224,8 @@ class ControlLoop:
         # fails would otherwise leave the robot on its last command for the whole run.
         self.last_sensed = self.last_actuated = start
         previous_start: float | None = None
+        self.start = start
+        self.wheels.advance(start)
         for k in range(self.config.steps):
             deadline = start + k * ts
             self.clock.sleep_until(deadline)
@@ -217,6 +246,37 @@ class ControlLoop:
                     return
         self.stats.exit = "completed"
 
+    def _check_round_trip(self) -> None:
+        """A few B requests: when a read, the computation and a command cannot fit in Ts, stop now.
+
+        Strict request/reply costs two round trips per step; on a slower link every step would fail.
+        Devices without `version` (test doubles) are not probed.
+        """
+        probe = getattr(self.device, "version", None)
+        if probe is None:
+            return
+        trips = []
+        for _ in range(ROUND_TRIP_PROBES):
+            sent = self.clock.monotonic()
+            probe(deadline=sent + self.config.dead_time)
+            trips.append(self.clock.monotonic() - sent)
+        self.round_trip = float(np.median(trips))
+        self.stats.round_trip_ms = self.round_trip * 1000
+        ts = self.robot.sample_time
+        needed = smallest_workable_ts(self.round_trip)
+        if needed > ts:
+            raise LinkTooSlow(
+                f"link too slow for Ts = {ts:g} s: round trip {self.round_trip * 1000:.1f} ms (median of "
+                f"{ROUND_TRIP_PROBES} B requests); the smallest workable Ts is {math.ceil(needed * 1000) / 1000:.3f} s "
+                "([robot] sample_time in --config)"
+            )
+
+    def _sense_by(self, deadline: float) -> float:
+        # The read may run until the command still has one round trip and the computation left: on a slow
+        # link the fixed share would cut off reads that are merely delayed.
+        ts = self.robot.sample_time
+        return deadline + max(SENSE_SHARE * ts, ACTUATE_SHARE * ts - self.round_trip - COMPUTE_ALLOWANCE)
+
     def _telemetry(self, row: StepRow) -> None:
         """Telemetry must never stop the control: one that fails (a closed pipe) is switched off."""
         if self.on_step is None:
@@ -229,35 +289,54 @@ class ControlLoop:
 
     def _step(self, k: int, deadline: float, step_start: float, previous_start: float | None) -> StepRow:
         stats, robot, limit = self.stats, self.robot, self.robot.max_speed
+        delay_ms: float | None = None
         # Retries of a request end within its share of the step, so a stalled read still leaves time
         # to send the command, and the step ends before the next one is due.
-        sense_by = deadline + SENSE_SHARE * robot.sample_time
+        sense_by = self._sense_by(deadline)
         actuate_by = deadline + ACTUATE_SHARE * robot.sample_time
         status = "ok"
         enc: tuple[int, int] | None = None
+        asked = self.clock.monotonic()
         try:
             enc = self.device.read_encoders(deadline=sense_by)
-            self.last_sensed = self.clock.monotonic()
+            self.last_sensed = replied = self.clock.monotonic()
+            sampled = self.timing.served_at(asked, replied)
         except self.link_errors:
             status = "sense-fail"  # the robot keeps its last command; odometry catches up next read
+            replied = self.clock.monotonic()
+            sampled = asked + self.timing.one_way  # what the pose would have been: for the log only
         pose = self.odometry.update(enc) if enc is not None else self.odometry.pose
+        actuation = self.timing.actuation_time(replied)
         ref = np.full(2, math.nan)  # until the window is known to be finite
         solve_ms, demand, clamped = None, (None, None), 0
         target: tuple[int, int] | None = None  # set once a command has passed every check
         try:
             with np.errstate(**FLOAT_ERRORS):
-                # The window is computed every step, so Experiment 2's differences see every point.
-                window = self.start_window if k == 0 else checked(self.source.window(k, self.controller.horizon))
-                ref = window.current
+                # The window is computed every step, so Experiment 2's differences see every point. With
+                # compensation it starts at the actuation instant (step 0's was checked before the start).
+                offset = actuation - deadline if self.config.compensate else 0.0
+                horizon = self.controller.horizon
+                window = self.start_window if k == 0 else checked(self.source.window(k, horizon, offset))
+                ref = self._reference_at(sampled - self.start, window)
                 if status == "ok":
                     if not np.all(np.isfinite(pose)):
                         raise InvalidCommand(f"non-finite pose estimate {pose.tolist()}")
                     tick = time.perf_counter()
-                    command = self.controller.step(pose.copy(), window)
+                    seen, wheels_then = pose, None
+                    if self.config.compensate:
+                        seen, wheels_then = self.wheels.predict(pose, sampled, actuation)
+                        if not np.all(np.isfinite(seen)):
+                            raise InvalidCommand(f"non-finite predicted pose {seen.tolist()}")
+                    command = self.controller.step(seen.copy(), window)
                     solve_ms = (time.perf_counter() - tick) * 1000
                     status = command.status
                     wanted = to_wheel_units(robot, command.wheels)
                     demand = to_wheel_units(robot, command.demand)
+                    if wheels_then is not None and robot.motor_lag > 0:
+                        # The law asks for the mean speed over the step; through the lag that needs more.
+                        wanted = tuple(
+                            shape(w, v0, robot.motor_lag, robot.sample_time) for w, v0 in zip(wanted, wheels_then)
+                        )
                     target = (clamp_units(wanted[0], limit), clamp_units(wanted[1], limit))
         except (InvalidCommand, FloatingPointError, OverflowError) as exc:
             status, stats.error = "invalid", _invalid_reason(exc)
@@ -268,9 +347,14 @@ class ControlLoop:
                 stats.violations += any(math.isfinite(d) and abs(d) > limit + 0.5 for d in demand)
                 stats.fallbacks += status == "fallback"
                 stats.commanded = True  # from here the robot may have received it, acknowledged or not
+                written = self.clock.monotonic()
+                self.timing.observe_gap(written - replied)
                 try:
                     self.sent = self.device.set_speeds(*target, deadline=actuate_by)
-                    self.last_actuated = self.clock.monotonic()
+                    self.last_actuated = acked = self.clock.monotonic()
+                    effect = self.timing.served_at(written, acked)
+                    self.wheels.commanded(effect, self.sent)
+                    delay_ms = (effect - sampled) * 1000
                 except self.link_errors:
                     status = "actuate-fail"
         stats.failed_steps += status in ("sense-fail", "actuate-fail")
@@ -299,7 +383,16 @@ class ControlLoop:
             demand_right=demand[1],
             clamped=clamped,
             late_ms=(step_start - deadline) * 1000,
+            t_sample=sampled - self.start,
+            delay_ms=delay_ms,
         )
+
+    def _reference_at(self, t: float, window: ReferenceWindow) -> np.ndarray:
+        """r at the sampling instant: the error measures the pose against the reference of its own moment."""
+        position_at = getattr(self.source, "position_at", None)
+        if position_at is None:  # a streamed reference knows only its current point
+            return window.current
+        return checked_point(position_at(t), t)
 
 
 def stop_robot(device: Device, budget: float = STOP_BUDGET) -> bool:
@@ -323,7 +416,9 @@ def stop_robot(device: Device, budget: float = STOP_BUDGET) -> bool:
 
 def _record(stats: LoopStats, row: StepRow) -> None:
     stats.steps += 1
-    stats.t.append(row.t)
+    stats.t.append(row.t if row.t_sample is None else row.t_sample)
+    if row.delay_ms is not None:
+        stats.delay_ms.append(row.delay_ms)
     stats.errors.append(row.error)
     if row.solve_ms is not None:
         stats.solve_ms.append(row.solve_ms)
@@ -335,6 +430,7 @@ def _record(stats: LoopStats, row: StepRow) -> None:
 def summarize(stats: LoopStats, **context: Any) -> dict[str, Any]:
     p50, p99, pmax = percentiles(stats.period_ms, 50, 99, 100)
     s50, s99, smax = percentiles(stats.solve_ms, 50, 99, 100)
+    d50, d99 = percentiles(stats.delay_ms, 50, 99)
     with np.errstate(all="ignore"):  # the indices of a run that blew up are inf: say so, quietly
         metrics = tracking_indices(stats.t, stats.errors)
     return {
@@ -350,6 +446,8 @@ def summarize(stats: LoopStats, **context: Any) -> dict[str, Any]:
         "failed_steps": stats.failed_steps,
         "period_ms": {"p50": p50, "p99": p99, "max": pmax},
         "solve_ms": {"median": s50, "p99": s99, "max": smax},
+        "delay": {"p50": d50, "p99": d99},  # ms, estimated sense-to-actuate
+        "round_trip_ms": stats.round_trip_ms,
         "exit": stats.exit,
         "stopped": stats.stopped,
         "error": stats.error,

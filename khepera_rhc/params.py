@@ -30,6 +30,7 @@ class RobotParams:
     speed_unit: float = 0.00067810  # m/s of wheel rim per speed unit (KH4_SPEED_TO_MM_S)
     max_speed: int = 250  # speed units; the limit the controllers must respect
     sample_time: float = 0.15  # s
+    motor_lag: float = 0.0  # s: the motors' first-order lag known to the controller (0: none, no shaping)
 
     @property
     def metres_per_pulse(self) -> float:
@@ -61,6 +62,7 @@ class RobotParams:
                 f"max speed must be an integer from 1 to {FIRMWARE_MAX_SPEED} speed units, got {self.max_speed}",
             ),
             (self.sample_time > 0, "robot.sample_time (Ts) must be > 0 (s)"),
+            (self.motor_lag >= 0, "robot.motor_lag must be >= 0 (s)"),
         ]
         for ok, message in checks:
             if not ok or not _all_finite(self):

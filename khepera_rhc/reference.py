@@ -74,12 +74,18 @@ class ReferenceSource:
         self._heading = initial_heading
         self._last_k = -1
 
-    def window(self, k: int, horizon: int = 0) -> ReferenceWindow:
+    def position_at(self, t: float) -> Array:
+        """r(t) itself, for measuring the tracking error at the instant the encoders were sampled."""
+        return np.asarray(self.trajectory.position(t), dtype=float)
+
+    def window(self, k: int, horizon: int = 0, offset: float = 0.0) -> ReferenceWindow:
+        """Samples at k Ts + offset + i Ts; `offset` (s) moves the window to the actuation instant of a
+        delayed command. Experiment 2 extrapolates the current point along its estimated velocity."""
         if k != self._last_k + 1:
             raise ValueError(f"reference steps must be asked in order: expected {self._last_k + 1}, got {k}")
         self._last_k = k
         ts = self.sample_time
-        times = (k + np.arange(horizon + 1)) * ts
+        times = (k + np.arange(horizon + 1)) * ts + offset
         if self.experiment == 1:
             position, velocity, acceleration = self.trajectory.sample(times)
         else:
@@ -89,7 +95,7 @@ class ReferenceSource:
             v = (seen[-1] - seen[-2]) / ts if len(seen) >= 2 else np.zeros(2)
             a = (seen[-1] - 2 * seen[-2] + seen[-3]) / ts**2 if len(seen) >= 3 else np.zeros(2)
             rows = horizon + 1
-            position = np.tile(current, (rows, 1))
+            position = np.tile(current + v * offset, (rows, 1))
             velocity = np.tile(v, (rows, 1))
             acceleration = np.tile(a, (rows, 1))
         speed, turn_rate, heading = unicycle_reference(velocity, acceleration, self._heading)

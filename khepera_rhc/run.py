@@ -36,6 +36,10 @@ class RunOptions:
     dead_time: float = 1.0
     mock_args: tuple[str, ...] = ()
     name: str = DEFAULT_NAME  # the robot's name in published keys and recorded channels
+    compensate: bool = True  # delay-compensated control (a no-op on a delay-free, lag-free robot)
+    latency_ms: float = 0.0  # simulate only: one-way link delay each way
+    jitter_ms: float = 0.0  # simulate only: U(0, jitter) added to each direction
+    motor_lag: float = 0.0  # simulate only: the simulated motors' first-order lag, s
 
 
 @dataclass
@@ -71,6 +75,15 @@ def prepare(options: RunOptions) -> Prepared:
     if not (math.isfinite(options.dead_time) and options.dead_time > 0):
         raise UsageError(f"--dead-time must be a positive number of seconds, got {options.dead_time}")
     _check_mock_args(options)
+    for value, flag, unit in (
+        (options.latency_ms, "--latency", "ms"),
+        (options.jitter_ms, "--jitter", "ms"),
+        (options.motor_lag, "--motor-lag", "s"),
+    ):
+        if not (math.isfinite(value) and value >= 0):
+            raise UsageError(f"{flag} must be a number >= 0 ({unit}), got {value}")
+        if value and (options.port is not None or options.mock):
+            raise UsageError(f"{flag} is for simulate; on the mock use --mock-args '{flag} ...'")
     ts = config.robot.sample_time
     steps = int(math.floor(duration / ts + 1e-9)) + 1
     log_path = Path(options.log or default_log_path(trajectory.name, options.controller))
@@ -131,6 +144,7 @@ def execute(
         steps=prepared.steps,
         start_pose=prepared.start_pose,
         dead_time=options.dead_time,
+        compensate=options.compensate,
         stop_requested=interrupts.stop_requested,
     )
     context = {
@@ -142,11 +156,18 @@ def execute(
         "start_pose": list(prepared.start_pose),
         "port": options.port if not options.mock else "mock",
         "mode": "simulate" if options.port is None and not options.mock else "track",
+        "compensate": options.compensate,
         "log": str(log.path),
         "started_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     }
     if options.mock_args:
         context["mock_args"] = list(options.mock_args)
+    if options.latency_ms or options.jitter_ms or options.motor_lag:
+        context["sim_link"] = {
+            "latency_ms": options.latency_ms,
+            "jitter_ms": options.jitter_ms,
+            "motor_lag": options.motor_lag,
+        }
     watchers = Observers([*observers, *([_CallbackObserver(on_step)] if on_step else [])])
     watchers.on_start(
         RunInfo(
@@ -184,12 +205,16 @@ def execute(
             if dataclasses.is_dataclass(link_stats):
                 summary["link"] = dataclasses.asdict(link_stats)
             summary["cpu_s"] = time.process_time() - cpu_start
+            if options.mock:
+                summary.update(_true_metrics(prepared))
             if watchers.errors:
                 summary["observer_errors"] = watchers.errors
             log.write_summary(summary)
             watchers.on_end(summary)
     if stats.exit == "interrupted":
         raise Interrupted(stats.stopped or not stats.commanded)
+    if stats.exit == "link-too-slow":  # nothing moved: the link and Ts do not fit together
+        raise UsageError(f"{stats.error} (log: {log.path})")
     if stats.exit != "completed":
         raise RunFailed(f"run ended: {stats.exit}: {stats.error}{_unstopped(stats)} (log: {log.path})")
     return summary
@@ -206,6 +231,16 @@ class _CallbackObserver:
 
     def on_end(self, summary: Any) -> None:
         pass
+
+
+def _true_metrics(prepared: Prepared) -> dict[str, Any]:
+    """The mock's true pose against the reference: `true_metrics` (and why not, when it cannot be had)."""
+    from khepera_rhc.truth import mock_log_beside, true_metrics
+
+    try:
+        return {"true_metrics": true_metrics(prepared.log_path, mock_log_beside(prepared.log_path))}
+    except (OSError, ValueError) as exc:
+        return {"true_metrics": None, "true_metrics_error": str(exc)}
 
 
 def _unstopped(stats: Any) -> str:
@@ -225,10 +260,11 @@ def _default_device(prepared: Prepared) -> Iterator[tuple[Any, Any]]:
     options = prepared.options
     robot = prepared.config.robot
     if options.port is None and not options.mock:
-        from khepera_rhc.sim import IdealRobot, SimClock
+        from khepera_rhc.sim import IdealRobot, SimClock, SimLink
 
         clock = SimClock()
-        yield IdealRobot(robot, prepared.start_pose, clock, robot.max_speed), clock
+        link = SimLink(latency=options.latency_ms / 1000, jitter=options.jitter_ms / 1000)
+        yield IdealRobot(robot, prepared.start_pose, clock, robot.max_speed, link, options.motor_lag), clock
         return
     from khepera_rhc import link
     from khepera_rhc.loop import RealClock
@@ -236,7 +272,9 @@ def _default_device(prepared: Prepared) -> Iterator[tuple[Any, Any]]:
     with contextlib.ExitStack() as stack:
         port = options.port
         if options.mock:
-            mock_log = prepared.log_path.with_suffix(".mock.jsonl")  # the robot's side of the run
+            from khepera_rhc.truth import mock_log_beside
+
+            mock_log = mock_log_beside(prepared.log_path)  # the robot's side of the run
             port = stack.enter_context(
                 link.start_mock(options.robot, prepared.start_pose, log_path=mock_log, extra_args=options.mock_args)
             )

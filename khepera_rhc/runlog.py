@@ -35,6 +35,8 @@ class StepRow:
     demand_right: float | None = None
     clamped: int = 0  # 1 when the final clamp changed a wheel by more than one unit
     late_ms: float = 0.0  # how far after its deadline the step started
+    t_sample: float | None = None  # s from the start: when the encoders were sampled (estimated); error's time
+    delay_ms: float | None = None  # estimated sense-to-actuate delay: sampling to the command taking effect
 
 
 COLUMNS = [f.name for f in fields(StepRow)]

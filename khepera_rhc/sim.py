@@ -1,13 +1,47 @@
-"""The ideal in-process robot of `simulate` (interface.md): integer speed-unit commands held constant,
-exact unicycle arcs, int32 encoder counts. It offers the device methods the loop uses."""
+"""The in-process robot of `simulate` (interface.md): integer speed-unit commands, exact unicycle arcs,
+int32 encoder counts, and optionally the real robot's two imperfections, on the simulated clock:
+
+- a two-way link delay (`SimLink`): a request reaches the robot `latency` (+ U(0, jitter)) after it was
+  written, the robot acts on it and samples its encoders then, and the reply takes as long again (its own
+  draw) to come back; the call returns when the reply arrives, so the simulated clock moves by the round
+  trip. A reply due after the request's deadline is lost (ReplyTimeout at the deadline), as on the wire;
+- a first-order motor lag: each wheel's speed v approaches the command u as dv/dt = (u - v) / tau.
+
+It offers the device methods the loop uses, and runs as fast as the computer allows.
+"""
 
 from __future__ import annotations
 
+import math
+import random
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TypeVar
+
 import numpy as np
 
-from drivers.protocol import clamp_speed, wrap_int32
+from drivers.protocol import Version, clamp_speed, wrap_int32
+from khepera_rhc.compensation import lag_response
 from khepera_rhc.odometry import arc_step
 from khepera_rhc.params import FIRMWARE_MAX_SPEED, RobotParams
+
+T = TypeVar("T")
+LAG_STEP = 0.001  # s: pose integration step while a wheel's speed is changing (the speeds themselves are exact)
+
+
+@dataclass(frozen=True)
+class SimLink:
+    """The simulated Bluetooth link: one-way delay each way, s."""
+
+    latency: float = 0.0  # s, each way
+    jitter: float = 0.0  # s, U(0, jitter) added to each direction independently
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.latency) and self.latency >= 0):
+            raise ValueError(f"latency must be >= 0 s, got {self.latency}")
+        if not (math.isfinite(self.jitter) and self.jitter >= 0):
+            raise ValueError(f"jitter must be >= 0 s, got {self.jitter}")
 
 
 class SimClock:
@@ -24,45 +58,106 @@ class SimClock:
 
 
 class IdealRobot:
-    """A perfect Khepera IV: wheels reach the commanded speed at once; the pose is the true pose."""
+    """A Khepera IV that does exactly what the model says; its pose is the true pose.
 
-    def __init__(self, robot: RobotParams, start_pose, clock: SimClock, max_speed: int | None = None):
+    Without a link delay or motor lag the wheels reach the commanded speed the instant it is sent.
+    """
+
+    def __init__(
+        self,
+        robot: RobotParams,
+        start_pose,
+        clock: SimClock,
+        max_speed: int | None = None,
+        link: SimLink | None = None,
+        motor_lag: float = 0.0,
+    ):
+        if not (math.isfinite(motor_lag) and motor_lag >= 0):
+            raise ValueError(f"motor lag must be >= 0 s, got {motor_lag}")
         self.robot = robot
         self.clock = clock
         self.max_speed = min(max_speed or robot.max_speed, FIRMWARE_MAX_SPEED)
+        self.link = link or SimLink()
+        self.motor_lag = motor_lag
+        self._random = random.Random(self.link.seed)
         self.pose = np.array(start_pose, dtype=float)
         self._travel = np.zeros(2)  # left, right wheel travel in pulses (float, truncated when read)
-        self._speeds = (0, 0)
+        self._speeds = (0, 0)  # the command in force, speed units
+        self._wheels = np.zeros(2)  # the wheels' actual speeds, speed units (differ from the command under lag)
         self._last = clock.monotonic()
         self.commands: list[tuple[int, int]] = []
+        self.command_times: list[float] = []  # when each command took effect on the robot (s, simulated)
+        self.sample_times: list[float] = []  # when each encoder reading was sampled on the robot
 
-    def _advance(self) -> None:
-        now = self.clock.monotonic()
+    def _one_way(self) -> float:
+        link = self.link
+        return link.latency + (self._random.uniform(0.0, link.jitter) if link.jitter > 0 else 0.0)
+
+    def _advance(self, until: float | None = None) -> None:
+        now = self.clock.monotonic() if until is None else until
         dt = now - self._last
-        self._last = now
         if dt <= 0:
             return
-        left, right = (s * self.robot.speed_unit * dt for s in self._speeds)
-        self.pose = arc_step(self.pose, left, right, self.robot.wheel_distance)
-        self._travel += np.array([left, right]) / self.robot.metres_per_pulse
+        self._last = now
+        command = np.array(self._speeds, dtype=float)
+        lagging = self.motor_lag > 0 and not np.allclose(self._wheels, command, rtol=0.0, atol=1e-12)
+        pieces = max(1, math.ceil(dt / LAG_STEP)) if lagging else 1
+        h = dt / pieces
+        metres_per_unit = self.robot.speed_unit
+        for _ in range(pieces):
+            travel = np.zeros(2)
+            for wheel in range(2):
+                self._wheels[wheel], travel[wheel] = lag_response(
+                    self._wheels[wheel], command[wheel], self.motor_lag, h
+                )
+            left, right = travel * metres_per_unit
+            self.pose = arc_step(self.pose, left, right, self.robot.wheel_distance)
+            self._travel += np.array([left, right]) / self.robot.metres_per_pulse
 
-    def reset_encoders(self) -> None:
-        self._advance()
-        self._travel[:] = 0.0
+    def _exchange(self, letter: str, act: Callable[[], T], deadline: float | None) -> T:
+        """One request and its reply over the link: `act` runs on the robot when the request arrives."""
+        arrival = self.clock.monotonic() + self._one_way()
+        self._advance(arrival)
+        result = act()
+        replied = arrival + self._one_way()
+        if deadline is not None and replied > deadline:
+            from drivers.errors import ReplyTimeout
+
+            self.clock.now = max(self.clock.now, deadline)
+            raise ReplyTimeout(letter, "no reply before the deadline (simulated link delay)")
+        self.clock.now = max(self.clock.now, replied)
+        return result
+
+    def version(self, deadline: float | None = None) -> Version:
+        return self._exchange("B", lambda: Version("S", 0), deadline)
+
+    def reset_encoders(self, deadline: float | None = None) -> None:
+        def reset() -> None:
+            self._travel[:] = 0.0
+
+        self._exchange("I", reset, deadline)
 
     def read_encoders(self, deadline: float | None = None) -> tuple[int, int]:
-        self._advance()
-        left, right = (wrap_int32(int(np.floor(v))) for v in self._travel)
-        return left, right
+        def sample() -> tuple[int, int]:
+            self.sample_times.append(self._last)
+            left, right = (wrap_int32(int(np.floor(v))) for v in self._travel)
+            return left, right
+
+        return self._exchange("R", sample, deadline)
 
     def set_speeds(self, left: int, right: int, deadline: float | None = None) -> tuple[int, int]:
-        self._advance()
         sent = (clamp_speed(int(left), self.max_speed), clamp_speed(int(right), self.max_speed))
-        self._speeds = sent
-        self.commands.append(sent)
-        return sent
+
+        def apply() -> tuple[int, int]:
+            self._speeds = sent
+            self.commands.append(sent)
+            self.command_times.append(self._last)
+            return sent
+
+        return self._exchange("D", apply, deadline)
 
     def stop(self, deadline: float | None = None) -> None:
+        # The final stop's deadline is on the wall clock (loop.stop_robot), not the simulated one: ignore it.
         self.set_speeds(0, 0)
 
     def close(self) -> None:
