@@ -157,8 +157,7 @@ class IdealRobot:
         return self._exchange("D", apply, deadline)
 
     def stop(self, deadline: float | None = None) -> None:
-        # The final stop's deadline is on the wall clock (loop.stop_robot), not the simulated one: ignore it.
-        self.set_speeds(0, 0)
+        self.set_speeds(0, 0, deadline)
 
     def close(self) -> None:
         pass
