@@ -20,10 +20,10 @@ from typing import TypeVar
 
 import numpy as np
 
-from drivers.protocol import Version, clamp_speed, wrap_int32
+from drivers.protocol import FIRMWARE_MAX_SPEED, Version, clamp_speed, wrap_int32
 from khepera_rhc.compensation import lag_response
 from khepera_rhc.odometry import arc_step
-from khepera_rhc.params import FIRMWARE_MAX_SPEED, RobotParams
+from khepera_rhc.params import RobotParams
 
 T = TypeVar("T")
 LAG_STEP = 0.001  # s: pose integration step while a wheel's speed is changing (the speeds themselves are exact)

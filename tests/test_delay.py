@@ -170,7 +170,7 @@ def simulate(tmp_path: Path, name: str, trajectory: str = "circle", config: str 
         path = tmp_path / f"{name}.toml"
         path.write_text(config)
     prepared = prepare(RunOptions(trajectory, robot="paper", log=tmp_path / f"{name}.csv", config=path, **options))
-    return execute(prepared), read_log(tmp_path / f"{name}.csv")
+    return execute(prepared).as_dict(), read_log(tmp_path / f"{name}.csv")
 
 
 def test_the_error_is_measured_at_the_sampling_instant(tmp_path):
