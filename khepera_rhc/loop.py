@@ -379,9 +379,8 @@ class ControlLoop:
                     demand = to_wheel_units(robot, command.demand)
                     if wheels_then is not None and robot.motor_lag > 0:
                         # The law asks for the mean speed over the step; through the lag that needs more.
-                        wanted = tuple(
-                            shape(w, v0, robot.motor_lag, robot.sample_time) for w, v0 in zip(wanted, wheels_then)
-                        )
+                        lag, ts = robot.motor_lag, robot.sample_time
+                        wanted = (shape(wanted[0], wheels_then[0], lag, ts), shape(wanted[1], wheels_then[1], lag, ts))
                     target = (clamp_units(wanted[0], limit), clamp_units(wanted[1], limit))
         except (InvalidCommand, FloatingPointError, OverflowError) as exc:
             status, stats.error = StepStatus.invalid, _invalid_reason(exc)

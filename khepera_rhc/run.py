@@ -268,8 +268,8 @@ def _default_device(prepared: Prepared) -> Iterator[tuple[Any, Any]]:
         from khepera_rhc.sim import IdealRobot, SimClock, SimLink
 
         clock = SimClock()
-        link = SimLink(latency=options.latency_ms / 1000, jitter=options.jitter_ms / 1000)
-        yield IdealRobot(robot, prepared.start_pose, clock, robot.max_speed, link, options.motor_lag), clock
+        delayed = SimLink(latency=options.latency_ms / 1000, jitter=options.jitter_ms / 1000)
+        yield IdealRobot(robot, prepared.start_pose, clock, robot.max_speed, delayed, options.motor_lag), clock
         return
     from khepera_rhc import link
 
