@@ -1,4 +1,4 @@
-"""The in-process robot of `simulate` (interface.md): integer speed-unit commands, exact unicycle arcs,
+"""The in-process robot of `simulate` (docs/interface.md): integer speed-unit commands, exact unicycle arcs,
 int32 encoder counts, and optionally the real robot's two imperfections, on the simulated clock:
 
 - a two-way link delay (`SimLink`): a request reaches the robot `latency` (+ U(0, jitter)) after it was
