@@ -87,6 +87,10 @@ class LoopStats:
     last_row: StepRow | None = None
 
 
+class RemoteStop(Exception):
+    """A stop asked for over the network (Zenoh `khepera/NAME/cmd`): the run ends as `remote-stop`."""
+
+
 class InvalidCommand(Exception):
     """A non-finite pose, reference or command: nothing unchecked is ever sent."""
 
@@ -154,6 +158,7 @@ class LoopConfig:
     dead_time: float = 1.0  # s without a good reply before the link counts as lost
     compensate: bool = True  # predict the pose and the reference to the actuation instant; shape for the lag
     stop_requested: Callable[[], bool] = lambda: False  # polled at step boundaries (Ctrl-C, SIGTERM)
+    remote_stop: Callable[[], bool] = lambda: False  # polled at step boundaries: a stop over Zenoh
 
 
 def run_loop(
@@ -221,7 +226,8 @@ class ControlLoop:
             counts = self.device.read_encoders(deadline=self.clock.monotonic() + self.config.dead_time)
             self.odometry = Odometry(self.robot, self.config.start_pose, counts)
             with np.errstate(**FLOAT_ERRORS):
-                self.start_window = checked(self.source.window(0, self.controller.horizon))
+                window = self.source.window(0, self.controller.horizon)  # None: a stream with no point yet
+                self.start_window = None if window is None else checked(window)
             return True
 
         return self._guarded(begin)
@@ -246,6 +252,8 @@ class ControlLoop:
                 return True
         except KeyboardInterrupt:
             stats.exit = RunExit.interrupted
+        except RemoteStop:
+            stats.exit = RunExit.remote_stop
         except (InvalidCommand, FloatingPointError, OverflowError) as exc:  # also at the start, before step 0
             stats.exit, stats.error = RunExit.invalid_command, _invalid_reason(exc)
         except self.link_errors as exc:
@@ -261,6 +269,8 @@ class ControlLoop:
     def _check_stop_request(self) -> None:
         if self.config.stop_requested():
             raise KeyboardInterrupt
+        if self.config.remote_stop():
+            raise RemoteStop
 
     def _step_at(self, k: int, deadline: float) -> bool:
         if k == 0:
@@ -271,6 +281,9 @@ class ControlLoop:
             self.wheels.advance(deadline)
         self.clock.sleep_until(deadline)
         self._check_stop_request()
+        if getattr(self.source, "ended", False):  # a streamed reference said {"end": true}
+            self.stats.exit = RunExit.completed
+            return False
         step_start = self.clock.monotonic()
         row = self._step(k, deadline, step_start, self.previous_start)
         self.previous_start = step_start
@@ -358,12 +371,16 @@ class ControlLoop:
         try:
             with np.errstate(**FLOAT_ERRORS):
                 # The window is computed every step, so Experiment 2's differences see every point. With
-                # compensation it starts at the actuation instant (step 0's was checked before the start).
+                # compensation a known trajectory's starts at the actuation instant (step 0's was checked
+                # before the start); a streamed one knows only its current point.
                 offset = actuation - deadline if self.config.compensate else 0.0
-                horizon = self.controller.horizon
-                window = self.start_window if k == 0 else checked(self.source.window(k, horizon, offset))
-                ref = self._reference_at(sampled - self.start, window)
-                if status == StepStatus.ok:
+                window = self.start_window if k == 0 else self._window(k, offset)
+                if window is None:  # a streamed reference with no fresh point: hold the robot stopped
+                    status, wanted, target = StepStatus.no_reference, (0.0, 0.0), (0, 0)
+                else:
+                    window = checked(window)
+                    ref = self._reference_at(sampled - self.start, window)
+                if status == StepStatus.ok and window is not None:
                     if not np.all(np.isfinite(pose)):
                         raise InvalidCommand(f"non-finite pose estimate {pose.tolist()}")
                     tick = time.perf_counter()
@@ -431,6 +448,11 @@ class ControlLoop:
             delay_ms=delay_ms,
         )
 
+    def _window(self, k: int, offset: float) -> ReferenceWindow | None:
+        if offset and hasattr(self.source, "position_at"):  # a known trajectory: its window can be shifted
+            return self.source.window(k, self.controller.horizon, offset)
+        return self.source.window(k, self.controller.horizon)
+
     def _reference_at(self, t: float, window: ReferenceWindow) -> np.ndarray:
         """r at the sampling instant: the error measures the pose against the reference of its own moment."""
         position_at = getattr(self.source, "position_at", None)
@@ -461,10 +483,11 @@ def stop_robot(device: Device, budget: float = STOP_BUDGET, clock: Clock | None 
 
 def _record(stats: LoopStats, row: StepRow) -> None:
     stats.steps += 1
-    stats.t.append(row.t if row.t_sample is None else row.t_sample)
+    if row.status != StepStatus.no_reference:  # a robot held for want of a streamed point tracks nothing
+        stats.t.append(row.t if row.t_sample is None else row.t_sample)
+        stats.errors.append(row.error)
     if row.delay_ms is not None:
         stats.delay_ms.append(row.delay_ms)
-    stats.errors.append(row.error)
     if row.solve_ms is not None:
         stats.solve_ms.append(row.solve_ms)
     if row.period_ms is not None:
@@ -478,7 +501,9 @@ def summarize(stats: LoopStats, **context: Any) -> RunSummary:
     s50, s99, smax = percentiles(stats.solve_ms, 50, 99, 100)
     d50, d99 = percentiles(stats.delay_ms, 50, 99)
     with np.errstate(all="ignore"):  # the indices of a run that blew up are inf: say so, quietly
-        metrics = tracking_indices(stats.t, stats.errors)
+        # Timed from the first step with a reference (k = 0 unless a stream started late), so the
+        # wait for a planner does not weight the initial error in ITAE and ITSE.
+        metrics = tracking_indices(np.asarray(stats.t) - (stats.t[0] if stats.t else 0.0), stats.errors)
     return RunSummary(
         **context,
         steps=stats.steps,

@@ -56,6 +56,7 @@ _OPTIONAL = frozenset(
         "sim_link",
         "true_metrics",
         "true_metrics_error",
+        "zenoh",
     }
 )
 
@@ -100,6 +101,7 @@ class RunSummary:
     observer_errors: list[str] | None = None
     true_metrics: dict[str, float] | None = None  # after a --mock run: the mock's true pose (khepera_rhc/truth.py)
     true_metrics_error: str | None = None  # why a --mock run has no true_metrics
+    zenoh: dict[str, Any] | None = None  # name, received/rejected points and commands (with --zenoh)
 
     def as_dict(self) -> dict[str, Any]:
         """The summary as plain JSON values (enums as their strings), optional keys only when set."""

@@ -120,13 +120,18 @@ class IdealRobot:
         self._advance(arrival)
         result = act()
         replied = arrival + self._one_way()
-        if deadline is not None and replied > deadline:
+        late = deadline is not None and replied > deadline
+        self._wait_until(deadline if late and deadline is not None else replied)
+        if late:
             from drivers.errors import ReplyTimeout
 
-            self.clock.now = max(self.clock.now, deadline)
             raise ReplyTimeout(letter, "no reply before the deadline (simulated link delay)")
-        self.clock.now = max(self.clock.now, replied)
         return result
+
+    def _wait_until(self, t: float) -> None:
+        # Only simulated time can be moved; a real clock (a streamed reference's run) has no link delay.
+        if isinstance(self.clock, SimClock):
+            self.clock.now = max(self.clock.now, t)
 
     def version(self, deadline: float | None = None) -> Version:
         return self._exchange("B", lambda: Version("S", 0), deadline)
