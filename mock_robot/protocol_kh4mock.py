@@ -139,7 +139,6 @@ def build_session(query: str) -> tuple[Session, Clock, IO[str] | None]:
         Kh4Server(robot),
         Faults(config, start),
         RequestLog(stream, start),
-        bytearray(),
         clock=clock.monotonic,
         sleep=clock.sleep,
     )

@@ -239,16 +239,15 @@ class Session:
     server: Kh4Server
     faults: Faults
     log: RequestLog
-    pending: bytearray = field(default_factory=bytearray)  # unused, kept for callers that pass one
     # The mock's time. Wall time for the pty and TCP mock; kh4mock:// (protocol_kh4mock.py) hands in
     # a virtual clock whose sleep jumps ahead, so fault and loop tests run without real-time waits.
     clock: Callable[[], float] = time.monotonic
     sleep: Callable[[float], None] = time.sleep
     close_requested: bool = False  # a drop fault struck: the transport must close the device
     dead: bool = False  # hung up with --hangup: the server reads nothing, ever again
-    _uplink: deque[tuple[float, float, bytes]] = field(default_factory=deque)  # (arrival, written, bytes)
-    _downlink: deque[tuple[float, bytes]] = field(default_factory=deque)  # (reaches the PC, bytes)
-    _tty: RobotTty | None = None
+    _uplink: deque[tuple[float, float, bytes]] = field(default_factory=deque, init=False, repr=False)
+    _downlink: deque[tuple[float, bytes]] = field(default_factory=deque, init=False, repr=False)
+    _tty: RobotTty | None = field(default=None, init=False, repr=False)
 
     @property
     def tty(self) -> RobotTty:
@@ -285,7 +284,9 @@ class Session:
                 return bytes(out)
 
     def hang_up(self) -> None:
-        """The link was closed (the PC closed its port; Bluetooth dropped): what was in flight is lost."""
+        """The link was closed (the PC closed its port, Bluetooth dropped, a drop fault): what was in
+        flight is lost, and the next connection starts afresh (or, with --hangup, is never served)."""
+        self.close_requested = False
         self._uplink.clear()
         self._downlink.clear()
         self.tty.flush()
@@ -373,6 +374,7 @@ def _wait(fds: list[int], until: float | None, stopper: Stopper) -> list[int]:
 def _drop(channel: Channel, session: Session) -> None:
     channel.close()
     session.faults.dropped = True
+    session.hang_up()
 
 
 def _earliest(*times: float | None) -> float | None:
@@ -425,7 +427,6 @@ def serve_tcp(listener: socket.socket, session: Session, stopper: Stopper) -> No
             continue
         if client is None and ready:
             client = TcpChannel(listener.accept()[0])
-            session.close_requested = False
             continue
         if client is not None and ready:
             data = client.read_waiting()
@@ -443,6 +444,5 @@ def serve_tcp(listener: socket.socket, session: Session, stopper: Stopper) -> No
             if session.close_requested:
                 _drop(client, session)
                 client = None
-                session.hang_up()
     if client is not None:
         client.close()
