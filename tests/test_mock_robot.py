@@ -21,6 +21,8 @@ from pathlib import Path
 
 import pytest
 import serial
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from drivers.protocol import FIRMWARE_MAX_SPEED
 from khepera_rhc.link import mock_process
@@ -28,6 +30,7 @@ from khepera_rhc.params import PRESETS
 from mock_robot import cli
 from mock_robot.faults import Faults
 from mock_robot.kh4server import Kh4Server, ParseBuffer, c_atoi
+from mock_robot.kinematics import arc, lag_travel
 from mock_robot.serve import RequestLog, RobotTty, Session, tty_echo
 
 QUIET = 0.3  # s: how long "no reply" is waited for
@@ -630,3 +633,39 @@ def test_the_driver_names_both_server_failures(tmp_path: Path) -> None:
         time.sleep(0.1)
         with Khepera4.open(device) as robot, pytest.raises(ReplyTimeout, match="restart kh4server"):
             robot.version()
+
+
+# --- the mock's own kinematics, against the unicycle it claims to integrate ---------------------
+
+finite = st.floats(-2.0, 2.0, allow_nan=False)
+
+
+def integrate(pose: tuple[float, float, float], left: float, right: float, axle: float, steps: int = 4000):
+    """The unicycle ODE for constant wheel speeds, by the midpoint rule in many small steps."""
+    x, y, theta = pose
+    v, w = (left + right) / 2 / steps, (right - left) / axle / steps
+    for _ in range(steps):
+        x += v * math.cos(theta + w / 2)
+        y += v * math.sin(theta + w / 2)
+        theta += w
+    return x, y, theta
+
+
+@settings(max_examples=60, deadline=None)
+@given(finite, finite, st.floats(-math.pi, math.pi), st.floats(-0.3, 0.3), st.floats(-0.3, 0.3))
+def test_arc_is_the_exact_unicycle_step(x: float, y: float, theta: float, left: float, right: float) -> None:
+    axle = 0.1054
+    assert arc((x, y, theta), left, right, axle) == pytest.approx(integrate((x, y, theta), left, right, axle), abs=1e-6)
+    # Constant curvature: two halves make the whole.
+    half = arc(arc((x, y, theta), left / 2, right / 2, axle), left / 2, right / 2, axle)
+    assert half == pytest.approx(arc((x, y, theta), left, right, axle), abs=1e-9)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.floats(-1200, 1200), st.floats(-1200, 1200), st.floats(0.001, 0.5), st.floats(0.0, 1.0))
+def test_lag_travel_is_the_integral_of_the_exponential(v0: float, command: float, tau: float, dt: float) -> None:
+    speed, travel = lag_travel(v0, command, tau, dt)
+    assert speed == pytest.approx(command + (v0 - command) * math.exp(-dt / tau), abs=1e-9)
+    steps = 20000  # the integral of the speed, by the midpoint rule
+    riemann = sum(command + (v0 - command) * math.exp(-(i + 0.5) * dt / steps / tau) for i in range(steps)) * dt / steps
+    assert travel == pytest.approx(riemann, abs=1e-6 * max(1.0, abs(v0), abs(command)))
