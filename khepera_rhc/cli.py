@@ -328,6 +328,67 @@ def simulate(
 
 
 @app.command()
+def fleet(
+    fleet_file: Path = typer.Argument(
+        ...,
+        metavar="FLEET.toml",
+        help="[[robot]] tables: name, port or mock = true, trajectory (built-in, CSV or zenoh), "
+        "optional start, controller, config",
+    ),
+    duration: float | None = typer.Option(None, help="seconds to run every robot; default: each trajectory's length"),
+    log_dir: Path | None = typer.Option(
+        None, help="one CSV log and JSON summary per robot, DIR/NAME.csv and DIR/NAME.json; default runs/<time>-fleet"
+    ),
+    live: bool | None = typer.Option(
+        None, "--live/--no-live", help="a live table, one line per robot; default: when stdout is a terminal"
+    ),
+    dead_time: float = typer.Option(1.0, help="seconds without a good reply before a robot's link counts as lost"),
+    zenoh: ZenohOpt = False,
+    zenoh_connect: ZenohConnectOpt = None,
+    zenoh_listen: ZenohListenOpt = None,
+    reference_timeout: ReferenceTimeoutOpt = 0.5,
+) -> None:
+    """Drive several robots from one process on one clock (every robot's step k at the same deadline).
+    A robot whose link fails is stopped and dropped while the others go on. Exit code: the worst of the
+    robots' (2 bad input, 1 a run failed, 130 interrupted, 0)."""
+    import sys
+
+    from khepera_rhc.fleet import FleetOptions, dashboard, run_fleet
+
+    def action() -> int:
+        from khepera_rhc.interrupts import interrupts
+
+        interrupts.install()
+        options = FleetOptions(
+            path=fleet_file,
+            duration=duration,
+            log_dir=log_dir,
+            zenoh=zenoh,
+            zenoh_connect=tuple(zenoh_connect or ()),
+            zenoh_listen=tuple(zenoh_listen or ()),
+            reference_timeout=reference_timeout,
+            dead_time=dead_time,
+        )
+        shown = sys.stdout.isatty() if live is None else live
+        code, robots = run_fleet(options, display=lambda robots: dashboard(robots, shown))
+        for robot in robots:
+            summary = robot.summary
+            if summary is None:
+                continue
+            m = summary.metrics
+            error = f" ({summary.error})" if summary.error else ""
+            typer.echo(
+                f"{robot.name}: {summary.exit}{error}: {summary.steps} steps, IAE {m['IAE']:.3f}, "
+                f"period p99 {summary.period_ms.get('p99') or 0:.1f} ms, log {summary.log}"
+            )
+        return code
+
+    code = _guarded(action)
+    if code:
+        raise typer.Exit(code)
+
+
+@app.command()
 def ping(
     port: str = typer.Option("/dev/rfcomm0", help="serial device path or pyserial URL"),
     mock: bool = typer.Option(False, "--mock", help="ping the bundled mock robot instead"),

@@ -346,3 +346,6 @@ def _default_device(prepared: Prepared) -> Iterator[tuple[Any, Any]]:
         device.stop(deadline=device.clock.monotonic() + options.dead_time)
         device.reset_encoders(deadline=device.clock.monotonic() + options.dead_time)
         yield device, device.clock  # the port's time: wall time, or kh4mock://?clock=virtual's
+
+
+default_device = _default_device  # the robot (or the mock, or the ideal robot) a run drives
