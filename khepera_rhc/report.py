@@ -18,7 +18,17 @@ from khepera_rhc.metrics import percentiles, tracking_indices
 from khepera_rhc.plots import DEFAULT_LIMIT, PLOT_COLUMNS, speed_limit, summary_beside, to_columns
 
 NEEDED = ("t", "error")  # what the indices need; the figure needs PLOT_COLUMNS
-OPTIONAL = ("cmd_left", "cmd_right", "demand_left", "demand_right", "clamped", "solve_ms", "period_ms")
+OPTIONAL = (
+    "cmd_left",
+    "cmd_right",
+    "demand_left",
+    "demand_right",
+    "clamped",
+    "solve_ms",
+    "period_ms",
+    "t_sample",
+    "delay_ms",
+)
 
 
 @dataclass
@@ -90,7 +100,7 @@ def describe(run: LoggedRun) -> dict[str, Any]:
         "steps": len(t),
         "t_start": float(t[0]),
         "t_end": float(t[-1]),
-        "metrics": tracking_indices(t, cols["error"]),
+        "metrics": tracking_indices(_index_time(cols), cols["error"]),
         "limit": limit,
         "statuses": dict(run.statuses),
         "fallbacks": run.statuses.get("fallback", 0),
@@ -111,11 +121,40 @@ def describe(run: LoggedRun) -> dict[str, Any]:
             p50, p99, pmax = percentiles([v for v in cols[name] if np.isfinite(v)], 50, 99, 100)
             if p50 is not None:
                 out[name] = {"p50": p50, "p99": p99, "max": pmax}
+    for name in ("delay_ms",):
+        if name in cols:
+            p50, p99 = percentiles([v for v in cols[name] if np.isfinite(v)], 50, 99)
+            if p50 is not None:
+                out["delay"] = {"p50": p50, "p99": p99}
+    truth, _, problem = _truth(run)
+    if truth is not None:
+        out["true_metrics"] = truth
+    if problem:
+        out["notes"].append(problem)
     if run.summary:
         s = run.summary
         out["run"] = {k: s.get(k) for k in ("trajectory", "controller", "experiment", "mode", "exit", "error")}
         out["deadline_misses"] = s.get("deadline_misses")
     return out
+
+
+def _index_time(cols: dict[str, np.ndarray]) -> np.ndarray:
+    """The indices integrate over t_sample (when the error was measured) when the log has it."""
+    sampled = cols.get("t_sample")
+    return sampled if sampled is not None and np.all(np.isfinite(sampled)) else cols["t"]
+
+
+def _truth(run: LoggedRun) -> tuple[dict[str, Any] | None, np.ndarray | None, str | None]:
+    """true_metrics and the true path when the mock's log is beside the run; else why not (or None)."""
+    from khepera_rhc.truth import mock_log_beside, read_mock_log, true_metrics, true_path
+
+    mock_log = mock_log_beside(run.path)
+    if not mock_log.exists():
+        return None, None, None
+    try:
+        return true_metrics(run.path, mock_log), true_path(read_mock_log(mock_log)), None
+    except (OSError, ValueError) as exc:
+        return None, None, f"the mock's log beside the run is not usable: {exc}"
 
 
 def format_report(info: dict[str, Any]) -> str:
@@ -134,6 +173,12 @@ def format_report(info: dict[str, Any]) -> str:
         lines.append(f"run: no summary beside the log (limit assumed {DEFAULT_LIMIT} speed units)")
     lines.append(f"steps: {info['steps']} (t {info['t_start']:.2f} to {info['t_end']:.2f} s)")
     lines.append(f"IAE {m['IAE']:.3f}  ISE {m['ISE']:.3f}  ITAE {m['ITAE']:.3f}  ITSE {m['ITSE']:.3f}")
+    truth = info.get("true_metrics")
+    if truth:
+        lines.append(
+            f"true pose (mock): IAE {truth['IAE']:.3f}  ISE {truth['ISE']:.3f}  ITAE {truth['ITAE']:.3f}  "
+            f"ITSE {truth['ITSE']:.3f}; final odometry error {truth['final_odometry_error_m'] * 1000:.1f} mm"
+        )
     wheels = []
     if info.get("max_abs_cmd") is not None:
         wheels.append(f"max |cmd| {info['max_abs_cmd']} of limit {info['limit']} speed units")
@@ -153,6 +198,8 @@ def format_report(info: dict[str, Any]) -> str:
     if "solve_ms" in info:
         p = info["solve_ms"]
         timing.append(f"solve p50 {p['p50']:.2f} ms, p99 {p['p99']:.2f} ms")
+    if "delay" in info:
+        timing.append(f"sense-to-actuate delay p50 {info['delay']['p50']:.1f} ms, p99 {info['delay']['p99']:.1f} ms")
     if info.get("deadline_misses") is not None:
         timing.append(f"deadline misses {info['deadline_misses']}")
     if timing:
@@ -168,7 +215,7 @@ def run_report(log: Path, plot: Path | None) -> dict[str, Any]:
     if plot is not None:
         from khepera_rhc.plots import draw_run
 
-        draw_run(run.columns, Path(plot), run.summary)
+        draw_run(run.columns, Path(plot), run.summary, true_path=_truth(run)[1])
         info["plot"] = str(plot)
         print(f"figure: {plot}")
     return info

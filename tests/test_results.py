@@ -14,8 +14,9 @@ from khepera_rhc.runlog import STATUS_DOC, read_log
 # The summary keys of a completed simulated run, in the order written (the contract in docs/interface.md).
 SUMMARY_KEYS = [
     "trajectory", "controller", "experiment", "robot", "controller_params", "start_pose", "port", "mode", "log",
-    "started_at", "steps", "planned_steps", "metrics", "max_abs_cmd", "deadline_misses", "fallbacks", "clamps",
-    "violations", "failed_steps", "period_ms", "solve_ms", "exit", "stopped", "error", "cpu_s",
+    "started_at", "compensate", "steps", "planned_steps", "metrics", "max_abs_cmd", "deadline_misses", "fallbacks", "clamps",
+    "violations", "failed_steps", "period_ms", "solve_ms", "delay",
+    "round_trip_ms", "exit", "stopped", "error", "cpu_s",
 ]  # fmt: skip
 
 
@@ -42,6 +43,7 @@ def test_the_enums_carry_the_documented_words():
     assert [str(s) for s in StepStatus] == list(STATUS_DOC)
     assert {"ok", "fallback", "sense-fail", "actuate-fail", "invalid", "no-reference"} == set(StepStatus)
     exits = {"running", "completed", "interrupted", "link-lost", "invalid-command", "remote-stop", "overrun", "error"}
+    exits.add("link-too-slow")
     assert exits == set(RunExit)
 
 
