@@ -1,9 +1,10 @@
 """The mock robot's serving loop: the link, the robot's tty, the server, faults, the log.
 
-`Session` is the whole robot side as a pure function of time: `receive(data, now)` takes the bytes
-the PC wrote at `now`, `advance(now)` returns the bytes that have reached the PC by `now`, and `due()`
-says when something next happens. The pty and TCP loops below, and the in-process `kh4mock://` port
-(protocol_kh4mock.py), are transports around it. What happens in between, as on the real robot:
+`Session` is the whole robot side, driven by the times it is given (no clock, no I/O of its own):
+`receive(data, now)` takes the bytes the PC wrote at `now`, `advance(now)` returns the bytes that
+have reached the PC by `now`, and `due()` says when something next happens. The pty and TCP loops
+below, and the in-process `kh4mock://` port (protocol_kh4mock.py), are transports around it.
+What happens in between, as on the real robot:
 
 1. the link delays the bytes (one way, `--latency` plus jitter); the request takes effect, and the
    encoders are sampled, when it ARRIVES;
