@@ -100,7 +100,8 @@ def measure(steps: int, seed: int = 0) -> dict[str, Any]:
         plain_gain, _ = plain.gain(float(theta[k]), xi[k])
         gain_difference = max(gain_difference, float(np.max(np.abs(fast_gain - plain_gain))))
 
-    rss_growth = resident_mb() - rss_before
+    rss_after = resident_mb()
+    rss_growth = None if rss_after is None or rss_before is None else rss_after - rss_before
     median, p99, worst = percentiles(times[id(fast)], 50, 99, 100)
     base_median, base_p99, base_worst = percentiles(times[id(plain)], 50, 99, 100)
     return {
@@ -111,7 +112,7 @@ def measure(steps: int, seed: int = 0) -> dict[str, Any]:
         "baseline_median_ms": base_median,
         "baseline_p99_ms": base_p99,
         "baseline_max_ms": base_worst,
-        "speedup": base_median / median,
+        "speedup": None if base_median is None or not median else base_median / median,
         "max_abs_gain_difference": gain_difference,
         "clarabel_median_ms": percentiles(clarabel_ms, 50)[0],
         "clarabel_iterations_mean": float(np.mean(iterations)) if iterations else None,
