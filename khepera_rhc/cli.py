@@ -34,8 +34,9 @@ LOGGERS = ("drivers", "khepera_rhc")  # the link's events are logged under `driv
 
 
 def configure_logging(verbosity: int) -> None:
-    """Diagnostics on stderr: warnings always; -v adds the link's events (retries, timeouts, reconnects);
-    -vv everything (each request's details)."""
+    """Diagnostics on stderr. Quiet: the application's warnings only; a failed run's outcome (a link
+    lost, a stop not acknowledged) is the command's one line, so the driver's own account of it waits
+    for -v. -v: the link's events (retries, timeouts, reconnects, warnings); -vv: every detail."""
     import logging  # here: `--help` does not pay for it
 
     class StderrHandler(logging.StreamHandler[TextIO]):
@@ -52,7 +53,7 @@ def configure_logging(verbosity: int) -> None:
     level = logging.WARNING if verbosity <= 0 else logging.INFO if verbosity == 1 else logging.DEBUG
     for name in LOGGERS:
         logger = logging.getLogger(name)
-        logger.setLevel(level)
+        logger.setLevel(logging.ERROR if name == "drivers" and verbosity <= 0 else level)
         if not any(getattr(h, "khepera_rhc_cli", False) for h in logger.handlers):
             handler = StderrHandler()
             handler.khepera_rhc_cli = True  # type: ignore[attr-defined]  # installed once per process
