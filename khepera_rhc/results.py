@@ -34,6 +34,7 @@ class RunExit(StrEnum):
     invalid_command = "invalid-command"  # a non-finite value upstream of the command
     remote_stop = "remote-stop"  # stopped over Zenoh
     overrun = "overrun"  # the controller overran the step
+    link_too_slow = "link-too-slow"  # two round trips and the computation do not fit in Ts (before moving)
     error = "error"  # any other failure
 
 
@@ -45,7 +46,19 @@ class RunMode(StrEnum):
 
 
 # Keys written only when they have a value; every other key is always there (null when unknown).
-_OPTIONAL = frozenset({"mock_args", "traceback", "telemetry_error", "link", "observer_errors"})
+_OPTIONAL = frozenset(
+    {
+        "mock_args",
+        "traceback",
+        "telemetry_error",
+        "link",
+        "observer_errors",
+        "sim_link",
+        "true_metrics",
+        "true_metrics_error",
+        "zenoh",
+    }
+)
 
 
 @dataclass
@@ -62,7 +75,9 @@ class RunSummary:
     mode: RunMode
     log: str
     started_at: str
+    compensate: bool = True  # delay-compensated control (docs/delay.md)
     mock_args: list[str] | None = None
+    sim_link: dict[str, float] | None = None  # simulate's --latency/--jitter (ms) and --motor-lag (s)
     steps: int = 0
     planned_steps: int = 0
     metrics: dict[str, float] = field(default_factory=dict)  # IAE, ISE, ITAE, ITSE
@@ -74,6 +89,8 @@ class RunSummary:
     failed_steps: int = 0
     period_ms: dict[str, float | None] = field(default_factory=dict)  # p50, p99, max
     solve_ms: dict[str, float | None] = field(default_factory=dict)  # median, p99, max
+    delay: dict[str, float | None] = field(default_factory=dict)  # p50, p99 ms: estimated sense-to-actuate
+    round_trip_ms: float | None = None  # median of the B requests timed at connect
     exit: RunExit = RunExit.running
     stopped: bool = False
     error: str | None = None
@@ -82,6 +99,9 @@ class RunSummary:
     link: dict[str, Any] | None = None
     cpu_s: float = 0.0
     observer_errors: list[str] | None = None
+    true_metrics: dict[str, float] | None = None  # after a --mock run: the mock's true pose (khepera_rhc/truth.py)
+    true_metrics_error: str | None = None  # why a --mock run has no true_metrics
+    zenoh: dict[str, Any] | None = None  # name, received/rejected points and commands (with --zenoh)
 
     def as_dict(self) -> dict[str, Any]:
         """The summary as plain JSON values (enums as their strings), optional keys only when set."""
