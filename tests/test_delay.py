@@ -27,6 +27,7 @@ from khepera_rhc.trajectories import load_trajectory
 from khepera_rhc.truth import match_readings, true_metrics
 
 ROBOT = PRESETS["khepera4"]
+TS, LIMIT = ROBOT.sample_time, ROBOT.max_speed  # s, speed units
 PULSE = ROBOT.metres_per_pulse
 UNIT = ROBOT.speed_unit  # m/s per speed unit
 
@@ -90,9 +91,9 @@ def test_without_delay_or_lag_the_robot_is_the_ideal_one():
     robot, clock = robot_on()
     robot.set_speeds(120, 80)
     assert clock.now == 0.0 and robot.command_times == [0.0]
-    clock.sleep_until(0.15)
+    clock.sleep_until(TS)
     robot.read_encoders()
-    assert clock.now == 0.15
+    assert clock.now == TS
 
 
 # --- the compensation's maths --------------------------------------------------------------------
@@ -110,7 +111,7 @@ def test_the_lag_response_composes_over_time(v0, u, tau, a, b):
 
 
 @settings(max_examples=200)
-@given(st.floats(-250, 250), st.floats(-250, 250), st.floats(0.001, 0.3), st.floats(0.05, 0.5))
+@given(st.floats(-LIMIT, LIMIT), st.floats(-LIMIT, LIMIT), st.floats(0.001, 0.3), st.floats(0.05, 0.5))
 def test_the_shaped_command_gives_the_wanted_mean_speed_over_the_step(mean, v0, tau, span):
     command = shape(mean, v0, tau, span)
     _, distance = lag_response(v0, command, tau, span)
@@ -151,14 +152,14 @@ def test_the_wheel_model_with_a_lag_matches_the_closed_form_and_the_turn():
 
 def test_a_shifted_reference_window_starts_at_the_actuation_instant():
     eight = load_trajectory("eight")
-    window = ReferenceSource(eight, 0.15, 1).window(0, 3, offset=0.04)
+    window = ReferenceSource(eight, TS, 1).window(0, 3, offset=0.04)
     assert window.t == pytest.approx([0.04, 0.19, 0.34, 0.49])
     assert window.position[2] == pytest.approx(eight.position(0.34))
-    second = ReferenceSource(eight, 0.15, 2)
+    second = ReferenceSource(eight, TS, 2)
     second.window(0)
     shifted = second.window(1, 0, offset=0.05)
-    step = (eight.position(0.15) - eight.position(0.0)) / 0.15
-    assert shifted.current == pytest.approx(eight.position(0.15) + 0.05 * step)
+    step = (eight.position(TS) - eight.position(0.0)) / TS
+    assert shifted.current == pytest.approx(eight.position(TS) + 0.05 * step)
 
 
 # --- the loop on a delayed link ---------------------------------------------------------------------
@@ -178,7 +179,7 @@ def test_the_error_is_measured_at_the_sampling_instant(tmp_path):
     circle = load_trajectory("circle")
     for k, row in enumerate(rows):
         t_sample = float(row["t_sample"])
-        assert t_sample == pytest.approx(k * 0.15 + 0.03)  # no jitter: exactly one latency after asking
+        assert t_sample == pytest.approx(k * TS + 0.03)  # no jitter: exactly one latency after asking
         assert [float(row["x_ref"]), float(row["y_ref"])] == pytest.approx(circle.position(t_sample))
         assert float(row["delay_ms"]) == pytest.approx(60.0)  # sampled +30 ms, command in force +90 ms
     assert summary["delay"]["p50"] == pytest.approx(60.0) and summary["round_trip_ms"] == pytest.approx(60.0)
@@ -197,7 +198,7 @@ def test_compensation_brings_the_delayed_circle_back_to_the_fault_free_one(tmp_p
     # (measured: +3.6 % compensated, +30 % not; benchmarks/delay.py holds the eight's 2 % target).
     assert iae["comp"] < 1.05 * iae["clean"], iae
     assert iae["plain"] > 1.2 * iae["clean"], iae
-    assert compensated["max_abs_cmd"] <= 250 and compensated["clamps"] == sum(int(r["clamped"]) for r in rows)
+    assert compensated["max_abs_cmd"] <= LIMIT and compensated["clamps"] == sum(int(r["clamped"]) for r in rows)
     assert 60 <= compensated["delay"]["p50"] <= 70, compensated["delay"]
 
 
@@ -271,7 +272,7 @@ def test_true_metrics_of_a_robot_whose_true_path_is_off(tmp_path):
     log = tmp_path / "run.csv"
     log.write_text(
         "k,t,x,y,x_ref,y_ref,enc_left,enc_right,t_sample\n"
-        + "".join(f"{k},{k * 0.15},{k},0,{k},0,{k},{k},{k * 0.15}\n" for k in range(11))
+        + "".join(f"{k},{k * TS},{k},0,{k},0,{k},{k},{k * TS}\n" for k in range(11))
     )
     mock_log = tmp_path / "run.mock.jsonl"
     mock_log.write_text(

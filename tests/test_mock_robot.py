@@ -512,7 +512,7 @@ def test_jitter_is_uniform_per_direction_seeded_and_never_reorders() -> None:
     def delays(seed: str) -> list[tuple[float, float]]:
         wire = Wire("--latency", "20", "--jitter", "10", "--seed", seed)
         for k in range(200):
-            wire.ask(k * 0.15, b"B\n")
+            wire.ask(k * PRESETS["khepera4"].sample_time, b"B\n")
         return [(e["t"] - e["t_write"], e["t_reply"] - e["t"]) for e in wire.entries()]
 
     first = delays("1")
@@ -662,7 +662,12 @@ def test_arc_is_the_exact_unicycle_step(x: float, y: float, theta: float, left: 
 
 
 @settings(max_examples=40, deadline=None)
-@given(st.floats(-1200, 1200), st.floats(-1200, 1200), st.floats(0.001, 0.5), st.floats(0.0, 1.0))
+@given(
+    st.floats(-FIRMWARE_MAX_SPEED, FIRMWARE_MAX_SPEED),
+    st.floats(-FIRMWARE_MAX_SPEED, FIRMWARE_MAX_SPEED),
+    st.floats(0.001, 0.5),
+    st.floats(0.0, 1.0),
+)
 def test_lag_travel_is_the_integral_of_the_exponential(v0: float, command: float, tau: float, dt: float) -> None:
     speed, travel = lag_travel(v0, command, tau, dt)
     assert speed == pytest.approx(command + (v0 - command) * math.exp(-dt / tau), abs=1e-9)

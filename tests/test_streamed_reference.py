@@ -21,7 +21,7 @@ from khepera_rhc.sim import IdealRobot, SimClock
 from khepera_rhc.trajectories import EIGHT
 from khepera_rhc.zenoh_io import jsonable, to_json
 
-TS = 0.15
+TS = PRESETS["khepera4"].sample_time
 START = (0.6, 0.0, math.pi)
 
 
@@ -51,8 +51,8 @@ def test_a_step_with_no_new_point_or_two_keeps_the_planners_velocity():
     streamed = StreamedReference((0.0, 0.0, 0.0), TS, clock=clock.monotonic)
     streamed.offer(point(0.0, 0.0, 0.0))
     np.testing.assert_allclose(streamed.window(0).velocity[0], [0.0, 0.0])
-    streamed.offer(point(0.015, 0.0, 0.15))
-    np.testing.assert_allclose(streamed.window(1).velocity[0], [0.1, 0.0])
+    streamed.offer(point(0.015, 0.0, TS))
+    np.testing.assert_allclose(streamed.window(1).velocity[0], [0.015 / TS, 0.0])
     window = streamed.window(2)  # no new point, still fresh: the last point, the same velocity
     np.testing.assert_allclose(window.position[0], [0.015, 0.0])
     np.testing.assert_allclose(window.velocity[0], [0.1, 0.0])
@@ -69,7 +69,7 @@ def test_no_point_yet_and_a_stale_point_hold_and_differences_restart_after_a_gap
     streamed = StreamedReference((0.0, 0.0, 0.0), TS, timeout=0.5, clock=clock.monotonic)
     assert streamed.window(0) is None
     streamed.offer(point(0.0, 0.0, 0.0))
-    streamed.offer(point(0.015, 0.0, 0.15))
+    streamed.offer(point(0.015, 0.0, TS))
     assert streamed.window(1) is not None
     clock.now = 0.51  # the last point arrived at 0: stale now
     assert streamed.window(2) is None

@@ -13,6 +13,8 @@ import time
 
 import zenoh
 
+from khepera_rhc.params import DEFAULT_ROBOT
+
 
 def eight(t: float) -> tuple[float, float]:
     return 0.6 * math.sin(t / 3.5), 0.6 * math.sin(t / 7)
@@ -23,7 +25,7 @@ def main() -> None:
     parser.add_argument("endpoint")
     parser.add_argument("name")
     parser.add_argument("points", type=int)
-    parser.add_argument("--ts", type=float, default=0.15)
+    parser.add_argument("--ts", type=float, default=DEFAULT_ROBOT.sample_time)
     parser.add_argument("--pause-at", type=int, default=-1)
     parser.add_argument("--pause", type=float, default=0.0)
     parser.add_argument("--bad-at", type=int, default=-1, help="before this point: a NaN, a point 1 km away, junk")
