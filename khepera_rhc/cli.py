@@ -34,8 +34,9 @@ LOGGERS = ("drivers", "khepera_rhc")  # the link's events are logged under `driv
 
 
 def configure_logging(verbosity: int) -> None:
-    """Diagnostics on stderr: warnings always; -v adds the link's events (retries, timeouts, reconnects);
-    -vv everything (each request's details)."""
+    """Diagnostics on stderr. Quiet: the application's warnings only; a failed run's outcome (a link
+    lost, a stop not acknowledged) is the command's one line, so the driver's own account of it waits
+    for -v. -v: the link's events (retries, timeouts, reconnects, warnings); -vv: every detail."""
     import logging  # here: `--help` does not pay for it
 
     class StderrHandler(logging.StreamHandler[TextIO]):
@@ -52,7 +53,7 @@ def configure_logging(verbosity: int) -> None:
     level = logging.WARNING if verbosity <= 0 else logging.INFO if verbosity == 1 else logging.DEBUG
     for name in LOGGERS:
         logger = logging.getLogger(name)
-        logger.setLevel(level)
+        logger.setLevel(logging.ERROR if name == "drivers" and verbosity <= 0 else level)
         if not any(getattr(h, "khepera_rhc_cli", False) for h in logger.handlers):
             handler = StderrHandler()
             handler.khepera_rhc_cli = True  # type: ignore[attr-defined]  # installed once per process
@@ -148,6 +149,15 @@ LogOpt = Annotated[
     ),
 ]
 ExperimentOpt = Annotated[int, typer.Option(help="1: the reference and its derivatives known ahead; 2: only r(k)")]
+CompensateOpt = Annotated[
+    bool,
+    typer.Option(
+        "--compensate/--no-compensate",
+        help="delay-compensated control: the pose and the reference predicted to when the command takes effect "
+        "(estimated from the link's round trips), the command shaped for [robot] motor_lag; "
+        "a no-op without delay or lag",
+    ),
+]
 ZENOH_PANEL = "Zenoh"
 ZenohOpt = Annotated[
     bool,
@@ -245,6 +255,7 @@ def track(
         None, "--live/--no-live", help="live console telemetry; default: when stdout is a terminal"
     ),
     experiment: ExperimentOpt = 1,
+    compensate: CompensateOpt = True,
     dead_time: float = typer.Option(1.0, help="seconds without a good reply before the link counts as lost"),
     mock_args: str | None = typer.Option(
         None,
@@ -279,6 +290,7 @@ def track(
             mock=mock,
             dead_time=dead_time,
             mock_args=split_mock_args(mock_args),
+            compensate=compensate,
             **_zenoh_options(zenoh, zenoh_connect, zenoh_listen, name, reference_timeout),
         )
         _run(options, live)
@@ -300,14 +312,28 @@ def simulate(
         False, "--live/--no-live", help="console telemetry (off by default: it runs faster than real time)"
     ),
     experiment: ExperimentOpt = 1,
+    compensate: CompensateOpt = True,
+    latency: float = typer.Option(
+        0.0, "--latency", metavar="MS", help="simulated link: one-way delay each way, ms (as mock-robot --latency)"
+    ),
+    jitter: float = typer.Option(
+        0.0, "--jitter", metavar="MS", help="simulated link: U(0, MS) more delay, drawn for each direction"
+    ),
+    motor_lag: float = typer.Option(
+        0.0,
+        "--motor-lag",
+        metavar="S",
+        help="simulated motors' first-order lag, s (tell the controller with [robot] motor_lag in --config)",
+    ),
     zenoh: ZenohOpt = False,
     zenoh_connect: ZenohConnectOpt = None,
     zenoh_listen: ZenohListenOpt = None,
     name: NameOpt = "khepera",
     reference_timeout: ReferenceTimeoutOpt = 0.5,
 ) -> None:
-    """Run the same loop against an ideal kinematic robot, as fast as the computer allows (in real time
-    with the trajectory zenoh: it waits for the streamed points)."""
+    """Run the same loop against an ideal kinematic robot (optionally behind a delayed link, with lagging
+    motors), as fast as the computer allows (in real time with the trajectory zenoh: it waits for the
+    streamed points)."""
     from khepera_rhc.results import RunMode
     from khepera_rhc.run import RunOptions
 
@@ -322,6 +348,10 @@ def simulate(
         max_speed=max_speed,
         log=log,
         experiment=experiment,
+        compensate=compensate,
+        latency_ms=latency,
+        jitter_ms=jitter,
+        motor_lag=motor_lag,
         **_zenoh_options(zenoh, zenoh_connect, zenoh_listen, name, reference_timeout),
     )
     _guarded(lambda: _run(options, live))

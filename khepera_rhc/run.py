@@ -38,6 +38,10 @@ class RunOptions:
     dead_time: float = 1.0
     mock_args: tuple[str, ...] = ()
     name: str = DEFAULT_NAME  # the robot's name in published keys and recorded channels
+    compensate: bool = True  # delay-compensated control (a no-op on a delay-free, lag-free robot)
+    latency_ms: float = 0.0  # simulate only: one-way link delay each way
+    jitter_ms: float = 0.0  # simulate only: U(0, jitter) added to each direction
+    motor_lag: float = 0.0  # simulate only: the simulated motors' first-order lag, s
     zenoh: bool = False  # a Zenoh session: state out, remote stop in (implied by the trajectory `zenoh`)
     zenoh_connect: tuple[str, ...] = ()
     zenoh_listen: tuple[str, ...] = ()
@@ -97,6 +101,17 @@ def prepare(options: RunOptions) -> Prepared:
         raise UsageError(f"--dead-time must be a positive number of seconds, got {options.dead_time}")
     _check_mock_args(options)
     _check_zenoh(options)
+    for value, flag, unit in (
+        (options.latency_ms, "--latency", "ms"),
+        (options.jitter_ms, "--jitter", "ms"),
+        (options.motor_lag, "--motor-lag", "s"),
+    ):
+        if not (math.isfinite(value) and value >= 0):
+            raise UsageError(f"{flag} must be a number >= 0 ({unit}), got {value}")
+        if value and options.mode == RunMode.track:
+            raise UsageError(f"{flag} is for simulate; on the mock use --mock-args '{flag} ...'")
+        if value and flag != "--motor-lag" and options.trajectory == STREAMED:
+            raise UsageError(f"{flag} needs the simulated clock; a streamed reference runs in real time")
     ts = config.robot.sample_time
     steps = int(math.floor(duration / ts + 1e-9)) + 1
     log_path = Path(options.log or default_log_path(trajectory.name, options.controller))
@@ -167,9 +182,16 @@ def run_context(prepared: Prepared, controller: Any, log: RunLog) -> dict[str, A
         "mode": options.mode,
         "log": str(log.path),
         "started_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "compensate": options.compensate,
     }
     if options.mock_args:
         context["mock_args"] = list(options.mock_args)
+    if options.latency_ms or options.jitter_ms or options.motor_lag:
+        context["sim_link"] = {
+            "latency_ms": options.latency_ms,
+            "jitter_ms": options.jitter_ms,
+            "motor_lag": options.motor_lag,
+        }
     return context
 
 
@@ -249,6 +271,7 @@ def execute(
         steps=prepared.steps,
         start_pose=prepared.start_pose,
         dead_time=options.dead_time,
+        compensate=options.compensate,
         stop_requested=interrupts.stop_requested,
         remote_stop=endpoints.commands.stop_requested if endpoints else (lambda: False),
     )
@@ -281,11 +304,15 @@ def execute(
                 summary.link = dataclasses.asdict(link_stats)
             summary.cpu_s = time.process_time() - cpu_start
             summary.observer_errors = list(watchers.errors) or None
+            if options.mock:
+                summary.true_metrics, summary.true_metrics_error = _true_metrics(prepared)
             summary.zenoh = endpoints.summary_fields() if endpoints is not None else None
             log.write_summary(summary)
             watchers.on_end(summary)
     if stats.exit == RunExit.interrupted:
         raise Interrupted(stats.stopped or not stats.commanded)
+    if stats.exit == RunExit.link_too_slow:  # nothing moved: the link and Ts do not fit together
+        raise UsageError(f"{stats.error} (log: {log.path})")
     if stats.exit not in ENDED_WELL:
         raise RunFailed(f"run ended: {stats.exit}: {stats.error}{_unstopped(stats)} (log: {log.path})")
     return summary
@@ -302,6 +329,16 @@ class _CallbackObserver:
 
     def on_end(self, summary: RunSummary) -> None:
         pass
+
+
+def _true_metrics(prepared: Prepared) -> tuple[dict[str, Any] | None, str | None]:
+    """The mock's true pose against the reference: (`true_metrics`, None), or (None, why not)."""
+    from khepera_rhc.truth import mock_log_beside, true_metrics
+
+    try:
+        return true_metrics(prepared.log_path, mock_log_beside(prepared.log_path)), None
+    except (OSError, ValueError) as exc:
+        return None, str(exc)
 
 
 def _unstopped(stats: Any) -> str:
@@ -322,18 +359,21 @@ def _default_device(prepared: Prepared) -> Iterator[tuple[Any, Any]]:
     robot = prepared.config.robot
     if options.mode == RunMode.simulate:
         from khepera_rhc.loop import RealClock
-        from khepera_rhc.sim import IdealRobot, SimClock
+        from khepera_rhc.sim import IdealRobot, SimClock, SimLink
 
         # A streamed reference arrives in real time: the simulation waits for it, step by step.
         clock: Any = RealClock() if prepared.streamed else SimClock()  # the robot reads only monotonic()
-        yield IdealRobot(robot, prepared.start_pose, clock, robot.max_speed), clock
+        delayed = SimLink(latency=options.latency_ms / 1000, jitter=options.jitter_ms / 1000)
+        yield IdealRobot(robot, prepared.start_pose, clock, robot.max_speed, delayed, options.motor_lag), clock
         return
     from khepera_rhc import link
 
     with contextlib.ExitStack() as stack:
         port = options.port
         if options.mock:
-            mock_log = prepared.log_path.with_suffix(".mock.jsonl")  # the robot's side of the run
+            from khepera_rhc.truth import mock_log_beside
+
+            mock_log = mock_log_beside(prepared.log_path)  # the robot's side of the run
             port = stack.enter_context(
                 link.start_mock(options.robot, prepared.start_pose, log_path=mock_log, extra_args=options.mock_args)
             )
