@@ -1,6 +1,9 @@
 """End to end (issues 3 and 6): the installed `khepera-rhc track` in a subprocess, driving the mock
-robot (a separate process behind a real pseudo-terminal) through the whole serial stack, with each of
-the mock's faults injected; and bad input, which must be refused before anything moves.
+robot (a separate process behind a real pseudo-terminal) through the whole serial stack: signals, the
+live display, a stalled and a dropped link, a soak with latency, jitter and garbled replies; and bad
+input, which must be refused before anything moves. The other faults (garbled, truncated and `$`
+replies, latency, the ignored first request, motor lag, slip, an overflow upstream, a drop by time) run
+on the in-process mock in test_kh4mock_runs.py, with the same checks.
 
 Every run is checked the same way (cli_runs.py): how it ended (exit code, the summary's `exit`),
 whether the robot was left stopped (the mock's last executed command is D,0,0, or the link was gone)
@@ -15,7 +18,6 @@ it computes flat out, so it must not share the CPU with these real-time runs.
 from __future__ import annotations
 
 import fcntl
-import math
 import os
 import signal
 import struct
@@ -37,7 +39,6 @@ from cli_runs import (
     check_soak,
     executed,
     mock_robot,
-    path_length,
     soak_run,
     speeds,
     terminate,
@@ -50,7 +51,6 @@ pytestmark = pytest.mark.realtime
 
 SOAK_SECONDS = 24  # the short soak (test_soak.py has the 10-minute one)
 WORKERS = 5  # runs at once: they mostly sleep between steps; more would crowd start-up on 2 cores
-SHORT = "4"  # s: the fault runs' --duration
 LONG = "20"  # s: runs that a fault (or a signal) is expected to end early
 
 
@@ -150,21 +150,7 @@ SCENARIOS: dict[str, Callable[[Path], Run]] = {
     "ctrl-c": ctrl_c_at_the_terminal,
     "stall": lambda w: run_in(w, "stall", "circle", "--duration", LONG, mock_args="--stall-after-requests 25"),
     "drop-requests": lambda w: run_in(w, "drop-n", "circle", "--duration", LONG, mock_args="--drop-after-requests 25"),
-    "drop-seconds": lambda w: run_in(w, "drop-t", "circle", "--duration", LONG, mock_args="--drop-after-seconds 2"),
-    "garble": lambda w: run_in(w, "garble", "circle", "--duration", SHORT, mock_args="--garble 0.1 --seed 1"),
-    "truncate": lambda w: run_in(w, "truncate", "circle", "--duration", SHORT, mock_args="--truncate 0.1 --seed 2"),
-    "error-rate": lambda w: run_in(w, "dollar", "circle", "--duration", SHORT, mock_args="--error-rate 0.2 --seed 3"),
-    "latency": lambda w: run_in(
-        w, "latency", "circle", "--duration", SHORT, mock_args="--latency 10 --jitter 10 --seed 4"
-    ),
-    "ignore-first": lambda w: run_in(w, "quirk", "circle", "--duration", "2", mock_args="--ignore-first"),
-    "motor-lag": lambda w: run_in(w, "lag", "circle", "--duration", SHORT, mock_args="--motor-lag 0.1"),
-    "slip": lambda w: run_in(w, "slip", "circle", "--duration", SHORT, mock_args="--slip 0.05"),
     "no-port": lambda w: run_in(w, "no-port", "circle", "--port", str(w / "no-such-tty")),
-    # from t = 1.5 s the reference leaves at 1e200 m/s: its speed squared overflows
-    "overflow": lambda w: run_in(
-        w, "overflow", write(w / "overflow.csv", "t,x,y\n0,0,0\n1.5,0,0\n2,1e200,0\n"), "--start", "0,0,0"
-    ),
 }
 
 
@@ -201,7 +187,9 @@ def test_a_short_soak(run: Run) -> None:
     check_soak(run, SOAK_SECONDS)
 
 
-# --- issue 3: the full eight is in test_kh4mock_runs.py (in-process mock, virtual clock) -----------------------------------------------------
+# --- issue 3 --------------------------------------------------------------------------------
+# The full eight, and the link, reply and robot faults other than the stall and the drop, run in
+# test_kh4mock_runs.py: the loop on the in-process mock, on its virtual clock.
 
 
 @runs("live")
@@ -244,6 +232,7 @@ def test_a_robot_that_stops_answering_is_given_up_within_a_few_seconds(run: Run)
     entries = run.mock_entries
     stalled = [e for e in entries if e.get("fault") == "stall"]
     assert len(entries) - len(stalled) == 25 and stalled
+    assert run.summary["port"] == "mock"
     # Gave up: from the first unanswered request to the last attempt (the stops), a few seconds.
     give_up = stalled[-1]["t"] - stalled[0]["t"]
     assert give_up < 3.0, f"{give_up:.2f} s to give up"
@@ -257,7 +246,7 @@ def test_a_robot_that_stops_answering_is_given_up_within_a_few_seconds(run: Run)
     print(f"stall: gave up {give_up:.2f} s after the first unanswered request; run {span:.1f} s")
 
 
-@runs("drop-requests", "drop-seconds")
+@runs("drop-requests")
 def test_a_dropped_link_ends_the_run_with_link_lost(run: Run) -> None:
     assert run.returncode == 1, run.describe()
     assert_one_line_error(run, "link-lost", "the robot may still be moving")
@@ -275,99 +264,6 @@ def test_a_port_that_does_not_exist_is_one_line_and_exit_1(run: Run) -> None:
     assert run.returncode == 1, run.describe()
     assert_one_line_error(run, "does not exist")
     assert assert_log_complete(run) == [] and run.summary["exit"] == "link-lost"
-
-
-@runs("overflow")
-def test_an_overflow_upstream_stops_the_robot_and_is_logged(run: Run) -> None:
-    assert run.returncode == 1, run.describe()
-    assert_one_line_error(run, "invalid-command", "overflow")
-    rows = assert_log_complete(run)
-    assert run.summary["exit"] == "invalid-command" and run.summary["stopped"]
-    assert rows[-1]["status"] == "invalid" and all(r["status"] == "ok" for r in rows[:-1])
-    assert 1.5 - TS <= float(rows[-1]["t"]) <= 1.5  # where the horizon first reaches the fast segment
-    assert rows[-1]["solve_ms"] == ""  # no command was computed, so none was sent
-    entries = run.mock_entries
-    assert len(wheel_commands(entries)) == 1 + len(rows) - 1 + 2  # the stop at connect, one per good step, the stops
-    assert_left_stopped(entries)
-
-
-# --- bad replies, slow replies, an odd robot --------------------------------------------------
-
-
-@runs("garble", "truncate", "error-rate")
-def test_bad_replies_are_retried_or_logged_and_the_run_goes_on(run: Run) -> None:
-    assert run.returncode == 0, run.describe()
-    rows = assert_log_complete(run)
-    summary = run.summary
-    assert summary["exit"] == "completed" and len(rows) == summary["planned_steps"]
-    # The loop's own D,0,0 got through (with --error-rate 0.2 and seed 3 its first three tries get `$`).
-    assert summary["stopped"]
-    entries = run.mock_entries
-    faults = [e for e in entries if e.get("fault")]
-    assert faults, "no fault was injected"
-    assert summary["link"]["errors"] >= len(faults) - 1  # the first B's damage is absorbed at connect
-    failed = [r for r in rows if r["status"] in ("sense-fail", "actuate-fail")]
-    if "truncate" in run.args[-1]:
-        # A cut-short reply waits for its end of line until the request's share of the step is
-        # spent: that step fails, and the next one recovers.
-        assert failed and summary["failed_steps"] == len(failed)
-    assert len(failed) < len(rows) / 2
-    assert_left_stopped(entries)
-
-
-@runs("latency")
-def test_latency_and_jitter_keep_the_schedule(run: Run) -> None:
-    assert run.returncode == 0, run.describe()
-    rows = assert_log_complete(run)
-    summary = run.summary
-    assert summary["exit"] == "completed" and summary["failed_steps"] == 0
-    assert summary["deadline_misses"] == 0
-    period = summary["period_ms"]
-    assert 145 < period["p50"] < 155 and period["max"] < 200, period
-    assert max(float(r["late_ms"]) for r in rows) < 50
-    assert_left_stopped(run.mock_entries)
-
-
-@runs("ignore-first")
-def test_the_ignored_first_request_is_absorbed_at_connect(run: Run) -> None:
-    assert run.returncode == 0, run.describe()
-    assert_log_complete(run)
-    assert run.summary["port"] == "mock"
-    entries = run.mock_entries
-    assert entries[0]["rx"] == "B" and entries[0]["tx"] is None and entries[0]["fault"] == "ignore-first"
-    assert all(not e.get("fault") for e in entries[1:])
-    assert run.summary["failed_steps"] == 0
-    assert_left_stopped(entries)
-
-
-def true_poses_at_reads(entries: list[dict]) -> list[list[float]]:
-    """The mock's pose at each encoder read of the loop (the first R is the loop's start)."""
-    return [e["pose"] for e in entries if e["rx"] == "R" and e["tx"] is not None][1:]
-
-
-@runs("motor-lag")
-def test_motor_lag_leaves_odometry_on_the_true_pose(run: Run) -> None:
-    assert run.returncode == 0, run.describe()
-    rows = assert_log_complete(run)
-    truth = true_poses_at_reads(run.mock_entries)
-    assert len(truth) == len(rows)
-    # The encoders still count the true rotation; only the speed within a step is not constant.
-    worst = max(math.hypot(float(r["x"]) - p[0], float(r["y"]) - p[1]) for r, p in zip(rows, truth))
-    assert worst < 2e-3, f"{worst * 1000:.2f} mm"
-    assert_left_stopped(run.mock_entries)
-
-
-@runs("slip")
-def test_slip_makes_odometry_overestimate_the_travel(run: Run) -> None:
-    assert run.returncode == 0, run.describe()
-    rows = assert_log_complete(run)
-    truth = true_poses_at_reads(run.mock_entries)
-    assert len(truth) == len(rows)
-    odometry = [(float(r["x"]), float(r["y"])) for r in rows]
-    ratio = path_length(odometry) / path_length(truth)
-    assert ratio == pytest.approx(1.05, abs=0.01), ratio
-    assert math.dist(odometry[-1], truth[-1][:2]) > 5e-3  # the estimate has drifted from the robot
-    assert_left_stopped(run.mock_entries)
 
 
 # --- bad input: one line, exit 2, nothing moves -----------------------------------------------

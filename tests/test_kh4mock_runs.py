@@ -5,13 +5,23 @@ so a 44 s run takes the time its computation takes. Checked as test_e2e.py check
 
 from __future__ import annotations
 
-import json
 import math
+import time
 from pathlib import Path
+from typing import Any
 
 import pytest
-from cli_runs import TS, assert_log_complete, speeds, track, wheel_commands
-from conftest import kh4mock_url, mock_entries
+from cli_runs import (
+    TS,
+    Run,
+    assert_left_stopped,
+    assert_log_complete,
+    path_length,
+    speeds,
+    track,
+    wheel_commands,
+)
+from conftest import kh4mock_url
 
 from khepera_rhc.errors import RunFailed
 from khepera_rhc.params import DEFAULT_ROBOT
@@ -47,52 +57,149 @@ def test_the_full_eight_on_the_mock(tmp_path: Path) -> None:
 
 
 # --- the loop against the mock's faults, in-process (execute on a kh4mock:// port) ------------
+# The runs and checks test_e2e.py made over a pty (it keeps the stall, the drop by request count, the
+# signals, the live display and the soak there): the loop, the driver and the mock's own faults, on
+# the port's clock. The stall and the drop are here too, timed exactly on that clock.
 
 
-def run_in_process(tmp_path: Path, mock: dict[str, object], trajectory: str = "circle", duration: float = 4.0) -> dict:
-    """`track` TRAJECTORY on kh4mock:// with the mock options `mock`; the summary it wrote, failed or not."""
-    log = tmp_path / "run.csv"
-    start = prepare(RunOptions(trajectory, log=tmp_path / "unused.csv")).start_pose
-    url = kh4mock_url(log=tmp_path / "run.mock.jsonl", start=",".join(map(repr, start)), **mock)
-    options = RunOptions(trajectory, duration=duration, log=log, mode=RunMode.track, port=url)
+def run_in_process(
+    tmp_path: Path,
+    name: str,
+    trajectory: str,
+    *,
+    duration: float | None = 4.0,
+    start: str | None = None,
+    **mock: object,
+) -> Run:
+    """`track TRAJECTORY` on kh4mock:// with mock options `mock`, in this process; what it left behind.
+
+    `returncode` is what the CLI would exit with (0 completed, 1 the run failed), `stderr` its reason."""
+    log = tmp_path / f"{name}.csv"
+    mock_log = log.with_suffix(".mock.jsonl")
+    pose = prepare(RunOptions(trajectory, start=start, log=tmp_path / "unused.csv")).start_pose
+    url = kh4mock_url(log=mock_log, start=",".join(map(repr, pose)), **mock)
+    options = RunOptions(trajectory, start=start, duration=duration, log=log, mode=RunMode.track, port=url)
+    began = time.monotonic()
+    code, reason = 0, ""
     try:
         execute(prepare(options))
-    except RunFailed:
-        pass
-    return json.loads(log.with_suffix(".json").read_text())
+    except RunFailed as exc:
+        code, reason = 1, str(exc)
+    return Run([url], code, "", reason, time.monotonic() - began, log, mock_log)
 
 
 def test_a_stalled_robot_is_given_up_after_the_dead_time(tmp_path: Path) -> None:
-    summary = run_in_process(tmp_path, {"stall_after_requests": 25}, duration=20.0)
-    assert summary["exit"] == "link-lost" and not summary["stopped"]
-    entries = mock_entries(tmp_path / "run.mock.jsonl")
+    run = run_in_process(tmp_path, "stall", "circle", duration=20.0, stall_after_requests=25)
+    assert run.returncode == 1 and "the robot may still be moving" in run.stderr
+    rows = assert_log_complete(run)
+    assert run.summary["exit"] == "link-lost" and not run.summary["stopped"]
+    entries = run.mock_entries
     stalled = [e for e in entries if e.get("fault") == "stall"]
     assert len(entries) - len(stalled) == 25 and stalled[-1]["rx"] == "D,0,0"  # it tried to stop
     give_up = stalled[-1]["t"] - stalled[0]["t"]  # on the mock's (virtual) clock
     assert 1.0 <= give_up < 3.0, give_up  # the 1 s dead time, then the final D,0,0's retries
+    assert rows[-1]["status"] == "sense-fail" and rows[0]["status"] == "ok"
 
 
 @pytest.mark.parametrize("fault", [{"drop_after_requests": 25}, {"drop_after_seconds": 2}])
 def test_a_dropped_link_ends_the_run_with_link_lost(tmp_path: Path, fault: dict[str, object]) -> None:
-    summary = run_in_process(tmp_path, fault, duration=20.0)
-    assert summary["exit"] == "link-lost" and not summary["stopped"]
-    assert 0 < summary["steps"] < 12 / TS
-    assert "link lost" in summary["error"] or "no " in summary["error"]
+    run = run_in_process(tmp_path, "drop", "circle", duration=20.0, **fault)
+    assert run.returncode == 1 and "link-lost" in run.stderr and "the robot may still be moving" in run.stderr
+    rows = assert_log_complete(run)
+    assert run.summary["exit"] == "link-lost" and not run.summary["stopped"]
+    assert rows[0]["status"] == "ok" and rows[-1]["status"] == "sense-fail"
+    assert len(rows) < 12 / TS
+    entries = run.mock_entries
+    assert_left_stopped(entries, link_gone=True)
+    assert entries[-1]["t"] - entries[0]["t"] < 15
+
+
+def test_an_overflow_upstream_stops_the_robot_and_is_logged(tmp_path: Path) -> None:
+    # from t = 1.5 s the reference leaves at 1e200 m/s: its speed squared overflows
+    csv = tmp_path / "overflow.csv"
+    csv.write_text("t,x,y\n0,0,0\n1.5,0,0\n2,1e200,0\n")
+    run = run_in_process(tmp_path, "overflow", str(csv), duration=None, start="0,0,0")
+    assert run.returncode == 1 and "invalid-command" in run.stderr and "overflow" in run.stderr
+    rows = assert_log_complete(run)
+    assert run.summary["exit"] == "invalid-command" and run.summary["stopped"]
+    assert rows[-1]["status"] == "invalid" and all(r["status"] == "ok" for r in rows[:-1])
+    assert 1.5 - TS <= float(rows[-1]["t"]) <= 1.5  # where the horizon first reaches the fast segment
+    assert rows[-1]["solve_ms"] == ""  # no command was computed, so none was sent
+    entries = run.mock_entries
+    assert len(wheel_commands(entries)) == 1 + len(rows) - 1 + 2  # the stop at connect, one per good step, the stops
+    assert_left_stopped(entries)
 
 
 @pytest.mark.parametrize(
     "fault", [{"garble": 0.1, "seed": 1}, {"truncate": 0.1, "seed": 2}, {"error_rate": 0.2, "seed": 3}]
 )
-def test_bad_replies_are_retried_and_the_run_completes(tmp_path: Path, fault: dict[str, object]) -> None:
-    summary = run_in_process(tmp_path, fault)
-    assert summary["exit"] == "completed" and summary["stopped"]
-    faults = [e for e in mock_entries(tmp_path / "run.mock.jsonl") if e.get("fault")]
-    assert faults and summary["link"]["errors"] >= len(faults) - 1  # a damaged first B is absorbed at connect
-    assert summary["failed_steps"] < summary["steps"] / 2
+def test_bad_replies_are_retried_or_logged_and_the_run_goes_on(tmp_path: Path, fault: dict[str, object]) -> None:
+    run = run_in_process(tmp_path, "bad-replies", "circle", **fault)
+    assert run.returncode == 0, run.describe()
+    rows = assert_log_complete(run)
+    summary = run.summary
+    assert summary["exit"] == "completed" and len(rows) == summary["planned_steps"]
+    assert summary["stopped"]  # the loop's own D,0,0 got through
+    faults = [e for e in run.mock_entries if e.get("fault")]
+    assert faults, "no fault was injected"
+    assert summary["link"]["errors"] >= len(faults) - 1  # the first B's damage is absorbed at connect
+    failed = [r for r in rows if r["status"] in ("sense-fail", "actuate-fail")]
+    if "truncate" in fault:
+        # A cut-short reply waits for its end of line until the request's share of the step is
+        # spent: that step fails, and the next one recovers.
+        assert failed and summary["failed_steps"] == len(failed)
+    assert len(failed) < len(rows) / 2
+    assert_left_stopped(run.mock_entries)
 
 
-def test_latency_and_jitter_keep_the_schedule_on_the_ports_clock(tmp_path: Path) -> None:
-    summary = run_in_process(tmp_path, {"latency": 10, "jitter": 10, "seed": 4})
+def test_latency_and_jitter_keep_the_schedule(tmp_path: Path) -> None:
+    run = run_in_process(tmp_path, "latency", "circle", latency=10, jitter=10, seed=4)
+    assert run.returncode == 0, run.describe()
+    rows = assert_log_complete(run)
+    summary = run.summary
     assert summary["exit"] == "completed" and summary["failed_steps"] == 0 and summary["deadline_misses"] == 0
     period = summary["period_ms"]
-    assert 149 < period["p50"] < 151 and period["max"] < 200, period
+    assert 149 < period["p50"] < 151 and period["max"] < 200, period  # on the port's clock
+    assert max(float(r["late_ms"]) for r in rows) < 50
+    assert_left_stopped(run.mock_entries)
+
+
+def test_the_ignored_first_request_is_absorbed_at_connect(tmp_path: Path) -> None:
+    run = run_in_process(tmp_path, "quirk", "circle", duration=2.0, ignore_first=1)
+    assert run.returncode == 0, run.describe()
+    assert_log_complete(run)
+    entries = run.mock_entries
+    assert entries[0]["rx"] == "B" and entries[0]["tx"] is None and entries[0]["fault"] == "ignore-first"
+    assert all(not e.get("fault") for e in entries[1:])
+    assert run.summary["failed_steps"] == 0
+    assert_left_stopped(entries)
+
+
+def true_poses_at_reads(entries: list[dict[str, Any]]) -> list[list[float]]:
+    """The mock's pose at each encoder read of the loop (the first R is the loop's start)."""
+    return [e["pose"] for e in entries if e["rx"] == "R" and e["tx"] is not None][1:]
+
+
+def test_motor_lag_leaves_odometry_on_the_true_pose(tmp_path: Path) -> None:
+    run = run_in_process(tmp_path, "lag", "circle", motor_lag=0.1)
+    assert run.returncode == 0, run.describe()
+    rows = assert_log_complete(run)
+    truth = true_poses_at_reads(run.mock_entries)
+    assert len(truth) == len(rows)
+    # The encoders still count the true rotation; only the speed within a step is not constant.
+    worst = max(math.hypot(float(r["x"]) - p[0], float(r["y"]) - p[1]) for r, p in zip(rows, truth))
+    assert worst < 2e-3, f"{worst * 1000:.2f} mm"
+    assert_left_stopped(run.mock_entries)
+
+
+def test_slip_makes_odometry_overestimate_the_travel(tmp_path: Path) -> None:
+    run = run_in_process(tmp_path, "slip", "circle", slip=0.05)
+    assert run.returncode == 0, run.describe()
+    rows = assert_log_complete(run)
+    truth = true_poses_at_reads(run.mock_entries)
+    assert len(truth) == len(rows)
+    odometry = [(float(r["x"]), float(r["y"])) for r in rows]
+    ratio = path_length(odometry) / path_length(truth)
+    assert ratio == pytest.approx(1.05, abs=0.01), ratio
+    assert math.dist(odometry[-1], truth[-1][:2]) > 5e-3  # the estimate has drifted from the robot
+    assert_left_stopped(run.mock_entries)
