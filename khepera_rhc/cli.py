@@ -84,9 +84,29 @@ LogOpt = Annotated[
     ),
 ]
 ExperimentOpt = Annotated[int, typer.Option(help="1: the reference and its derivatives known ahead; 2: only r(k)")]
+McapOpt = Annotated[
+    Path | None,
+    typer.Option(
+        rich_help_panel="Foxglove",
+        help="record the run's Foxglove channels (/NAME/state, pose, reference, scene, summary) to this MCAP file; "
+        "an existing file is refused unless --overwrite (needs the foxglove extra)",
+    ),
+]
+FoxgloveOpt = Annotated[
+    str | None,
+    typer.Option(
+        metavar="[HOST:]PORT",
+        rich_help_panel="Foxglove",
+        help="serve the same channels live to the Foxglove app over WebSocket; HOST defaults to 127.0.0.1, "
+        "so --foxglove 8765 is the app's default ws://127.0.0.1:8765 (needs the foxglove extra)",
+    ),
+]
+OverwriteOpt = Annotated[bool, typer.Option("--overwrite", help="allow replacing an existing --mcap file")]
 
 
-def _run(options, live: bool | None) -> None:
+def _run(options, live: bool | None, recording=None) -> None:
+    import contextlib
+
     from khepera_rhc.interrupts import interrupts
     from khepera_rhc.run import execute, prepare
     from khepera_rhc.telemetry import make_telemetry
@@ -100,8 +120,17 @@ def _run(options, live: bool | None) -> None:
     telemetry = make_telemetry(
         live, title, prepared.steps, prepared.config.robot.sample_time, prepared.config.robot.max_speed
     )
-    with telemetry:
-        summary = execute(prepared, on_step=telemetry)
+    with contextlib.ExitStack() as stack:
+        observers = []
+        if recording is not None and recording.wanted:
+            # Before anything moves: an existing --mcap file or a busy port is bad usage (exit 2).
+            sink, channels = recording.open([options.name])
+            stack.enter_context(sink)
+            observers.extend(channels)
+            if sink.url:
+                typer.echo(f"foxglove: serving {sink.url} (Foxglove app: Open connection, Foxglove WebSocket)")
+        stack.enter_context(telemetry)
+        summary = execute(prepared, on_step=telemetry, observers=observers)
     m = summary["metrics"]
     typer.echo(
         f"{summary['exit']}: {summary['steps']} steps, IAE {m['IAE']:.3f} ISE {m['ISE']:.3f} "
@@ -142,8 +171,12 @@ def track(
         help="with --mock: mock-robot fault-injection options, quoted as one argument, "
         "e.g. --mock-args '--garble 0.01 --latency 5 --seed 3' (see mock-robot --help)",
     ),
+    mcap: McapOpt = None,
+    foxglove: FoxgloveOpt = None,
+    overwrite: OverwriteOpt = False,
 ) -> None:
     """Track a trajectory on the robot (or on the mock robot with --mock) at Ts = 0.15 s."""
+    from khepera_rhc.recording import RecordingOptions
     from khepera_rhc.run import RunOptions, split_mock_args
 
     def action() -> None:
@@ -162,7 +195,7 @@ def track(
             dead_time=dead_time,
             mock_args=split_mock_args(mock_args),
         )
-        _run(options, live)
+        _run(options, live, RecordingOptions(mcap, foxglove, overwrite))
 
     _guarded(action)
 
@@ -181,8 +214,12 @@ def simulate(
         False, "--live/--no-live", help="console telemetry (off by default: it runs faster than real time)"
     ),
     experiment: ExperimentOpt = 1,
+    mcap: McapOpt = None,
+    foxglove: FoxgloveOpt = None,
+    overwrite: OverwriteOpt = False,
 ) -> None:
     """Run the same loop against an ideal kinematic robot, as fast as the computer allows."""
+    from khepera_rhc.recording import RecordingOptions
     from khepera_rhc.run import RunOptions
 
     options = RunOptions(
@@ -196,7 +233,7 @@ def simulate(
         log=log,
         experiment=experiment,
     )
-    _guarded(lambda: _run(options, live))
+    _guarded(lambda: _run(options, live, RecordingOptions(mcap, foxglove, overwrite)))
 
 
 @app.command()
@@ -239,11 +276,17 @@ def report(
     plot: Path | None = typer.Option(
         None, help="draw trajectory vs reference, wheel speeds, orientation and error to this PNG"
     ),
+    mcap: Path | None = typer.Option(
+        None,
+        help="convert the run to an MCAP file with the live Foxglove channels (/NAME/state, pose, reference, "
+        "scene, summary); needs the foxglove extra",
+    ),
+    overwrite: bool = typer.Option(False, "--overwrite", help="allow replacing an existing --mcap file"),
 ) -> None:
-    """Tracking indices of a logged run, and optionally the four-panel figure."""
+    """Tracking indices of a logged run, and optionally the four-panel figure or an MCAP file for Foxglove."""
     from khepera_rhc.report import run_report
 
-    _guarded(lambda: run_report(log, plot))
+    _guarded(lambda: run_report(log, plot, mcap, overwrite))
 
 
 @app.command()

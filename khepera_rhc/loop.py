@@ -17,7 +17,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from drivers.protocol import clamp_speed
-from khepera_rhc.controllers.base import Controller
+from khepera_rhc.controllers.base import Command, Controller
 from khepera_rhc.metrics import percentiles, tracking_indices
 from khepera_rhc.odometry import Odometry
 from khepera_rhc.params import RobotParams
@@ -79,6 +79,7 @@ class LoopStats:
     solve_ms: list[float] = field(default_factory=list)
     period_ms: list[float] = field(default_factory=list)
     last_row: StepRow | None = None
+    last_command: Command | None = None  # the controller's output this step (None if it did not run): for observers
 
 
 class InvalidCommand(Exception):
@@ -244,6 +245,7 @@ class ControlLoop:
         ref = np.full(2, math.nan)  # until the window is known to be finite
         solve_ms, demand, clamped = None, (None, None), 0
         target: tuple[int, int] | None = None  # set once a command has passed every check
+        stats.last_command = None
         try:
             with np.errstate(**FLOAT_ERRORS):
                 # The window is computed every step, so Experiment 2's differences see every point.
@@ -253,7 +255,7 @@ class ControlLoop:
                     if not np.all(np.isfinite(pose)):
                         raise InvalidCommand(f"non-finite pose estimate {pose.tolist()}")
                     tick = time.perf_counter()
-                    command = self.controller.step(pose.copy(), window)
+                    command = stats.last_command = self.controller.step(pose.copy(), window)
                     solve_ms = (time.perf_counter() - tick) * 1000
                     status = command.status
                     wanted = to_wheel_units(robot, command.wheels)

@@ -161,7 +161,11 @@ def format_report(info: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def run_report(log: Path, plot: Path | None) -> dict[str, Any]:
+def run_report(log: Path, plot: Path | None, mcap: Path | None = None, overwrite: bool = False) -> dict[str, Any]:
+    if mcap is not None:
+        from khepera_rhc.recording import check_mcap_path
+
+        check_mcap_path(Path(mcap), overwrite)  # refused before anything is printed or written
     run = load_run(Path(log), NEEDED + (PLOT_COLUMNS if plot is not None else ()))
     info = describe(run)
     print(format_report(info))
@@ -171,4 +175,10 @@ def run_report(log: Path, plot: Path | None) -> dict[str, Any]:
         draw_run(run.columns, Path(plot), run.summary)
         info["plot"] = str(plot)
         print(f"figure: {plot}")
+    if mcap is not None:
+        from khepera_rhc.recording import convert_log
+
+        steps = convert_log(Path(log), Path(mcap), overwrite)
+        info["mcap"] = str(mcap)
+        print(f"mcap: {mcap} ({steps} steps on the Foxglove channels)")
     return info

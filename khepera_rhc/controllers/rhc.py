@@ -9,6 +9,7 @@ The law (24): u = -Y Q^-1 xi, [v, omega] = T_FL(theta) u, [w_R, w_L] = T^-1 [v, 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -207,6 +208,7 @@ class RecedingHorizonController:
         self.offline: OfflineSolution | None = None
         self._problem: Any = None
         self.last_solve_s = 0.0
+        self.online_gain_used = False  # the last step's gain came from the online solve (else the offline one)
 
     def start(self, pose: Array, reference: ReferenceWindow) -> None:
         xi0 = reference.current - np.asarray(pose[:2], dtype=float)
@@ -224,6 +226,7 @@ class RecedingHorizonController:
     def gain(self, theta: float, xi: Array) -> tuple[Array, str]:
         """The gain Y Q^-1 applied at this step and the row status."""
         assert self.offline is not None, "start() must be called before step()"
+        self.online_gain_used = False
         if not self.online:
             return self.offline.gain, "ok"
         if float(np.hypot(*xi)) < DEGENERATE_ERROR:
@@ -234,19 +237,31 @@ class RecedingHorizonController:
         gain = self._problem.solve(xi, input_constraint_rows(self.robot, theta, self.params.b))
         if gain is None or not np.all(np.isfinite(gain)):
             return self.offline.gain, "fallback"
+        self.online_gain_used = True
         return gain, "ok"
 
     def step(self, pose: Array, reference: ReferenceWindow) -> Command:
         theta = float(pose[2])
         xi = reference.current - np.asarray(pose[:2], dtype=float)
         gain, status = self.gain(theta, xi)
+        ellipsoid_q = _last_solved_q(self._problem) if self.online_gain_used else self.offline.Q
         u = -gain @ xi
         v, omega = linearizing_matrix(theta, self.params.b) @ u
         if status == "fallback" or not self.online:
             # K0 respects the limit only inside E0; outside it (Assumption 1 broken) saturate.
-            return saturated_command(self.robot, v, omega, status)
+            return dataclasses.replace(saturated_command(self.robot, v, omega, status), ellipsoid_q=ellipsoid_q)
         demand = wheels_from_unicycle(self.robot, v, omega)
-        return Command(wheels=demand, demand=demand, status=status)
+        return Command(wheels=demand, demand=demand, status=status, ellipsoid_q=ellipsoid_q)
+
+
+def _last_solved_q(problem: Any) -> Array | None:
+    """Q_k of the online problem's last solve (shown by the recorders), whichever solver path ran."""
+    last_solution = getattr(problem, "last_solution", None)
+    if callable(last_solution):
+        solution = last_solution()
+        return None if solution is None else solution[0]
+    q = getattr(getattr(problem, "Q", None), "value", None)
+    return None if q is None else np.array(q)
 
 
 def _params(overrides: Mapping[str, Any], name: str) -> RHCParams:

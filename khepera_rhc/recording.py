@@ -1,0 +1,500 @@
+"""A run in Foxglove: the robot's channels recorded to an MCAP file (`--mcap PATH`) and served live over
+the Foxglove WebSocket protocol (`--foxglove [HOST:]PORT`), with the Foxglove SDK (`.[foxglove]` extra).
+
+Channels per robot NAME, one message per logged step (the summary once), all in frame `world`:
+`/NAME/state` (JSON, the CSV row), `/NAME/pose` and `/NAME/reference` (`foxglove.PoseInFrame`),
+`/NAME/scene` (`foxglove.SceneUpdate`: reference path, travelled path, 140 mm footprint, for `rhc` the
+ellipsoid {xi : xi' Q_k^-1 xi <= 1} around r(k)), `/NAME/summary` (JSON). Log times are wall-clock
+nanoseconds, so the robots of a fleet line up.
+
+The SDK encodes and queues in native code (the server drops the oldest messages for a slow client
+rather than wait), so a step costs the loop a few tens of microseconds (benchmarks/recording.py);
+the travelled path is sent in chunks so that cost does not grow with the run's length.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Iterable, Mapping
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from khepera_rhc.errors import UsageError
+from khepera_rhc.observers import RunInfo
+from khepera_rhc.runlog import StepRow
+
+if TYPE_CHECKING:
+    from khepera_rhc.loop import LoopStats
+
+FRAME = "world"
+FOOTPRINT_DIAMETER = 0.140  # m, the Khepera IV's body
+FOOTPRINT_HEIGHT = 0.058  # m
+PATH_CHUNK = 64  # travelled-path points per scene entity: a step resends only the newest chunk
+DEFAULT_PORT = 8765
+DEFAULT_HOST = "127.0.0.1"
+
+INSTALL_HINT = "needs the foxglove extra: pip install 'khepera-rhc[foxglove]'"
+
+
+def parse_address(text: str) -> tuple[str, int]:
+    """`--foxglove [HOST:]PORT` -> (host, port); UsageError with one line otherwise."""
+    host, _, port_text = text.rpartition(":")
+    host = host.strip("[]") or DEFAULT_HOST
+    try:
+        port = int(port_text)
+    except ValueError:
+        raise UsageError(f"--foxglove {text!r}: expected [HOST:]PORT, e.g. 127.0.0.1:{DEFAULT_PORT}") from None
+    if not 0 <= port <= 65535:
+        raise UsageError(f"--foxglove {text!r}: port must be from 0 to 65535")
+    return host, port
+
+
+def check_mcap_path(path: Path, overwrite: bool) -> Path:
+    """Refuse, before anything moves, an MCAP path that exists (unless overwrite) or cannot be created."""
+    path = Path(path)
+    if path.is_dir():
+        raise UsageError(f"--mcap {path} is a directory; give a file path such as run.mcap")
+    if path.exists() and not overwrite:
+        raise UsageError(f"--mcap {path} exists; pass --overwrite to replace it")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UsageError(f"--mcap {path}: cannot create its directory: {exc.strerror or exc}") from None
+    return path
+
+
+def _foxglove() -> Any:
+    try:
+        import foxglove
+    except ImportError:
+        raise UsageError(f"--mcap/--foxglove {INSTALL_HINT}") from None
+    return foxglove
+
+
+def _finite_or_none(value: Any) -> Any:
+    if isinstance(value, float) and not math.isfinite(value):
+        return None  # JSON has no NaN or infinity
+    return value
+
+
+def state_message(row: StepRow) -> dict[str, Any]:
+    """The CSV row's columns, numbers as numbers, an empty cell (or a non-finite value) as null."""
+    return {key: _finite_or_none(value) for key, value in asdict(row).items()}
+
+
+def _json_type(annotation: Any) -> list[str]:
+    text = str(annotation)
+    kind = "integer" if text.startswith("int") else "string" if text.startswith("str") else "number"
+    return [kind, "null"] if "None" in text else [kind]
+
+
+STATE_SCHEMA = {
+    "type": "object",
+    "title": "khepera_rhc.StepRow",
+    "properties": {f.name: {"type": _json_type(f.type)} for f in fields(StepRow)},
+}
+
+
+def json_safe(value: Any) -> Any:
+    """A summary with NaN and infinity as null and anything else JSON cannot hold as its text."""
+    if isinstance(value, Mapping):
+        return {str(k): json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_safe(v) for v in value]
+    if isinstance(value, float):
+        return _finite_or_none(value)
+    if value is None or isinstance(value, bool | int | str):
+        return value
+    if isinstance(value, np.generic):
+        return json_safe(value.item())
+    return str(value)
+
+
+class Sink:
+    """One Foxglove context: an MCAP file and/or a live server, shared by every robot of a run.
+
+    Create every robot's channels (RobotChannels) first, then `serve()`: a client that connects while
+    a channel is being created can be told of it before the SDK can route its subscription. A busy
+    port is bad usage, before anything moves. The MCAP file is opened with the first robot's start,
+    so a run refused during its set-up leaves no empty file.
+    """
+
+    def __init__(
+        self,
+        mcap_path: Path | None = None,
+        server: tuple[str, int] | None = None,
+        overwrite: bool = False,
+    ):
+        self._fg = _foxglove()
+        self.context = self._fg.Context()
+        self.mcap_path = None if mcap_path is None else check_mcap_path(mcap_path, overwrite)
+        self.overwrite = overwrite
+        self.address = server
+        self._writer: Any = None
+        self.server: Any = None
+        self.host: str | None = None
+        self._resend: set[str] = set()  # robots whose reference path a newly subscribed client has not seen
+
+    def serve(self) -> None:
+        if self.address is None or self.server is not None:
+            return
+        host, port = self.address
+        self.host = host
+        try:
+            self.server = self._fg.start_server(
+                name="khepera-rhc", host=host, port=port, context=self.context, server_listener=_listener(self)
+            )
+        except Exception as exc:  # the SDK raises its own error type for a busy or invalid address
+            raise UsageError(f"--foxglove {host}:{port}: cannot serve: {exc}") from None
+
+    @property
+    def port(self) -> int | None:
+        return None if self.server is None else self.server.port
+
+    @property
+    def url(self) -> str | None:
+        """The address a Foxglove client opens (the actual port when 0 was asked for)."""
+        return None if self.server is None else f"ws://{self.host}:{self.port}"
+
+    def open_recording(self) -> None:
+        if self.mcap_path is None or self._writer is not None:
+            return
+        self._writer = _foxglove().open_mcap(self.mcap_path, allow_overwrite=self.overwrite, context=self.context)
+
+    def take_resend(self, name: str) -> bool:
+        if name in self._resend:
+            self._resend.discard(name)
+            return True
+        return False
+
+    def close(self) -> None:
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None
+        if self.server is not None:
+            self.server.stop()
+            self.server = None
+
+    def __enter__(self) -> Sink:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _listener(sink: Sink) -> Any:
+    """A live client that subscribes to a scene mid-run gets the reference path again with the next step."""
+    from foxglove.websocket import ServerListener
+
+    class Listener(ServerListener):
+        def on_subscribe(self, client: Any, channel: Any) -> None:
+            topic = str(channel.topic)
+            if topic.endswith("/scene"):
+                sink._resend.add(topic[1 : -len("/scene")])
+
+    return Listener()
+
+
+def _quaternion(fg_messages: Any, yaw: float) -> Any:
+    return fg_messages.Quaternion(x=0.0, y=0.0, z=math.sin(yaw / 2), w=math.cos(yaw / 2))
+
+
+def _timestamp(fg_messages: Any, ns: int) -> Any:
+    return fg_messages.Timestamp(ns // 1_000_000_000, ns % 1_000_000_000)
+
+
+class ReferenceHeading:
+    """The reference heading from successive points r(k) - r(k-1): what a recorder that sees only the rows
+    (a live run or a CSV) can know. Held while the reference stands still."""
+
+    def __init__(self, initial: float = 0.0):
+        self.heading = initial
+        self._last: tuple[float, float] | None = None
+
+    def update(self, x: float, y: float) -> float:
+        if self._last is not None and math.isfinite(x) and math.isfinite(y):
+            dx, dy = x - self._last[0], y - self._last[1]
+            if math.hypot(dx, dy) > 1e-9:
+                self.heading = math.atan2(dy, dx)
+        if math.isfinite(x) and math.isfinite(y):
+            self._last = (x, y)
+        return self.heading
+
+
+def initial_heading(path: np.ndarray | None) -> float:
+    """Direction of the first segment of a path that moves, 0 if none does."""
+    if path is None or len(path) < 2:
+        return 0.0
+    steps = np.diff(np.asarray(path, dtype=float), axis=0)
+    moving = np.flatnonzero(np.hypot(steps[:, 0], steps[:, 1]) > 1e-9)
+    return 0.0 if moving.size == 0 else float(math.atan2(steps[moving[0], 1], steps[moving[0], 0]))
+
+
+def ellipse_axes(q: np.ndarray) -> tuple[float, float, float] | None:
+    """{xi : xi' Q^-1 xi <= 1} -> (full length along the major axis, along the minor axis, its yaw).
+
+    The 2x2 eigen-decomposition written out: a tenth of numpy's eigh time, and this runs every step."""
+    (a, b1), (b2, c) = np.asarray(q, dtype=float).tolist()
+    b = (b1 + b2) / 2
+    mean, radius = (a + c) / 2, math.hypot((a - c) / 2, b)
+    major, minor = mean + radius, mean - radius
+    if not (math.isfinite(major) and math.isfinite(minor) and minor > 0):
+        return None
+    return 2 * math.sqrt(major), 2 * math.sqrt(minor), 0.5 * math.atan2(2 * b, a - c)
+
+
+class RobotChannels:
+    """The RunObserver that writes one robot's channels into a Sink."""
+
+    def __init__(self, sink: Sink, name: str):
+        self.sink = sink
+        self._open(name)
+
+    # -- the observer --------------------------------------------------------------------------------
+    def on_start(self, info: RunInfo) -> None:
+        self.sink.open_recording()
+        self.reference_path = None if info.reference_path is None else np.asarray(info.reference_path, float)
+        self._heading = ReferenceHeading(initial_heading(self.reference_path))
+        self._travelled: list[Any] = []
+        self._streamed_reference: list[Any] = []  # a streamed reference (no path ahead): the points seen
+        self._chunk = 0
+        self._reference_sent = False  # a known path goes out with the first step, at that step's time
+
+    def on_step(self, row: StepRow, stats: LoopStats) -> None:
+        command = getattr(stats, "last_command", None)
+        self.publish(row, time.time_ns(), None if command is None else command.ellipsoid_q)
+
+    def on_end(self, summary: Mapping[str, Any]) -> None:
+        self.publish_summary(summary, time.time_ns())
+
+    # -- the channels --------------------------------------------------------------------------------
+    def _open(self, name: str) -> None:
+        fg = _foxglove()
+        import foxglove.messages as messages
+        from foxglove.channels import PoseInFrameChannel, SceneUpdateChannel
+
+        self._messages = messages
+        ctx = self.sink.context
+        self.topic_name = name
+        self._channels = {
+            "state": fg.Channel(f"/{name}/state", schema=STATE_SCHEMA, context=ctx),
+            "pose": PoseInFrameChannel(f"/{name}/pose", context=ctx),
+            "reference": PoseInFrameChannel(f"/{name}/reference", context=ctx),
+            "scene": SceneUpdateChannel(f"/{name}/scene", context=ctx),
+            "summary": fg.Channel(f"/{name}/summary", context=ctx),
+        }
+        m = messages
+        self._colors = {
+            "reference": m.Color(r=0.55, g=0.55, b=0.6, a=1.0),
+            "travelled": m.Color(r=0.1, g=0.45, b=0.95, a=1.0),
+            "robot": m.Color(r=0.95, g=0.55, b=0.1, a=0.85),
+            "heading": m.Color(r=0.1, g=0.1, b=0.1, a=1.0),
+            "ellipsoid": m.Color(r=0.2, g=0.75, b=0.3, a=0.25),
+        }
+        self._strip = m.LinePrimitiveLineType.LineStrip
+
+    def publish(self, row: StepRow, log_time: int, ellipsoid_q: np.ndarray | None = None) -> None:
+        """One step on every channel, at `log_time` (ns since the epoch)."""
+        m, ch = self._messages, self._channels
+        stamp = _timestamp(m, log_time)
+        ch["state"].log(state_message(row), log_time=log_time)
+        ref_heading = self._heading.update(row.x_ref, row.y_ref)
+        ch["pose"].log(self._pose_in_frame(stamp, row.x, row.y, row.theta), log_time=log_time)
+        ch["reference"].log(self._pose_in_frame(stamp, row.x_ref, row.y_ref, ref_heading), log_time=log_time)
+        entities = [self._travelled_entity(stamp, row)]
+        if math.isfinite(row.x) and math.isfinite(row.y) and math.isfinite(row.theta):
+            entities.append(self._robot_entity(stamp, row))
+        if self.reference_path is None:
+            # Streamed: the path is what has been seen, so it changes every step.
+            if math.isfinite(row.x_ref) and math.isfinite(row.y_ref):
+                self._streamed_reference.append(m.Point3(x=row.x_ref, y=row.y_ref, z=0.0))
+                entities.append(self._reference_line(stamp, self._streamed_reference))
+        elif self.sink.take_resend(self.topic_name) or not self._reference_sent:
+            entities.append(self._reference_line(stamp, self._reference_points()))
+            self._reference_sent = True
+        if ellipsoid_q is not None and math.isfinite(row.x_ref) and math.isfinite(row.y_ref):
+            ellipse = self._ellipsoid_entity(stamp, row, ellipsoid_q)
+            if ellipse is not None:
+                entities.append(ellipse)
+        self._scene(log_time, entities)
+
+    def _scene(self, log_time: int, entities: list[Any]) -> None:
+        if entities:
+            self._channels["scene"].log(self._messages.SceneUpdate(entities=entities), log_time=log_time)
+
+    def _pose(self, x: float, y: float, yaw: float, z: float = 0.0) -> Any:
+        m = self._messages
+        return m.Pose(position=m.Vector3(x=x, y=y, z=z), orientation=_quaternion(m, yaw))
+
+    def _pose_in_frame(self, stamp: Any, x: float, y: float, yaw: float) -> Any:
+        return self._messages.PoseInFrame(timestamp=stamp, frame_id=FRAME, pose=self._pose(x, y, yaw))
+
+    def _line(self, entity_id: str, stamp: Any, points: list[Any], color: Any, thickness: float = 0.006) -> Any:
+        m = self._messages
+        line = m.LinePrimitive(type=self._strip, thickness=thickness, points=points, color=color)
+        return m.SceneEntity(timestamp=stamp, frame_id=FRAME, id=entity_id, lines=[line])
+
+    def publish_summary(self, summary: Mapping[str, Any], log_time: int) -> None:
+        self._channels["summary"].log(json_safe(summary), log_time=log_time)
+
+    def _reference_points(self) -> list[Any]:
+        assert self.reference_path is not None
+        return [self._messages.Point3(x=float(x), y=float(y), z=0.0) for x, y in self.reference_path]
+
+    def _reference_line(self, stamp: Any, points: list[Any]) -> Any:
+        return self._line("reference-path", stamp, points, self._colors["reference"], thickness=0.004)
+
+    def _travelled_entity(self, stamp: Any, row: StepRow) -> Any:
+        m = self._messages
+        if math.isfinite(row.x) and math.isfinite(row.y):
+            point = m.Point3(x=row.x, y=row.y, z=0.001)
+            if len(self._travelled) >= PATH_CHUNK:
+                # A full chunk stays as it was sent; the next starts at its last point, so the line is whole.
+                self._chunk += 1
+                self._travelled = self._travelled[-1:]
+            self._travelled.append(point)
+        return self._line(f"travelled-{self._chunk}", stamp, list(self._travelled), self._colors["travelled"])
+
+    def _robot_entity(self, stamp: Any, row: StepRow) -> Any:
+        m = self._messages
+        disc = m.CylinderPrimitive(
+            pose=self._pose(row.x, row.y, row.theta, z=FOOTPRINT_HEIGHT / 2),
+            size=m.Vector3(x=FOOTPRINT_DIAMETER, y=FOOTPRINT_DIAMETER, z=FOOTPRINT_HEIGHT),
+            bottom_scale=1.0,
+            top_scale=1.0,
+            color=self._colors["robot"],
+        )
+        heading = m.ArrowPrimitive(
+            pose=self._pose(row.x, row.y, row.theta, z=FOOTPRINT_HEIGHT + 0.002),
+            shaft_length=FOOTPRINT_DIAMETER * 0.35,
+            shaft_diameter=0.008,
+            head_length=0.025,
+            head_diameter=0.025,
+            color=self._colors["heading"],
+        )
+        return m.SceneEntity(timestamp=stamp, frame_id=FRAME, id="robot", cylinders=[disc], arrows=[heading])
+
+    def _ellipsoid_entity(self, stamp: Any, row: StepRow, q: np.ndarray) -> Any | None:
+        axes = ellipse_axes(q)
+        if axes is None:
+            return None
+        m = self._messages
+        major, minor, yaw = axes
+        flat = m.CylinderPrimitive(
+            pose=self._pose(row.x_ref, row.y_ref, yaw, z=0.0005),
+            size=m.Vector3(x=major, y=minor, z=0.001),
+            bottom_scale=1.0,
+            top_scale=1.0,
+            color=self._colors["ellipsoid"],
+        )
+        return m.SceneEntity(timestamp=stamp, frame_id=FRAME, id="ellipsoid", cylinders=[flat])
+
+
+def record_rows(
+    sink: Sink, name: str, rows: Iterable[StepRow], log_times: Iterable[int], info: RunInfo, summary: Mapping | None
+) -> int:
+    """Replay logged rows into a sink (report --mcap); returns the number of steps written."""
+    channels = RobotChannels(sink, name)
+    channels.on_start(info)
+    count = 0
+    for row, log_time in zip(rows, log_times):
+        channels.publish(row, log_time)
+        count += 1
+    if summary is not None and count:
+        channels.publish_summary(summary, log_time)
+    return count
+
+
+@dataclass
+class RecordingOptions:
+    """What the CLI's --mcap, --foxglove and --overwrite ask for."""
+
+    mcap: Path | None = None
+    foxglove: str | None = None
+    overwrite: bool = False
+
+    @property
+    def wanted(self) -> bool:
+        return self.mcap is not None or self.foxglove is not None
+
+    def open(self, names: Iterable[str]) -> tuple[Sink, list[RobotChannels]]:
+        """The sink, one observer per robot name, and the server started once their channels exist."""
+        server = None if self.foxglove is None else parse_address(self.foxglove)
+        sink = Sink(self.mcap, server, self.overwrite)
+        try:
+            channels = [RobotChannels(sink, name) for name in names]
+            sink.serve()
+        except BaseException:
+            sink.close()
+            raise
+        return sink, channels
+
+
+def _typed(kind: str, text: str | None) -> Any:
+    if text is None or text == "":
+        return None
+    if kind.startswith("int"):
+        return int(float(text))
+    if kind.startswith("float"):
+        return float(text)
+    return text
+
+
+def rows_from_log(rows: list[dict[str, str]]) -> list[StepRow]:
+    """CSV rows (strings) -> StepRows with the logged types; a column the log lacks is None."""
+    kinds = {f.name: str(f.type) for f in fields(StepRow)}
+    out = []
+    for i, raw in enumerate(rows):
+        try:
+            out.append(StepRow(**{name: _typed(kind, raw.get(name)) for name, kind in kinds.items()}))
+        except ValueError as exc:
+            raise UsageError(f"row {i + 1}: {exc}") from None
+    return out
+
+
+def log_times_ns(rows: list[StepRow], summary: Mapping[str, Any] | None, log_path: Path) -> list[int]:
+    """Wall-clock times of logged steps: the run's start (the summary's `started_at`, else the log's
+    modification time less its length) plus each step's t and lateness."""
+    import datetime
+
+    start: float | None = None
+    started_at = (summary or {}).get("started_at")
+    if isinstance(started_at, str):
+        try:
+            start = datetime.datetime.strptime(started_at, "%Y-%m-%dT%H:%M:%S%z").timestamp()
+        except ValueError:
+            start = None
+    if start is None:
+        start = Path(log_path).stat().st_mtime - (rows[-1].t or 0.0)
+    return [int(round((start + (r.t or 0.0) + (r.late_ms or 0.0) / 1000) * 1e9)) for r in rows]
+
+
+def convert_log(log: Path, out: Path, overwrite: bool = False, name: str | None = None) -> int:
+    """`report LOG.csv --mcap OUT.mcap`: a finished run to the live channels; returns the steps written."""
+    from khepera_rhc.observers import DEFAULT_NAME
+    from khepera_rhc.report import load_run
+
+    check_mcap_path(out, overwrite)
+    run = load_run(Path(log), ("t", "error", "x", "y", "theta", "x_ref", "y_ref"))
+    try:
+        rows = rows_from_log(run.rows)
+    except UsageError as exc:
+        raise UsageError(f"run log {log}: {exc}") from None
+    summary = run.summary or {}
+    reference = np.column_stack([run.columns["x_ref"], run.columns["y_ref"]])
+    reference = reference[np.all(np.isfinite(reference), axis=1)]
+    info = RunInfo(
+        name=name or str(summary.get("name") or DEFAULT_NAME),
+        trajectory=str(summary.get("trajectory", Path(log).stem)),
+        controller=str(summary.get("controller", "?")),
+        sample_time=float((summary.get("robot") or {}).get("sample_time", 0.15)),
+        max_speed=int((summary.get("robot") or {}).get("max_speed", 250)),
+        total_steps=len(rows),
+        reference_path=reference,  # a finished run's whole reference is known: sent once, as live
+    )
+    with Sink(out, None, overwrite) as sink:
+        return record_rows(sink, info.name, rows, log_times_ns(rows, run.summary, log), info, run.summary)

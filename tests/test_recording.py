@@ -1,0 +1,360 @@
+"""Foxglove (issue 12): the MCAP file of a real `--mock` run read back with the `mcap` library's own
+reader (and the protobuf messages with its protobuf decoder), `report --mcap`, the overwrite refusal,
+and the live server seen by a plain WebSocket client on the loopback.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import socket
+import struct
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from cli_runs import KHEPERA, assert_one_line_error, terminate, track
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+pytest.importorskip("foxglove")
+mcap_reader = pytest.importorskip("mcap.reader")
+mcap_protobuf = pytest.importorskip("mcap_protobuf.decoder")
+
+from khepera_rhc.errors import UsageError  # noqa: E402
+from khepera_rhc.recording import (  # noqa: E402 - after the skips: the extra may be missing
+    ReferenceHeading,
+    check_mcap_path,
+    ellipse_axes,
+    parse_address,
+    state_message,
+)
+from khepera_rhc.runlog import COLUMNS, StepRow  # noqa: E402
+
+NAME = "khepera"
+TOPICS = {f"/{NAME}/{leaf}" for leaf in ("state", "pose", "reference", "scene", "summary")}
+
+
+class JsonDecoderFactory:
+    """The mcap reader's decoder hook for JSON channels."""
+
+    def decoder_for(self, message_encoding: str, schema: object):
+        return json.loads if message_encoding == "json" else None
+
+
+def decoded(path: Path) -> dict[str, list[tuple[int, object]]]:
+    """topic -> [(log_time, message)], protobuf decoded by its schema, JSON as JSON."""
+    out: dict[str, list[tuple[int, object]]] = {}
+    factories = [mcap_protobuf.DecoderFactory(), JsonDecoderFactory()]
+    with open(path, "rb") as f:
+        for _schema, channel, message, value in mcap_reader.make_reader(
+            f, decoder_factories=factories
+        ).iter_decoded_messages():
+            out.setdefault(channel.topic, []).append((message.log_time, value))
+    return out
+
+
+def csv_value(text: str) -> float | int | str | None:
+    if text == "":
+        return None
+    try:
+        return int(text)
+    except ValueError:
+        try:
+            return float(text)
+        except ValueError:
+            return text
+
+
+def yaw(q) -> float:
+    return 2 * math.atan2(q.z, q.w)
+
+
+def angle_diff(a: float, b: float) -> float:
+    return abs((a - b + math.pi) % (2 * math.pi) - math.pi)
+
+
+@pytest.fixture(scope="module")
+def mock_run(tmp_path_factory):
+    workdir = tmp_path_factory.mktemp("mcap")
+    before = time.time_ns()
+    run = track(workdir, "rec", "eight", "--duration", "2", "--mcap", str(workdir / "rec.mcap"))
+    return run, workdir / "rec.mcap", before, time.time_ns()
+
+
+def test_a_mock_run_records_every_channel_with_one_state_per_logged_row(mock_run) -> None:
+    run, path, before, after = mock_run
+    assert run.returncode == 0, run.describe()
+    messages = decoded(path)
+    assert set(messages) == TOPICS
+    rows = run.rows
+    assert len(rows) == 14  # 2 s at 0.15 s, both ends
+    states = [m for _, m in messages[f"/{NAME}/state"]]
+    assert len(states) == len(rows)
+    for row, state in zip(rows, states):
+        assert list(state) == COLUMNS
+        for column in COLUMNS:
+            logged = csv_value(row[column])
+            if isinstance(logged, float):
+                assert math.isclose(state[column], logged, rel_tol=1e-9, abs_tol=1e-9), (column, state, row)
+            else:
+                assert state[column] == logged, (column, state, row)
+    for leaf in ("pose", "reference", "scene"):
+        assert len(messages[f"/{NAME}/{leaf}"]) == len(rows), leaf
+    # Wall-clock log times, in order, within the run.
+    times = [t for t, _ in messages[f"/{NAME}/state"]]
+    assert times == sorted(times) and before <= times[0] and times[-1] <= after
+    assert 1.5e9 < times[-1] - times[0] < 3e9  # 13 steps of 0.15 s in real time
+
+
+def test_the_poses_are_the_logged_odometry_and_reference(mock_run) -> None:
+    run, path, _, _ = mock_run
+    messages = decoded(path)
+    rows = run.rows
+    for row, (_, pose), (_, ref) in zip(rows, messages[f"/{NAME}/pose"], messages[f"/{NAME}/reference"]):
+        assert pose.frame_id == ref.frame_id == "world"
+        assert math.isclose(pose.pose.position.x, float(row["x"]), abs_tol=1e-8)
+        assert math.isclose(pose.pose.position.y, float(row["y"]), abs_tol=1e-8)
+        assert angle_diff(yaw(pose.pose.orientation), float(row["theta"])) < 1e-8
+        assert math.isclose(ref.pose.position.x, float(row["x_ref"]), abs_tol=1e-8)
+        assert math.isclose(ref.pose.position.y, float(row["y_ref"]), abs_tol=1e-8)
+    # The reference heading is the direction the reference moves in.
+    for previous, row, (_, ref) in zip(rows, rows[1:], messages[f"/{NAME}/reference"][1:]):
+        direction = math.atan2(
+            float(row["y_ref"]) - float(previous["y_ref"]), float(row["x_ref"]) - float(previous["x_ref"])
+        )
+        assert angle_diff(yaw(ref.pose.orientation), direction) < 1e-6
+
+
+def test_the_scene_has_the_paths_the_footprint_and_the_ellipsoid(mock_run) -> None:
+    run, path, _, _ = mock_run
+    messages = decoded(path)
+    rows = run.rows
+    scenes = [m for _, m in messages[f"/{NAME}/scene"]]
+    with_reference = [i for i, s in enumerate(scenes) if any(e.id == "reference-path" for e in s.entities)]
+    assert with_reference == [0], "the known reference path goes out once"
+    reference = next(e for e in scenes[0].entities if e.id == "reference-path").lines[0].points
+    assert len(reference) > 100  # the whole eight, not the 2 s run
+    for row, scene in zip(rows, scenes):
+        entities = {e.id: e for e in scene.entities}
+        robot = entities["robot"].cylinders[0]
+        assert math.isclose(robot.size.x, 0.140) and math.isclose(robot.size.y, 0.140)
+        assert math.isclose(robot.pose.position.x, float(row["x"]), abs_tol=1e-8)
+        travelled = entities["travelled-0"].lines[0].points
+        assert len(travelled) == int(row["k"]) + 1
+        assert math.isclose(travelled[-1].x, float(row["x"]), abs_tol=1e-8)
+        # rhc: the ellipsoid {xi : xi' Q^-1 xi <= 1} is centred on r(k) and holds the step's error xi.
+        ellipse = entities["ellipsoid"].cylinders[0]
+        centre = np.array([ellipse.pose.position.x, ellipse.pose.position.y])
+        assert np.allclose(centre, [float(row["x_ref"]), float(row["y_ref"])], atol=1e-8)
+        a, b, angle = ellipse.size.x / 2, ellipse.size.y / 2, yaw(ellipse.pose.orientation)
+        xi = centre - np.array([float(row["x"]), float(row["y"])])
+        along = np.array([math.cos(angle), math.sin(angle)]) @ xi
+        across = np.array([-math.sin(angle), math.cos(angle)]) @ xi
+        assert (along / a) ** 2 + (across / b) ** 2 <= 1 + 1e-6, (row["k"], a, b, xi)
+
+
+def test_the_summary_goes_out_once_at_the_end(mock_run) -> None:
+    run, path, _, _ = mock_run
+    messages = decoded(path)
+    ((end, summary),) = messages[f"/{NAME}/summary"]
+    assert summary["exit"] == "completed" and summary["steps"] == len(run.rows)
+    assert summary["metrics"] == run.summary["metrics"]
+    assert end >= messages[f"/{NAME}/state"][-1][0]
+
+
+def test_report_converts_a_log_to_the_same_channels(mock_run, tmp_path: Path) -> None:
+    run, recorded, _, _ = mock_run
+    out = tmp_path / "converted.mcap"
+    done = subprocess.run([*KHEPERA, "report", str(run.log), "--mcap", str(out)], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert f"mcap: {out} (14 steps" in done.stdout
+    live, converted = decoded(recorded), decoded(out)
+    assert set(converted) == TOPICS
+    for leaf in ("state", "pose", "reference", "scene"):
+        assert len(converted[f"/{NAME}/{leaf}"]) == len(run.rows), leaf
+    for (_, a), (_, b) in zip(live[f"/{NAME}/state"], converted[f"/{NAME}/state"]):
+        assert a.keys() == b.keys()
+        for key in a:
+            assert (
+                a[key] == pytest.approx(b[key], rel=1e-9, abs=1e-9) if isinstance(a[key], float) else a[key] == b[key]
+            )
+    for (_, a), (_, b) in zip(live[f"/{NAME}/reference"], converted[f"/{NAME}/reference"]):
+        assert math.isclose(a.pose.position.x, b.pose.position.x, abs_tol=1e-9)
+    # Log times from the run's start and each step's time: spaced by the sample time.
+    times = [t for t, _ in converted[f"/{NAME}/state"]]
+    assert np.all(np.diff(times) > 0.1e9)
+    assert converted[f"/{NAME}/summary"][0][1]["exit"] == "completed"
+    # And never over an existing file unless asked.
+    again = subprocess.run([*KHEPERA, "report", str(run.log), "--mcap", str(out)], capture_output=True, text=True)
+    assert again.returncode == 2 and "exists" in again.stderr and "--overwrite" in again.stderr
+    assert again.stdout == ""
+    replaced = subprocess.run(
+        [*KHEPERA, "report", str(run.log), "--mcap", str(out), "--overwrite"], capture_output=True, text=True
+    )
+    assert replaced.returncode == 0, replaced.stderr
+
+
+def test_an_existing_mcap_file_is_refused_before_anything_moves(tmp_path: Path) -> None:
+    target = tmp_path / "keep.mcap"
+    target.write_bytes(b"the user's file")
+    run = track(tmp_path, "refused", "circle", "--duration", "1", "--mcap", str(target))
+    assert run.returncode == 2, run.describe()
+    assert_one_line_error(run, "keep.mcap exists", "--overwrite")
+    assert target.read_bytes() == b"the user's file"
+    assert run.mock_entries == [] and not run.log.exists()
+
+
+def test_overwrite_replaces_an_mcap_file_in_simulate(tmp_path: Path) -> None:
+    target = tmp_path / "old.mcap"
+    target.write_bytes(b"old")
+    argv = [*KHEPERA, "simulate", "circle", "--duration", "1", "--log", str(tmp_path / "s.csv"), "--mcap", str(target)]
+    done = subprocess.run([*argv, "--overwrite"], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert len(decoded(target)[f"/{NAME}/state"]) == 7
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+async def watch(port: int, seconds: float) -> tuple[set[str], dict[str, int]]:
+    """A Foxglove WebSocket client: the advertised topics, and how many messages came per topic."""
+    import websockets
+
+    until = time.monotonic() + seconds
+    while True:  # the server starts with the run
+        try:
+            ws = await websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"], open_timeout=2)
+            break
+        except OSError:
+            if time.monotonic() > until:
+                raise
+            await asyncio.sleep(0.05)
+    topics: dict[int, str] = {}
+    counts: dict[str, int] = {}
+    subscriptions: dict[int, str] = {}
+    async with ws:
+        while time.monotonic() < until:
+            try:
+                frame = await asyncio.wait_for(ws.recv(), max(0.01, until - time.monotonic()))
+            except TimeoutError:
+                break
+            except websockets.ConnectionClosed:
+                break
+            if isinstance(frame, str):
+                message = json.loads(frame)
+                if message["op"] == "advertise":
+                    new = {c["id"]: c["topic"] for c in message["channels"]}
+                    topics.update(new)
+                    start = len(subscriptions)
+                    subs = [{"id": start + i, "channelId": cid} for i, cid in enumerate(new)]
+                    subscriptions.update({s["id"]: new[s["channelId"]] for s in subs})
+                    await ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+            elif frame[0] == 1:  # message data: opcode, subscription id (u32), log time (u64), payload
+                (subscription,) = struct.unpack_from("<I", frame, 1)
+                topic = subscriptions[subscription]
+                counts[topic] = counts.get(topic, 0) + 1
+    return set(topics.values()), counts
+
+
+def test_a_websocket_client_sees_the_channels_and_messages_live(tmp_path: Path) -> None:
+    port = free_port()
+    argv = [*KHEPERA, "track", "circle", "--mock", "--duration", "3", "--no-live", "--log", str(tmp_path / "live.csv")]
+    process = subprocess.Popen(
+        [*argv, "--foxglove", f"127.0.0.1:{port}"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+    try:
+        topics, counts = asyncio.run(watch(port, 12))
+        out, err = process.communicate(timeout=20)
+    finally:
+        terminate(process)
+    assert process.returncode == 0, err
+    assert f"foxglove: serving ws://127.0.0.1:{port}" in out
+    assert topics == TOPICS
+    # Subscribed while the run was under way: most of the 21 steps on every per-step channel.
+    for leaf in ("state", "pose", "reference", "scene"):
+        assert counts.get(f"/{NAME}/{leaf}", 0) >= 10, counts
+
+
+def test_a_busy_port_is_bad_usage(tmp_path: Path) -> None:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        done = subprocess.run(
+            [
+                *KHEPERA,
+                "simulate",
+                "circle",
+                "--duration",
+                "1",
+                "--log",
+                str(tmp_path / "b.csv"),
+                "--foxglove",
+                str(port),
+            ],
+            capture_output=True,
+            text=True,
+        )
+    assert done.returncode == 2, done.stderr
+    assert done.stderr.startswith(f"khepera-rhc: --foxglove 127.0.0.1:{port}: cannot serve")
+
+
+# --- the pieces --------------------------------------------------------------------------------
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    st.floats(0.01, 10),
+    st.floats(0.01, 10),
+    st.floats(-math.pi, math.pi),
+)
+def test_ellipse_axes_are_the_eigen_decomposition(a: float, b: float, angle: float) -> None:
+    rotation = np.array([[math.cos(angle), -math.sin(angle)], [math.sin(angle), math.cos(angle)]])
+    q = rotation @ np.diag([a, b]) @ rotation.T
+    major, minor, yaw_ = ellipse_axes(q)
+    assert major == pytest.approx(2 * math.sqrt(max(a, b)), rel=1e-6)
+    assert minor == pytest.approx(2 * math.sqrt(min(a, b)), rel=1e-6)
+    if abs(a - b) > 1e-3 * max(a, b):  # a circle has no axis to compare
+        values, vectors = np.linalg.eigh(q)
+        assert abs(np.array([math.cos(yaw_), math.sin(yaw_)]) @ vectors[:, 1]) == pytest.approx(1, abs=1e-6)
+
+
+def test_a_degenerate_or_broken_ellipsoid_is_not_drawn() -> None:
+    assert ellipse_axes(np.zeros((2, 2))) is None
+    assert ellipse_axes(np.array([[1.0, 0], [0, -1.0]])) is None
+    assert ellipse_axes(np.full((2, 2), math.nan)) is None
+
+
+def test_state_message_keeps_numbers_and_makes_gaps_null() -> None:
+    row = StepRow(3, 0.45, 0.1, 0.2, 0.3, math.nan, 0.5, math.inf, 10, -20, None, None, None, 150.0, "sense-fail")
+    message = state_message(row)
+    assert list(message) == COLUMNS
+    assert message["x_ref"] is None and message["error"] is None and message["enc_left"] is None
+    assert message["cmd_right"] == -20 and message["status"] == "sense-fail"
+    json.dumps(message, allow_nan=False)
+
+
+def test_reference_heading_follows_the_motion_and_holds_when_still() -> None:
+    heading = ReferenceHeading(initial=0.5)
+    assert heading.update(0, 0) == 0.5
+    assert heading.update(1, 1) == pytest.approx(math.pi / 4)
+    assert heading.update(1, 1) == pytest.approx(math.pi / 4)
+    assert heading.update(1, 0) == pytest.approx(-math.pi / 2)
+
+
+def test_addresses_and_paths_are_checked(tmp_path: Path) -> None:
+    assert parse_address("8765") == ("127.0.0.1", 8765)
+    assert parse_address("0.0.0.0:9000") == ("0.0.0.0", 9000)
+    for bad in ("", "host:", "x:99999", "eight"):
+        with pytest.raises(UsageError):
+            parse_address(bad)
+    with pytest.raises(UsageError, match="is a directory"):
+        check_mcap_path(tmp_path, False)
+    assert check_mcap_path(tmp_path / "new" / "run.mcap", False).parent.is_dir()
