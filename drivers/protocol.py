@@ -15,6 +15,7 @@ from typing import NamedTuple
 
 from drivers.errors import ErrorReply, MalformedReply, UnexpectedReply
 
+FIRMWARE_MAX_SPEED = 1200  # speed units: the motor controller's ceiling; the one owner of this number
 MAX_LINE = 82  # the server reads at most this many characters of a line
 MAX_ARGS = 16
 MAX_ARG_CHARS = 9  # the server copies each argument into a char[10]
@@ -221,6 +222,14 @@ _PARSERS: dict[str, Callable[[str, list[str]], Reply]] = {
     "T": _sensors(30),
     **{letter: _ack for letter in "DFHIJKLMPUZ"},
 }
+
+
+def is_echo(request: bytes, line: bytes) -> bool:
+    """True if `line` is `request` itself coming back (a terminal echoing it, `\\n` maybe as `\\r\\n`).
+
+    A reply never is: it starts with a lowercase letter or `$`, a request with an uppercase one.
+    """
+    return line.endswith(b"\n") and line.rstrip(b"\r\n") == request.rstrip(b"\r\n") != b""
 
 
 def parse_reply(line: bytes, request_letter: str) -> Reply:
