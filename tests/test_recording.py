@@ -85,6 +85,7 @@ def mock_run(tmp_path_factory):
     return run, workdir / "rec.mcap", before, time.time_ns()
 
 
+@pytest.mark.realtime
 def test_a_mock_run_records_every_channel_with_one_state_per_logged_row(mock_run) -> None:
     run, path, before, after = mock_run
     assert run.returncode == 0, run.describe()
@@ -110,6 +111,7 @@ def test_a_mock_run_records_every_channel_with_one_state_per_logged_row(mock_run
     assert 1.5e9 < times[-1] - times[0] < 3e9  # 13 steps of 0.15 s in real time
 
 
+@pytest.mark.realtime
 def test_the_poses_are_the_logged_odometry_and_reference(mock_run) -> None:
     run, path, _, _ = mock_run
     messages = decoded(path)
@@ -129,6 +131,7 @@ def test_the_poses_are_the_logged_odometry_and_reference(mock_run) -> None:
         assert angle_diff(yaw(ref.pose.orientation), direction) < 1e-6
 
 
+@pytest.mark.realtime
 def test_the_scene_has_the_paths_the_footprint_and_the_ellipsoid(mock_run) -> None:
     run, path, _, _ = mock_run
     messages = decoded(path)
@@ -157,6 +160,7 @@ def test_the_scene_has_the_paths_the_footprint_and_the_ellipsoid(mock_run) -> No
         assert (along / a) ** 2 + (across / b) ** 2 <= 1 + 1e-6, (row["k"], a, b, xi)
 
 
+@pytest.mark.realtime
 def test_the_summary_goes_out_once_at_the_end(mock_run) -> None:
     run, path, _, _ = mock_run
     messages = decoded(path)
@@ -166,6 +170,7 @@ def test_the_summary_goes_out_once_at_the_end(mock_run) -> None:
     assert end >= messages[f"/{NAME}/state"][-1][0]
 
 
+@pytest.mark.realtime
 def test_report_converts_a_log_to_the_same_channels(mock_run, tmp_path: Path) -> None:
     run, recorded, _, _ = mock_run
     out = tmp_path / "converted.mcap"
@@ -198,6 +203,7 @@ def test_report_converts_a_log_to_the_same_channels(mock_run, tmp_path: Path) ->
     assert replaced.returncode == 0, replaced.stderr
 
 
+@pytest.mark.realtime
 def test_an_existing_mcap_file_is_refused_before_anything_moves(tmp_path: Path) -> None:
     target = tmp_path / "keep.mcap"
     target.write_bytes(b"the user's file")
@@ -263,6 +269,7 @@ async def watch(port: int, seconds: float) -> tuple[set[str], dict[str, int]]:
     return set(topics.values()), counts
 
 
+@pytest.mark.realtime
 def test_a_websocket_client_sees_the_channels_and_messages_live(tmp_path: Path) -> None:
     port = free_port()
     argv = [*KHEPERA, "track", "circle", "--mock", "--duration", "3", "--no-live", "--log", str(tmp_path / "live.csv")]
