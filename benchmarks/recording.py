@@ -59,16 +59,16 @@ def one_run(
     if not record:
         tick = time.perf_counter()
         summary = execute(prepared)
-        return time.perf_counter() - tick, summary["steps"], None
+        return time.perf_counter() - tick, summary.steps, None
     sink, (channels,) = RecordingOptions(tmp / f"run{index}.mcap", "127.0.0.1:0").open([options.name])
     with sink:
         observer = TimedObserver(channels)
         tick = time.perf_counter()
         summary = execute(prepared, observers=[observer])
         elapsed = time.perf_counter() - tick
-    if summary.get("observer_errors"):
-        raise SystemExit(f"the recorder failed: {summary['observer_errors']}")
-    return elapsed, summary["steps"], observer
+    if summary.observer_errors:
+        raise SystemExit(f"the recorder failed: {summary.observer_errors}")
+    return elapsed, summary.steps, observer
 
 
 def percentile(values: list[float], q: float) -> float:

@@ -268,8 +268,8 @@ class RobotChannels:
         command = getattr(stats, "last_command", None)
         self.publish(row, time.time_ns(), None if command is None else command.ellipsoid_q)
 
-    def on_end(self, summary: Mapping[str, Any]) -> None:
-        self.publish_summary(summary, time.time_ns())
+    def on_end(self, summary: Any) -> None:
+        self.publish_summary(summary.as_dict() if hasattr(summary, "as_dict") else summary, time.time_ns())
 
     # -- the channels --------------------------------------------------------------------------------
     def _open(self, name: str) -> None:
