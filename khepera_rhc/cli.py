@@ -133,7 +133,7 @@ def _run(options, live: bool | None, recording=None) -> None:
             if sink.url:
                 typer.echo(f"foxglove: serving {sink.url} (Foxglove app: Open connection, Foxglove WebSocket)")
         stack.enter_context(telemetry)
-        summary = execute(prepared, on_step=telemetry, observers=observers)
+        summary = execute(prepared, observers=[*observers, telemetry])  # the display is an observer too
     m = summary.metrics
     typer.echo(
         f"{summary.exit}: {summary.steps} steps, IAE {m['IAE']:.3f} ISE {m['ISE']:.3f} "
@@ -180,8 +180,8 @@ def track(
     foxglove: FoxgloveOpt = None,
     overwrite: OverwriteOpt = False,
 ) -> None:
-    from khepera_rhc.results import RunMode
     from khepera_rhc.recording import RecordingOptions
+    from khepera_rhc.results import RunMode
     from khepera_rhc.run import RunOptions, split_mock_args
 
     def action() -> None:
@@ -225,8 +225,8 @@ def simulate(
     overwrite: OverwriteOpt = False,
 ) -> None:
     """Run the same loop against an ideal kinematic robot, as fast as the computer allows."""
-    from khepera_rhc.results import RunMode
     from khepera_rhc.recording import RecordingOptions
+    from khepera_rhc.results import RunMode
     from khepera_rhc.run import RunOptions
 
     options = RunOptions(

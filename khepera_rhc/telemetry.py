@@ -1,24 +1,100 @@
 """Live console telemetry: a rich panel redrawn a few times a second on its own thread, or plain
-periodic lines when stdout is not a terminal (or with --no-live)."""
+periodic lines when stdout is not a terminal (or with --no-live).
+
+The live panel adds, when the terminal has room (80x24 or more), a top-down map drawn with plotext in
+braille dots (the reference path, the travelled path, the robot and its heading) and a sparkline of
+the tracking error; in a smaller terminal it shows the numbers alone. Both are built on rich's refresh
+thread (4 Hz, the map at most every MAP_EVERY_S), from copies taken under a lock: the loop only appends.
+"""
 
 from __future__ import annotations
 
+import math
 import sys
 import threading
-from typing import TextIO
+import time
+from typing import Any, TextIO
 
 from rich.console import Console, Group
 from rich.live import Live
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
+from rich.text import Text
 
 from khepera_rhc.loop import LoopStats
+from khepera_rhc.observers import RunInfo
 from khepera_rhc.runlog import StepRow
+
+MAP_MIN_SIZE = (80, 24)  # columns, rows: below either, the panel shows the numbers alone
+PANEL_ROWS = 11  # the table (8), the map's legend, the progress bar and the cursor's line
+MAP_EVERY_S = 0.45  # s: plotext takes some 20-40 ms a map, and holds the GIL meanwhile
+MAP_POINTS = 300  # most points per path handed to plotext
+SPARK = "▁▂▃▄▅▆▇█"
+SPARK_WIDTH = 32  # steps of error history in the sparkline
 
 
 def _bar(value: float, limit: float, width: int = 20) -> str:
     filled = int(round(min(abs(value) / limit, 1.0) * width)) if limit else 0
     return "█" * filled + "·" * (width - filled)
+
+
+def sparkline(values: list[float], width: int = SPARK_WIDTH) -> str:
+    """The last `width` values as block heights from 0 to the largest of them."""
+    recent = [v for v in values[-width:] if math.isfinite(v)]
+    top = max(recent, default=0.0)
+    if top <= 0:
+        return SPARK[0] * len(recent)
+    return "".join(SPARK[min(len(SPARK) - 1, int(v / top * (len(SPARK) - 1) + 0.5))] for v in recent)
+
+
+def _thin(points: list[tuple[float, float]], most: int) -> list[tuple[float, float]]:
+    if len(points) <= most:
+        return points
+    stride = math.ceil(len(points) / most)
+    return points[::stride] + [points[-1]]
+
+
+def _square_limits(points: list[tuple[float, float]], columns: int, rows: int) -> tuple[tuple[float, float], ...]:
+    """Axis limits around the points with one scale on both axes: a braille cell is 2 dots wide and 4
+    high, and a terminal cell about twice as high as wide, so a dot is about square."""
+    xs, ys = [p[0] for p in points], [p[1] for p in points]
+    cx, cy = (min(xs) + max(xs)) / 2, (min(ys) + max(ys)) / 2
+    per_dot = max((max(xs) - min(xs)) / (2 * columns), (max(ys) - min(ys)) / (4 * rows), 1e-3) * 1.08
+    half_x, half_y = per_dot * columns, per_dot * 2 * rows
+    return (cx - half_x, cx + half_x), (cy - half_y, cy + half_y)
+
+
+def draw_map(
+    reference: list[tuple[float, float]],
+    travelled: list[tuple[float, float]],
+    pose: tuple[float, float, float] | None,
+    columns: int,
+    rows: int,
+) -> str:
+    """A top-down map (plotext, braille) as text with ANSI colours, `columns` x `rows` with its frame."""
+    import plotext as plt
+
+    plt.clf()
+    plt.plotsize(columns, rows)
+    plt.theme("clear")
+    plt.xticks([])
+    plt.yticks([])
+    reference, travelled = _thin(reference, MAP_POINTS), _thin(travelled, MAP_POINTS)
+    everything = reference + travelled + ([pose[:2]] if pose else [])
+    if everything:
+        (x0, x1), (y0, y1) = _square_limits(everything, columns - 2, rows - 2)
+        plt.xlim(x0, x1)
+        plt.ylim(y0, y1)
+    if reference:
+        plt.plot([p[0] for p in reference], [p[1] for p in reference], marker="braille", color="gray")
+    if travelled:
+        plt.plot([p[0] for p in travelled], [p[1] for p in travelled], marker="braille", color="blue")
+    if pose is not None and everything:
+        x, y, theta = pose
+        arrow = 0.08 * max(x1 - x0, y1 - y0)
+        plt.plot([x, x + arrow * math.cos(theta)], [y, y + arrow * math.sin(theta)], marker="braille", color="red")
+        plt.scatter([x], [y], marker="●", color="red")
+    return plt.build()
 
 
 class LiveTelemetry:
@@ -33,6 +109,12 @@ class LiveTelemetry:
         self._lock = threading.Lock()
         self._row: StepRow | None = None
         self._stats: LoopStats | None = None
+        self._console = console
+        self._reference: list[tuple[float, float]] = []  # the whole path when known ahead, else r(k) seen
+        self._reference_known = False
+        self._travelled: list[tuple[float, float]] = []
+        self._errors: list[float] = []
+        self._map: tuple[float, tuple[int, int], Text] | None = None  # (built at, size, text)
         self.progress = Progress(
             TextColumn("[bold]{task.description}"),
             BarColumn(),
@@ -50,14 +132,54 @@ class LiveTelemetry:
     def __exit__(self, *exc: object) -> None:
         self.live.__exit__(*exc)
 
+    # As an observer: the reference path at the start, every row, nothing at the end.
+    def on_start(self, info: RunInfo) -> None:
+        if info.reference_path is not None:
+            with self._lock:
+                self._reference = [(float(x), float(y)) for x, y in info.reference_path]
+                self._reference_known = True
+
+    def on_end(self, summary: Any) -> None:
+        pass
+
     def __call__(self, row: StepRow, stats: LoopStats) -> None:
         with self._lock:
             self._row, self._stats = row, stats
+            if math.isfinite(row.x) and math.isfinite(row.y):
+                self._travelled.append((row.x, row.y))
+            if not self._reference_known and math.isfinite(row.x_ref) and math.isfinite(row.y_ref):
+                self._reference.append((row.x_ref, row.y_ref))
+            self._errors.append(row.error)
         self.progress.update(self.task, completed=row.t)
+
+    on_step = __call__
+
+    def _map_panel(self, row: StepRow) -> list[Any]:
+        """The legend and the map, or nothing when the terminal is too small for them."""
+        console = self._console or self.live.console
+        columns, rows = console.size
+        if columns < MAP_MIN_SIZE[0] or rows < MAP_MIN_SIZE[1]:
+            return []
+        size = (min(columns, 120), rows - PANEL_ROWS)
+        now = time.monotonic()
+        if self._map is None or self._map[1] != size or now - self._map[0] >= MAP_EVERY_S:
+            with self._lock:
+                reference, travelled = list(self._reference), list(self._travelled)
+            pose = (row.x, row.y, row.theta) if all(map(math.isfinite, (row.x, row.y, row.theta))) else None
+            text = Text.from_ansi(draw_map(reference, travelled, pose, *size))
+            self._map = (now, size, text)
+        legend = Text.assemble(
+            ("map ", "bold cyan"),
+            ("⠒ reference  ", "bright_black"),
+            ("⠒ travelled  ", "blue"),
+            ("● robot ⠒ heading", "red"),
+        )
+        return [legend, self._map[2]]
 
     def _render(self) -> Group:
         with self._lock:
             row, stats = self._row, self._stats
+            errors = self._errors[-SPARK_WIDTH:]
         table = Table.grid(padding=(0, 2))
         table.add_column(style="bold cyan", justify="right")
         table.add_column()
@@ -66,7 +188,7 @@ class LiveTelemetry:
             return Group(table, self.progress)
         table.add_row("pose", f"x {row.x:+.3f} m  y {row.y:+.3f} m  θ {row.theta:+.3f} rad")
         table.add_row("reference", f"x {row.x_ref:+.3f} m  y {row.y_ref:+.3f} m")
-        table.add_row("error", f"{row.error * 1000:7.1f} mm")
+        table.add_row("error", f"{row.error * 1000:7.1f} mm  {sparkline(errors)}")
         for side, value in (("left", row.cmd_left), ("right", row.cmd_right)):
             table.add_row(f"cmd {side}", f"{value:+5d} / {self.max_speed}  {_bar(value, self.max_speed)}")
         solve = "-" if row.solve_ms is None else f"{row.solve_ms:6.2f} ms"
@@ -82,7 +204,7 @@ class LiveTelemetry:
             f"misses {stats.deadline_misses}  fallbacks {stats.fallbacks}  clamps {stats.clamps}  "
             f"failed steps {stats.failed_steps}  status {row.status}",
         )
-        return Group(table, self.progress)
+        return Group(table, *self._map_panel(row), self.progress)
 
 
 class PlainTelemetry:
@@ -109,6 +231,12 @@ class PlainTelemetry:
     def __exit__(self, *exc: object) -> None:
         pass
 
+    def on_start(self, info: RunInfo) -> None:
+        pass
+
+    def on_end(self, summary: Any) -> None:
+        pass
+
     def __call__(self, row: StepRow, stats: LoopStats) -> None:
         if self.header is not None:
             print(self.header, file=self.stream, flush=True)
@@ -124,6 +252,8 @@ class PlainTelemetry:
             file=self.stream,
             flush=True,
         )
+
+    on_step = __call__
 
 
 def make_telemetry(live: bool | None, title: str, total_steps: int, sample_time: float, max_speed: int):
