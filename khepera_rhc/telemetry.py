@@ -3,8 +3,10 @@ periodic lines when stdout is not a terminal (or with --no-live).
 
 The live panel adds, when the terminal has room (80x24 or more), a top-down map drawn with plotext in
 braille dots (the reference path, the travelled path, the robot and its heading) and a sparkline of
-the tracking error; in a smaller terminal it shows the numbers alone. Both are built on rich's refresh
-thread (4 Hz, the map at most every MAP_EVERY_S), from copies taken under a lock: the loop only appends.
+the tracking error; in a smaller terminal it shows the numbers alone. The panel is redrawn on rich's
+refresh thread (4 Hz); the map is built on a thread of its own, from copies taken under a lock, right
+after a step (at most every MAP_EVERY_S): plotext takes 20-40 ms of Python and holds the GIL, so it
+runs while the loop sleeps until its next deadline rather than while the loop talks to the robot.
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ from khepera_rhc.runlog import StepRow
 
 MAP_MIN_SIZE = (80, 24)  # columns, rows: below either, the panel shows the numbers alone
 PANEL_ROWS = 11  # the table (8), the map's legend, the progress bar and the cursor's line
-MAP_EVERY_S = 0.45  # s: plotext takes some 20-40 ms a map, and holds the GIL meanwhile
+MAP_EVERY_S = 0.45  # s between map builds
 MAP_POINTS = 300  # most points per path handed to plotext
 SPARK = "▁▂▃▄▅▆▇█"
 SPARK_WIDTH = 32  # steps of error history in the sparkline
@@ -114,7 +116,10 @@ class LiveTelemetry:
         self._reference_known = False
         self._travelled: list[tuple[float, float]] = []
         self._errors: list[float] = []
-        self._map: tuple[float, tuple[int, int], Text] | None = None  # (built at, size, text)
+        self._map: tuple[tuple[int, int], Text] | None = None  # (size, text) of the last map built
+        self._stepped = threading.Event()
+        self._closing = threading.Event()
+        self._mapper: threading.Thread | None = None
         self.progress = Progress(
             TextColumn("[bold]{task.description}"),
             BarColumn(),
@@ -127,9 +132,15 @@ class LiveTelemetry:
 
     def __enter__(self) -> LiveTelemetry:
         self.live.__enter__()
+        self._mapper = threading.Thread(target=self._map_builder, name="console-map", daemon=True)
+        self._mapper.start()
         return self
 
     def __exit__(self, *exc: object) -> None:
+        self._closing.set()
+        self._stepped.set()
+        if self._mapper is not None:
+            self._mapper.join(timeout=1.0)
         self.live.__exit__(*exc)
 
     # As an observer: the reference path at the start, every row, nothing at the end.
@@ -151,30 +162,52 @@ class LiveTelemetry:
                 self._reference.append((row.x_ref, row.y_ref))
             self._errors.append(row.error)
         self.progress.update(self.task, completed=row.t)
+        self._stepped.set()  # the loop now sleeps until its next deadline: time to build the map
 
     on_step = __call__
 
-    def _map_panel(self, row: StepRow) -> list[Any]:
-        """The legend and the map, or nothing when the terminal is too small for them."""
-        console = self._console or self.live.console
-        columns, rows = console.size
+    def _map_size(self) -> tuple[int, int] | None:
+        """Columns and rows for the map, or None when the terminal is too small for it."""
+        columns, rows = (self._console or self.live.console).size
         if columns < MAP_MIN_SIZE[0] or rows < MAP_MIN_SIZE[1]:
-            return []
-        size = (min(columns, 120), rows - PANEL_ROWS)
-        now = time.monotonic()
-        if self._map is None or self._map[1] != size or now - self._map[0] >= MAP_EVERY_S:
+            return None
+        return min(columns, 120), rows - PANEL_ROWS
+
+    def _map_builder(self) -> None:
+        built_at = -math.inf
+        while not self._closing.is_set():
+            self._stepped.wait(timeout=1.0)
+            self._stepped.clear()
+            size = self._map_size()
+            if self._closing.is_set() or size is None or time.monotonic() - built_at < MAP_EVERY_S:
+                continue
             with self._lock:
+                row = self._row
                 reference, travelled = list(self._reference), list(self._travelled)
+            if row is None:
+                continue
             pose = (row.x, row.y, row.theta) if all(map(math.isfinite, (row.x, row.y, row.theta))) else None
-            text = Text.from_ansi(draw_map(reference, travelled, pose, *size))
-            self._map = (now, size, text)
+            try:
+                text = Text.from_ansi(draw_map(reference, travelled, pose, *size))
+            except Exception:  # noqa: BLE001 - a map that cannot be drawn leaves the numbers
+                return
+            built_at = time.monotonic()
+            with self._lock:
+                self._map = (size, text)
+
+    def _map_panel(self) -> list[Any]:
+        """The legend and the last map built, or nothing when the terminal is too small for it."""
+        with self._lock:
+            built = self._map
+        if built is None or built[0] != self._map_size():  # none yet, or built for another size
+            return []
         legend = Text.assemble(
             ("map ", "bold cyan"),
             ("⠒ reference  ", "bright_black"),
             ("⠒ travelled  ", "blue"),
             ("● robot ⠒ heading", "red"),
         )
-        return [legend, self._map[2]]
+        return [legend, built[1]]
 
     def _render(self) -> Group:
         with self._lock:
@@ -204,7 +237,7 @@ class LiveTelemetry:
             f"misses {stats.deadline_misses}  fallbacks {stats.fallbacks}  clamps {stats.clamps}  "
             f"failed steps {stats.failed_steps}  status {row.status}",
         )
-        return Group(table, *self._map_panel(row), self.progress)
+        return Group(table, *self._map_panel(), self.progress)
 
 
 class PlainTelemetry:

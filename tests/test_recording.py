@@ -365,3 +365,27 @@ def test_addresses_and_paths_are_checked(tmp_path: Path) -> None:
     with pytest.raises(UsageError, match="is a directory"):
         check_mcap_path(tmp_path, False)
     assert check_mcap_path(tmp_path / "new" / "run.mcap", False).parent.is_dir()
+
+
+def test_the_layout_shows_only_what_is_recorded() -> None:
+    layout = json.loads((Path(__file__).parent.parent / "docs" / "foxglove-layout.json").read_text())
+    panels = layout["configById"]
+
+    def leaves(node) -> list[str]:
+        return [node] if isinstance(node, str) else leaves(node["first"]) + leaves(node["second"])
+
+    assert sorted(leaves(layout["layout"])) == sorted(panels)
+    assert any(p.startswith("3D!") for p in panels) and sum(p.startswith("Plot!") for p in panels) == 2
+    scene_topics = set(panels["3D!khepera-scene"]["topics"])
+    assert scene_topics == {f"/{NAME}/scene", f"/{NAME}/pose", f"/{NAME}/reference"}
+    script_outputs = {"/studio_script/khepera_limit"}
+    plotted = [s["value"] for p in panels.values() for s in p.get("paths", [])]
+    assert "/khepera/state.error" in plotted and "/khepera/state.cmd_left" in plotted
+    for path in plotted:
+        topic, field = path.rsplit(".", 1)
+        if topic in script_outputs:
+            continue
+        assert topic == f"/{NAME}/state" and field in COLUMNS, path
+    (script,) = layout["userNodes"].values()
+    assert 'inputs = ["/khepera/state"]' in script["sourceCode"]
+    assert 'output = "/studio_script/khepera_limit"' in script["sourceCode"]
