@@ -471,30 +471,3 @@ def log_times_ns(rows: list[StepRow], summary: Mapping[str, Any] | None, log_pat
     if start is None:
         start = Path(log_path).stat().st_mtime - (rows[-1].t or 0.0)
     return [int(round((start + (r.t or 0.0) + (r.late_ms or 0.0) / 1000) * 1e9)) for r in rows]
-
-
-def convert_log(log: Path, out: Path, overwrite: bool = False, name: str | None = None) -> int:
-    """`report LOG.csv --mcap OUT.mcap`: a finished run to the live channels; returns the steps written."""
-    from khepera_rhc.observers import DEFAULT_NAME
-    from khepera_rhc.report import load_run
-
-    check_mcap_path(out, overwrite)
-    run = load_run(Path(log), ("t", "error", "x", "y", "theta", "x_ref", "y_ref"))
-    try:
-        rows = rows_from_log(run.rows)
-    except UsageError as exc:
-        raise UsageError(f"run log {log}: {exc}") from None
-    summary = run.summary or {}
-    reference = np.column_stack([run.columns["x_ref"], run.columns["y_ref"]])
-    reference = reference[np.all(np.isfinite(reference), axis=1)]
-    info = RunInfo(
-        name=name or str(summary.get("name") or DEFAULT_NAME),
-        trajectory=str(summary.get("trajectory", Path(log).stem)),
-        controller=str(summary.get("controller", "?")),
-        sample_time=float((summary.get("robot") or {}).get("sample_time", 0.15)),
-        max_speed=int((summary.get("robot") or {}).get("max_speed", 250)),
-        total_steps=len(rows),
-        reference_path=reference,  # a finished run's whole reference is known: sent once, as live
-    )
-    with Sink(out, None, overwrite) as sink:
-        return record_rows(sink, info.name, rows, log_times_ns(rows, run.summary, log), info, run.summary)

@@ -136,7 +136,7 @@ class LiveTelemetry:
         self._mapper.start()
         return self
 
-    def __exit__(self, *exc: object) -> None:
+    def __exit__(self, *exc: Any) -> None:
         self._closing.set()
         self._stepped.set()
         if self._mapper is not None:

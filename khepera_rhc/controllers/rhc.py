@@ -244,6 +244,7 @@ class RecedingHorizonController:
         theta = float(pose[2])
         xi = reference.current - np.asarray(pose[:2], dtype=float)
         gain, status = self.gain(theta, xi)
+        assert self.offline is not None  # gain() has checked it
         ellipsoid_q = _last_solved_q(self._problem) if self.online_gain_used else self.offline.Q
         u = -gain @ xi
         v, omega = linearizing_matrix(theta, self.params.b) @ u
