@@ -30,6 +30,9 @@ from khepera_rhc.runlog import StepRow
 MAP_MIN_SIZE = (80, 24)  # columns, rows: below either, the panel shows the numbers alone
 PANEL_ROWS = 11  # the table (8), the map's legend, the progress bar and the cursor's line
 MAP_EVERY_S = 0.45  # s between map builds
+# While the dashboard draws, the GIL is handed over every 1 ms instead of 5: a thread that wakes to
+# talk to the robot waits for it at most that long each time it asks.
+SWITCH_INTERVAL_S = 0.001
 MAP_POINTS = 300  # most points per path handed to plotext
 SPARK = "▁▂▃▄▅▆▇█"
 SPARK_WIDTH = 32  # steps of error history in the sparkline
@@ -120,6 +123,7 @@ class LiveTelemetry:
         self._stepped = threading.Event()
         self._closing = threading.Event()
         self._mapper: threading.Thread | None = None
+        self._switch_interval = sys.getswitchinterval()
         self.progress = Progress(
             TextColumn("[bold]{task.description}"),
             BarColumn(),
@@ -131,6 +135,8 @@ class LiveTelemetry:
         self.live = Live(self._render(), console=console, refresh_per_second=4, get_renderable=self._render)
 
     def __enter__(self) -> LiveTelemetry:
+        self._switch_interval = sys.getswitchinterval()
+        sys.setswitchinterval(min(self._switch_interval, SWITCH_INTERVAL_S))
         self.live.__enter__()
         self._mapper = threading.Thread(target=self._map_builder, name="console-map", daemon=True)
         self._mapper.start()
@@ -142,6 +148,7 @@ class LiveTelemetry:
         if self._mapper is not None:
             self._mapper.join(timeout=1.0)
         self.live.__exit__(*exc)
+        sys.setswitchinterval(self._switch_interval)
 
     # As an observer: the reference path at the start, every row, nothing at the end.
     def on_start(self, info: RunInfo) -> None:
