@@ -17,6 +17,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from drivers.protocol import clamp_speed
+from khepera_rhc.compensation import LinkTiming, WheelModel, shape
 from khepera_rhc.controllers.base import Command, Controller
 from khepera_rhc.metrics import percentiles, tracking_indices
 from khepera_rhc.odometry import Odometry
@@ -25,8 +26,10 @@ from khepera_rhc.reference import ReferenceSource, ReferenceWindow
 from khepera_rhc.results import RunExit, RunSummary, StepStatus
 from khepera_rhc.runlog import RunLog, StepRow
 
-SENSE_SHARE = 0.45  # of Ts: the encoder read and its retries end by then
-ACTUATE_SHARE = 0.9  # of Ts: the wheel command and its retries end by then
+SENSE_SHARE = 0.45  # of Ts: the encoder read and its retries end by then (later on a slow link, see below)
+ACTUATE_SHARE = 0.97  # of Ts: the wheel command and its retries end by then; the rest logs the step
+ROUND_TRIP_PROBES = 5  # B requests timed at connect
+COMPUTE_ALLOWANCE = 0.005  # s of computation per step assumed by the round-trip check (rhc p99: 3 ms)
 STOP_BUDGET = 1.0  # s of retries for the final D,0,0: a stalled robot costs ~3 timeouts, a flaky one many tries
 
 
@@ -75,7 +78,9 @@ class LoopStats:
     telemetry_error: str | None = None  # telemetry that failed was switched off; control went on
     error: str | None = None
     traceback: str | None = None
-    t: list[float] = field(default_factory=list)
+    t: list[float] = field(default_factory=list)  # the steps' t_sample: the indices integrate over it
+    delay_ms: list[float] = field(default_factory=list)
+    round_trip_ms: float | None = None  # measured at connect
     errors: list[float] = field(default_factory=list)
     solve_ms: list[float] = field(default_factory=list)
     period_ms: list[float] = field(default_factory=list)
@@ -83,8 +88,21 @@ class LoopStats:
     last_command: Command | None = None  # the controller's output this step (None if it did not run): for observers
 
 
+class RemoteStop(Exception):
+    """A stop asked for over the network (Zenoh `khepera/NAME/cmd`): the run ends as `remote-stop`."""
+
+
 class InvalidCommand(Exception):
     """A non-finite pose, reference or command: nothing unchecked is ever sent."""
+
+
+class LinkTooSlow(Exception):
+    """Two round trips and the step's computation do not fit in Ts: refused before anything moves."""
+
+
+def smallest_workable_ts(round_trip: float) -> float:
+    """s: the shortest Ts in which a read, the computation and a command fit in the actuation share."""
+    return (2 * round_trip + COMPUTE_ALLOWANCE) / ACTUATE_SHARE
 
 
 # Inside a step, a numeric overflow or an invalid operation (inf - inf, 0 * inf) anywhere upstream of
@@ -97,6 +115,12 @@ def checked(window: ReferenceWindow) -> ReferenceWindow:
         if not np.all(np.isfinite(getattr(window, name))):
             raise InvalidCommand(f"non-finite reference {name} at t = {window.t[0]:g} s")
     return window
+
+
+def checked_point(point: np.ndarray, t: float) -> np.ndarray:
+    if not np.all(np.isfinite(point)):
+        raise InvalidCommand(f"non-finite reference position at t = {t:g} s")
+    return point
 
 
 def _invalid_reason(exc: Exception) -> str:
@@ -133,7 +157,9 @@ class LoopConfig:
     steps: int
     start_pose: tuple[float, float, float]
     dead_time: float = 1.0  # s without a good reply before the link counts as lost
+    compensate: bool = True  # predict the pose and the reference to the actuation instant; shape for the lag
     stop_requested: Callable[[], bool] = lambda: False  # polled at step boundaries (Ctrl-C, SIGTERM)
+    remote_stop: Callable[[], bool] = lambda: False  # polled at step boundaries: a stop over Zenoh
 
 
 def run_loop(
@@ -174,6 +200,10 @@ class ControlLoop:
         self.previous_start: float | None = None
         self.ended = False  # begin or a step recorded why the run ended
         self.finished = False  # the final D,0,0 has been tried
+        self.timing = LinkTiming()
+        self.wheels = WheelModel(robot, robot.motor_lag)
+        self.round_trip = 0.0  # s, measured at connect
+        self.start = 0.0  # step 0's deadline: t = 0 of the log
 
     def run(self) -> LoopStats:
         """Steps at start + k Ts until the last step or whatever ends the run; the robot is stopped."""
@@ -192,11 +222,13 @@ class ControlLoop:
 
         def begin() -> bool:
             self._check_stop_request()
+            self._check_round_trip()
             # Retried for up to the dead time, as a read in the loop would be: one glitch must not end a run.
             counts = self.device.read_encoders(deadline=self.clock.monotonic() + self.config.dead_time)
             self.odometry = Odometry(self.robot, self.config.start_pose, counts)
             with np.errstate(**FLOAT_ERRORS):
-                self.start_window = checked(self.source.window(0, self.controller.horizon))
+                window = self.source.window(0, self.controller.horizon)  # None: a stream with no point yet
+                self.start_window = None if window is None else checked(window)
             return True
 
         return self._guarded(begin)
@@ -221,10 +253,14 @@ class ControlLoop:
                 return True
         except KeyboardInterrupt:
             stats.exit = RunExit.interrupted
+        except RemoteStop:
+            stats.exit = RunExit.remote_stop
         except (InvalidCommand, FloatingPointError, OverflowError) as exc:  # also at the start, before step 0
             stats.exit, stats.error = RunExit.invalid_command, _invalid_reason(exc)
         except self.link_errors as exc:
             stats.exit, stats.error = RunExit.link_lost, str(exc)
+        except LinkTooSlow as exc:
+            stats.exit, stats.error = RunExit.link_too_slow, str(exc)
         except Exception as exc:  # noqa: BLE001 - a robot must stop whatever broke; the CLI shows one line
             stats.exit, stats.error = RunExit.error, f"{type(exc).__name__}: {exc}"
             stats.traceback = traceback.format_exc()
@@ -234,14 +270,21 @@ class ControlLoop:
     def _check_stop_request(self) -> None:
         if self.config.stop_requested():
             raise KeyboardInterrupt
+        if self.config.remote_stop():
+            raise RemoteStop
 
     def _step_at(self, k: int, deadline: float) -> bool:
         if k == 0:
             # Sensing and actuation each need good replies: encoders that answer while every wheel command
             # fails would otherwise leave the robot on its last command for the whole run.
             self.last_sensed = self.last_actuated = deadline
+            self.start = deadline
+            self.wheels.advance(deadline)
         self.clock.sleep_until(deadline)
         self._check_stop_request()
+        if getattr(self.source, "ended", False):  # a streamed reference said {"end": true}
+            self.stats.exit = RunExit.completed
+            return False
         step_start = self.clock.monotonic()
         row = self._step(k, deadline, step_start, self.previous_start)
         self.previous_start = step_start
@@ -261,6 +304,37 @@ class ControlLoop:
             return False
         return True
 
+    def _check_round_trip(self) -> None:
+        """A few B requests: when a read, the computation and a command cannot fit in Ts, stop now.
+
+        Strict request/reply costs two round trips per step; on a slower link every step would fail.
+        Devices without `version` (test doubles) are not probed.
+        """
+        probe = getattr(self.device, "version", None)
+        if probe is None:
+            return
+        trips = []
+        for _ in range(ROUND_TRIP_PROBES):
+            sent = self.clock.monotonic()
+            probe(deadline=sent + self.config.dead_time)
+            trips.append(self.clock.monotonic() - sent)
+        self.round_trip = float(np.median(trips))
+        self.stats.round_trip_ms = self.round_trip * 1000
+        ts = self.robot.sample_time
+        needed = smallest_workable_ts(self.round_trip)
+        if needed > ts:
+            raise LinkTooSlow(
+                f"link too slow for Ts = {ts:g} s: round trip {self.round_trip * 1000:.1f} ms (median of "
+                f"{ROUND_TRIP_PROBES} B requests); the smallest workable Ts is {math.ceil(needed * 1000) / 1000:.3f} s "
+                "([robot] sample_time in --config)"
+            )
+
+    def _sense_by(self, deadline: float) -> float:
+        # The read may run until the command still has one round trip and the computation left: on a slow
+        # link the fixed share would cut off reads that are merely delayed.
+        ts = self.robot.sample_time
+        return deadline + max(SENSE_SHARE * ts, ACTUATE_SHARE * ts - self.round_trip - COMPUTE_ALLOWANCE)
+
     def _telemetry(self, row: StepRow) -> None:
         """Telemetry must never stop the control: one that fails (a closed pipe) is switched off."""
         if self.on_step is None:
@@ -273,18 +347,24 @@ class ControlLoop:
 
     def _step(self, k: int, deadline: float, step_start: float, previous_start: float | None) -> StepRow:
         stats, robot, limit = self.stats, self.robot, self.robot.max_speed
+        delay_ms: float | None = None
         # Retries of a request end within its share of the step, so a stalled read still leaves time
         # to send the command, and the step ends before the next one is due.
-        sense_by = deadline + SENSE_SHARE * robot.sample_time
+        sense_by = self._sense_by(deadline)
         actuate_by = deadline + ACTUATE_SHARE * robot.sample_time
         status: str = StepStatus.ok
         enc: tuple[int, int] | None = None
+        asked = self.clock.monotonic()
         try:
             enc = self.device.read_encoders(deadline=sense_by)
-            self.last_sensed = self.clock.monotonic()
+            self.last_sensed = replied = self.clock.monotonic()
+            sampled = self.timing.served_at(asked, replied)
         except self.link_errors:
             status = StepStatus.sense_fail  # the robot keeps its last command; odometry catches up next read
+            replied = self.clock.monotonic()
+            sampled = asked + self.timing.one_way  # what the pose would have been: for the log only
         pose = self.odometry.update(enc) if enc is not None else self.odometry.pose
+        actuation = self.timing.actuation_time(replied)
         ref = np.full(2, math.nan)  # until the window is known to be finite
         solve_ms, clamped = None, 0
         demand: tuple[float | None, float | None] = (None, None)
@@ -292,18 +372,34 @@ class ControlLoop:
         stats.last_command = None
         try:
             with np.errstate(**FLOAT_ERRORS):
-                # The window is computed every step, so Experiment 2's differences see every point.
-                window = self.start_window if k == 0 else checked(self.source.window(k, self.controller.horizon))
-                ref = window.current
-                if status == StepStatus.ok:
+                # The window is computed every step, so Experiment 2's differences see every point. With
+                # compensation a known trajectory's starts at the actuation instant (step 0's was checked
+                # before the start); a streamed one knows only its current point.
+                offset = actuation - deadline if self.config.compensate else 0.0
+                window = self.start_window if k == 0 else self._window(k, offset)
+                if window is None:  # a streamed reference with no fresh point: hold the robot stopped
+                    status, wanted, target = StepStatus.no_reference, (0.0, 0.0), (0, 0)
+                else:
+                    window = checked(window)
+                    ref = self._reference_at(sampled - self.start, window)
+                if status == StepStatus.ok and window is not None:
                     if not np.all(np.isfinite(pose)):
                         raise InvalidCommand(f"non-finite pose estimate {pose.tolist()}")
                     tick = time.perf_counter()
-                    command = stats.last_command = self.controller.step(pose.copy(), window)
+                    seen, wheels_then = pose, None
+                    if self.config.compensate:
+                        seen, wheels_then = self.wheels.predict(pose, sampled, actuation)
+                        if not np.all(np.isfinite(seen)):
+                            raise InvalidCommand(f"non-finite predicted pose {seen.tolist()}")
+                    command = stats.last_command = self.controller.step(seen.copy(), window)
                     solve_ms = (time.perf_counter() - tick) * 1000
                     status = command.status
                     wanted = to_wheel_units(robot, command.wheels)
                     demand = to_wheel_units(robot, command.demand)
+                    if wheels_then is not None and robot.motor_lag > 0:
+                        # The law asks for the mean speed over the step; through the lag that needs more.
+                        lag, ts = robot.motor_lag, robot.sample_time
+                        wanted = (shape(wanted[0], wheels_then[0], lag, ts), shape(wanted[1], wheels_then[1], lag, ts))
                     target = (clamp_units(wanted[0], limit), clamp_units(wanted[1], limit))
         except (InvalidCommand, FloatingPointError, OverflowError) as exc:
             status, stats.error = StepStatus.invalid, _invalid_reason(exc)
@@ -314,9 +410,14 @@ class ControlLoop:
                 stats.violations += any(d is not None and math.isfinite(d) and abs(d) > limit + 0.5 for d in demand)
                 stats.fallbacks += status == StepStatus.fallback
                 stats.commanded = True  # from here the robot may have received it, acknowledged or not
+                written = self.clock.monotonic()
+                self.timing.observe_gap(written - replied)
                 try:
                     self.sent = self.device.set_speeds(*target, deadline=actuate_by)
-                    self.last_actuated = self.clock.monotonic()
+                    self.last_actuated = acked = self.clock.monotonic()
+                    effect = self.timing.served_at(written, acked)
+                    self.wheels.commanded(effect, self.sent)
+                    delay_ms = (effect - sampled) * 1000
                 except self.link_errors:
                     status = StepStatus.actuate_fail
         stats.failed_steps += status in (StepStatus.sense_fail, StepStatus.actuate_fail)
@@ -345,7 +446,21 @@ class ControlLoop:
             demand_right=demand[1],
             clamped=clamped,
             late_ms=(step_start - deadline) * 1000,
+            t_sample=sampled - self.start,
+            delay_ms=delay_ms,
         )
+
+    def _window(self, k: int, offset: float) -> ReferenceWindow | None:
+        if offset and hasattr(self.source, "position_at"):  # a known trajectory: its window can be shifted
+            return self.source.window(k, self.controller.horizon, offset)
+        return self.source.window(k, self.controller.horizon)
+
+    def _reference_at(self, t: float, window: ReferenceWindow) -> np.ndarray:
+        """r at the sampling instant: the error measures the pose against the reference of its own moment."""
+        position_at = getattr(self.source, "position_at", None)
+        if position_at is None:  # a streamed reference knows only its current point
+            return window.current
+        return checked_point(position_at(t), t)
 
 
 def stop_robot(device: Device, budget: float = STOP_BUDGET, clock: Clock | None = None) -> bool:
@@ -370,8 +485,11 @@ def stop_robot(device: Device, budget: float = STOP_BUDGET, clock: Clock | None 
 
 def _record(stats: LoopStats, row: StepRow) -> None:
     stats.steps += 1
-    stats.t.append(row.t)
-    stats.errors.append(row.error)
+    if row.status != StepStatus.no_reference:  # a robot held for want of a streamed point tracks nothing
+        stats.t.append(row.t if row.t_sample is None else row.t_sample)
+        stats.errors.append(row.error)
+    if row.delay_ms is not None:
+        stats.delay_ms.append(row.delay_ms)
     if row.solve_ms is not None:
         stats.solve_ms.append(row.solve_ms)
     if row.period_ms is not None:
@@ -383,8 +501,11 @@ def summarize(stats: LoopStats, **context: Any) -> RunSummary:
     """The loop's figures of a run beside `context` (what the run was: RunSummary's first fields)."""
     p50, p99, pmax = percentiles(stats.period_ms, 50, 99, 100)
     s50, s99, smax = percentiles(stats.solve_ms, 50, 99, 100)
+    d50, d99 = percentiles(stats.delay_ms, 50, 99)
     with np.errstate(all="ignore"):  # the indices of a run that blew up are inf: say so, quietly
-        metrics = tracking_indices(stats.t, stats.errors)
+        # Timed from the first step with a reference (k = 0 unless a stream started late), so the
+        # wait for a planner does not weight the initial error in ITAE and ITSE.
+        metrics = tracking_indices(np.asarray(stats.t) - (stats.t[0] if stats.t else 0.0), stats.errors)
     return RunSummary(
         **context,
         steps=stats.steps,
@@ -398,6 +519,8 @@ def summarize(stats: LoopStats, **context: Any) -> RunSummary:
         failed_steps=stats.failed_steps,
         period_ms={"p50": p50, "p99": p99, "max": pmax},
         solve_ms={"median": s50, "p99": s99, "max": smax},
+        delay={"p50": d50, "p99": d99},
+        round_trip_ms=stats.round_trip_ms,
         exit=stats.exit,
         stopped=stats.stopped,
         error=stats.error,
