@@ -414,13 +414,18 @@ def fleet(
     zenoh_connect: ZenohConnectOpt = None,
     zenoh_listen: ZenohListenOpt = None,
     reference_timeout: ReferenceTimeoutOpt = 0.5,
+    mcap: McapOpt = None,
+    foxglove: FoxgloveOpt = None,
+    overwrite: OverwriteOpt = False,
 ) -> None:
     """Drive several robots from one process on one clock (every robot's step k at the same deadline).
     A robot whose link fails is stopped and dropped while the others go on. Exit code: the worst of the
     robots' (2 bad input, 1 a run failed, 130 interrupted, 0)."""
+    import contextlib
     import sys
 
-    from khepera_rhc.fleet import FleetOptions, dashboard, run_fleet
+    from khepera_rhc.fleet import FleetOptions, dashboard, robot_options, run_fleet
+    from khepera_rhc.recording import RecordingOptions
 
     def action() -> int:
         from khepera_rhc.interrupts import interrupts
@@ -437,7 +442,23 @@ def fleet(
             dead_time=dead_time,
         )
         shown = sys.stdout.isatty() if live is None else live
-        code, robots = run_fleet(options, display=lambda robots: dashboard(robots, shown))
+        recording = RecordingOptions(mcap, foxglove, overwrite)
+        with contextlib.ExitStack() as stack:
+            recorders = {}
+            if recording.wanted:
+                # One file and one server for the fleet, channels per robot name; refused (exit 2) before
+                # anything moves, like the run itself.
+                names = [o.name for o in robot_options(options, options.log_dir or Path("runs"))]
+                sink, channels = recording.open(names)
+                stack.enter_context(sink)
+                recorders = dict(zip(names, channels))
+                if sink.url:
+                    typer.echo(f"foxglove: serving {sink.url} (Foxglove app: Open connection, Foxglove WebSocket)")
+            code, robots = run_fleet(
+                options,
+                display=lambda robots: dashboard(robots, shown),
+                extra_observers=lambda p: [recorders[p.options.name]] if p.options.name in recorders else [],
+            )
         for robot in robots:
             summary = robot.summary
             if summary is None:

@@ -389,3 +389,35 @@ def test_the_layout_shows_only_what_is_recorded() -> None:
     (script,) = layout["userNodes"].values()
     assert 'inputs = ["/khepera/state"]' in script["sourceCode"]
     assert 'output = "/studio_script/khepera_limit"' in script["sourceCode"]
+
+
+@pytest.mark.realtime
+def test_a_fleet_records_every_robot_in_one_file_on_one_clock(tmp_path: Path) -> None:
+    spec = tmp_path / "fleet.toml"
+    spec.write_text(
+        '[[robot]]\nname = "ada"\nmock = true\ntrajectory = "circle"\n\n'
+        '[[robot]]\nname = "bob"\nmock = true\ntrajectory = "eight"\n',
+        encoding="utf-8",
+    )
+    out, logs = tmp_path / "fleet.mcap", tmp_path / "logs"
+    argv = [*KHEPERA, "fleet", str(spec), "--duration", "2", "--log-dir", str(logs), "--no-live", "--mcap", str(out)]
+    done = subprocess.run(argv, capture_output=True, text=True, timeout=60, stdin=subprocess.DEVNULL)
+    assert done.returncode == 0, done.stderr
+    messages = decoded(out)
+    names = ("ada", "bob")
+    assert set(messages) == {
+        f"/{n}/{leaf}" for n in names for leaf in ("state", "pose", "reference", "scene", "summary")
+    }
+    times = {}
+    for name in names:
+        rows = (logs / f"{name}.csv").read_text().splitlines()[1:]
+        states = messages[f"/{name}/state"]
+        assert [s["k"] for _, s in states] == list(range(len(rows))) and len(rows) == 14
+        assert messages[f"/{name}/summary"][0][1]["exit"] == "completed"
+        times[name] = [t for t, _ in states]
+    # One clock: each robot's step k logged within a fraction of the sample time of the other's.
+    assert max(abs(a - b) for a, b in zip(times["ada"], times["bob"])) < 0.075e9
+    at = argv.index("--log-dir") + 1
+    other_logs = [*argv[:at], str(tmp_path / "other"), *argv[at + 1 :]]  # the same --mcap, fresh logs
+    again = subprocess.run(other_logs, capture_output=True, text=True, timeout=60, stdin=subprocess.DEVNULL)
+    assert again.returncode == 2 and "exists" in again.stderr, again.stderr
