@@ -266,7 +266,10 @@ class RobotChannels:
 
     def on_step(self, row: StepRow, stats: LoopStats) -> None:
         command = getattr(stats, "last_command", None)
-        self.publish(row, time.time_ns(), None if command is None else command.ellipsoid_q)
+        if command is None or command.ellipsoid_q is None:
+            self.publish(row, time.time_ns())
+        else:
+            self.publish(row, time.time_ns(), command.ellipsoid_q, command.ellipsoid_centre)
 
     def on_end(self, summary: Any) -> None:
         self.publish_summary(summary.as_dict() if hasattr(summary, "as_dict") else summary, time.time_ns())
@@ -297,8 +300,15 @@ class RobotChannels:
         }
         self._strip = m.LinePrimitiveLineType.LineStrip
 
-    def publish(self, row: StepRow, log_time: int, ellipsoid_q: np.ndarray | None = None) -> None:
-        """One step on every channel, at `log_time` (ns since the epoch)."""
+    def publish(
+        self,
+        row: StepRow,
+        log_time: int,
+        ellipsoid_q: np.ndarray | None = None,
+        ellipsoid_centre: np.ndarray | None = None,
+    ) -> None:
+        """One step on every channel, at `log_time` (ns since the epoch); the ellipse is centred on
+        `ellipsoid_centre` (default: the row's reference point)."""
         m, ch = self._messages, self._channels
         stamp = _timestamp(m, log_time)
         ch["state"].log(state_message(row), log_time=log_time)
@@ -316,8 +326,9 @@ class RobotChannels:
         elif self.sink.take_resend(self.topic_name) or not self._reference_sent:
             entities.append(self._reference_line(stamp, self._reference_points()))
             self._reference_sent = True
-        if ellipsoid_q is not None and math.isfinite(row.x_ref) and math.isfinite(row.y_ref):
-            ellipse = self._ellipsoid_entity(stamp, row, ellipsoid_q)
+        centre = (row.x_ref, row.y_ref) if ellipsoid_centre is None else tuple(map(float, ellipsoid_centre[:2]))
+        if ellipsoid_q is not None and all(map(math.isfinite, centre)):
+            ellipse = self._ellipsoid_entity(stamp, centre, ellipsoid_q)
             if ellipse is not None:
                 entities.append(ellipse)
         self._scene(log_time, entities)
@@ -378,14 +389,14 @@ class RobotChannels:
         )
         return m.SceneEntity(timestamp=stamp, frame_id=FRAME, id="robot", cylinders=[disc], arrows=[heading])
 
-    def _ellipsoid_entity(self, stamp: Any, row: StepRow, q: np.ndarray) -> Any | None:
+    def _ellipsoid_entity(self, stamp: Any, centre: tuple[float, ...], q: np.ndarray) -> Any | None:
         axes = ellipse_axes(q)
         if axes is None:
             return None
         m = self._messages
         major, minor, yaw = axes
         flat = m.CylinderPrimitive(
-            pose=self._pose(row.x_ref, row.y_ref, yaw, z=0.0005),
+            pose=self._pose(centre[0], centre[1], yaw, z=0.0005),
             size=m.Vector3(x=major, y=minor, z=0.001),
             bottom_scale=1.0,
             top_scale=1.0,

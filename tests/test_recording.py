@@ -6,6 +6,7 @@ and the live server seen by a plain WebSocket client on the loopback.
 from __future__ import annotations
 
 import asyncio
+import csv
 import json
 import math
 import socket
@@ -149,15 +150,41 @@ def test_the_scene_has_the_paths_the_footprint_and_the_ellipsoid(mock_run) -> No
         travelled = entities["travelled-0"].lines[0].points
         assert len(travelled) == int(row["k"]) + 1
         assert math.isclose(travelled[-1].x, float(row["x"]), abs_tol=1e-8)
-        # rhc: the ellipsoid {xi : xi' Q^-1 xi <= 1} is centred on r(k) and holds the step's error xi.
-        ellipse = entities["ellipsoid"].cylinders[0]
-        centre = np.array([ellipse.pose.position.x, ellipse.pose.position.y])
+        # rhc: the ellipse is centred on the reference the law used (delay compensation moves it ahead of
+        # the logged r(k) by the link's delay: a few mm) and holds about the logged error.
+        inside, centre = ellipse_measure(entities["ellipsoid"], row)
+        assert np.hypot(*(centre - [float(row["x_ref"]), float(row["y_ref"])])) < 0.005, (row["k"], centre)
+        assert inside <= 1.05, (row["k"], inside)
+
+
+def ellipse_measure(entity, row) -> tuple[float, np.ndarray]:
+    """(xi' Q^-1 xi of the row's error xi for the drawn ellipse, the ellipse's centre)."""
+    ellipse = entity.cylinders[0]
+    centre = np.array([ellipse.pose.position.x, ellipse.pose.position.y])
+    a, b, angle = ellipse.size.x / 2, ellipse.size.y / 2, yaw(ellipse.pose.orientation)
+    xi = np.array([float(row["x_ref"]), float(row["y_ref"])]) - np.array([float(row["x"]), float(row["y"])])
+    along = np.array([math.cos(angle), math.sin(angle)]) @ xi
+    across = np.array([-math.sin(angle), math.cos(angle)]) @ xi
+    return (along / a) ** 2 + (across / b) ** 2, centre
+
+
+def test_the_ellipse_is_q_k_around_r_k_and_holds_the_error(tmp_path: Path) -> None:
+    """Without link delay (simulate) the law sees the logged pose and r(k): Q_k's ellipse, centred on
+    r(k), holds the logged error xi, on its boundary when the constraint is active."""
+    out = tmp_path / "sim.mcap"
+    argv = [*KHEPERA, "simulate", "eight", "--duration", "6", "--log", str(tmp_path / "sim.csv"), "--mcap", str(out)]
+    done = subprocess.run(argv, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    rows = list(csv.DictReader(open(tmp_path / "sim.csv", newline="")))
+    scenes = [m for _, m in decoded(out)[f"/{NAME}/scene"]]
+    measures = []
+    for row, scene in zip(rows, scenes):
+        (entity,) = [e for e in scene.entities if e.id == "ellipsoid"]
+        inside, centre = ellipse_measure(entity, row)
         assert np.allclose(centre, [float(row["x_ref"]), float(row["y_ref"])], atol=1e-8)
-        a, b, angle = ellipse.size.x / 2, ellipse.size.y / 2, yaw(ellipse.pose.orientation)
-        xi = centre - np.array([float(row["x"]), float(row["y"])])
-        along = np.array([math.cos(angle), math.sin(angle)]) @ xi
-        across = np.array([-math.sin(angle), math.cos(angle)]) @ xi
-        assert (along / a) ** 2 + (across / b) ** 2 <= 1 + 1e-6, (row["k"], a, b, xi)
+        assert inside <= 1 + 1e-5, (row["k"], inside)
+        measures.append(inside)
+    assert max(measures) > 0.99  # the constraint xi' Q^-1 xi <= 1 is active: the ellipse is Q_k, not a bound
 
 
 @pytest.mark.realtime

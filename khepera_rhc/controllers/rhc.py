@@ -250,9 +250,10 @@ class RecedingHorizonController:
         v, omega = linearizing_matrix(theta, self.params.b) @ u
         if status == "fallback" or not self.online:
             # K0 respects the limit only inside E0; outside it (Assumption 1 broken) saturate.
-            return dataclasses.replace(saturated_command(self.robot, v, omega, status), ellipsoid_q=ellipsoid_q)
+            saturated = saturated_command(self.robot, v, omega, status)
+            return dataclasses.replace(saturated, ellipsoid_q=ellipsoid_q, ellipsoid_centre=reference.current)
         demand = wheels_from_unicycle(self.robot, v, omega)
-        return Command(wheels=demand, demand=demand, status=status, ellipsoid_q=ellipsoid_q)
+        return Command(demand, demand, status, ellipsoid_q=ellipsoid_q, ellipsoid_centre=reference.current)
 
 
 def _last_solved_q(problem: Any) -> Array | None:
