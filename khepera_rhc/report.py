@@ -233,6 +233,7 @@ def run_report(log: Path, plot: Path | None, mcap: Path | None = None, overwrite
 def convert_log(log: Path, out: Path, overwrite: bool = False, name: str | None = None) -> int:
     """`report LOG.csv --mcap OUT.mcap`: a finished run to the live channels; returns the steps written."""
     from khepera_rhc.observers import DEFAULT_NAME, RunInfo
+    from khepera_rhc.params import DEFAULT_ROBOT
     from khepera_rhc.recording import Sink, check_mcap_path, log_times_ns, record_rows, rows_from_log
 
     check_mcap_path(out, overwrite)
@@ -248,8 +249,8 @@ def convert_log(log: Path, out: Path, overwrite: bool = False, name: str | None 
         name=name or str(summary.get("name") or DEFAULT_NAME),
         trajectory=str(summary.get("trajectory", Path(log).stem)),
         controller=str(summary.get("controller", "?")),
-        sample_time=float((summary.get("robot") or {}).get("sample_time", 0.15)),
-        max_speed=int((summary.get("robot") or {}).get("max_speed", 250)),
+        sample_time=float((summary.get("robot") or {}).get("sample_time", DEFAULT_ROBOT.sample_time)),
+        max_speed=int((summary.get("robot") or {}).get("max_speed", DEFAULT_ROBOT.max_speed)),
         total_steps=len(rows),
         reference_path=reference,  # a finished run's whole reference is known: sent once, as live
     )
