@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import math
 import sys
 import threading
@@ -186,6 +187,7 @@ class FleetRobot:
     link_stats: Any = None
     summary: RunSummary | None = None
     thread: threading.Thread | None = None
+    gate: SenseGate | None = None
     closed: bool = False
 
     @property
@@ -210,6 +212,32 @@ def exit_code(exits: Sequence[str]) -> int:
 
 def default_log_dir(root: Path = Path("runs")) -> Path:
     return root / f"{time.strftime('%Y%m%d-%H%M%S')}-fleet"
+
+
+class SenseGate:
+    """Step k computes once every robot of the fleet has read its encoders for step k (or after
+    GATE_SHARE of the step): a solver in native code holds the GIL, and would otherwise delay the other
+    robots' waking and sampling by its solve time, a jitter on their periods."""
+
+    def __init__(self, names: Sequence[str], timeout: float):
+        self._done = threading.Condition()
+        self._active = set(names)
+        self._sensed: dict[str, int] = {}
+        self.timeout = timeout
+
+    def sensed(self, name: str, k: int) -> None:
+        with self._done:
+            self._sensed[name] = k
+            self._done.notify_all()
+            self._done.wait_for(lambda: all(self._sensed.get(n, -1) >= k for n in self._active), self.timeout)
+
+    def drop(self, name: str) -> None:
+        with self._done:
+            self._active.discard(name)
+            self._done.notify_all()
+
+
+GATE_SHARE = 0.2  # of Ts: the longest a robot's compute waits for the others' encoder reads
 
 
 Display = Callable[[Sequence[FleetRobot]], contextlib.AbstractContextManager[Callable[[], None]]]
@@ -287,6 +315,7 @@ def _drive(
     from khepera_rhc.loop import ControlLoop, LoopConfig, RealClock, link_errors
 
     clock = RealClock()
+    gate = SenseGate([robot.name for robot in robots], GATE_SHARE * ts)
     for robot in robots:
         p = robot.prepared
         robot.watchers = Observers(robot.observers)
@@ -297,7 +326,9 @@ def _drive(
             dead_time=p.options.dead_time,
             stop_requested=lambda: interrupts.stop_requested() or abort.is_set(),
             remote_stop=robot.endpoints.commands.stop_requested if robot.endpoints else (lambda: False),
+            after_sense=functools.partial(gate.sensed, robot.name),
         )
+        robot.gate = gate
         robot.loop = ControlLoop(
             None, robot.controller, robot.source, p.config.robot, loop_config, robot.log, clock, robot.watchers
         )
@@ -349,6 +380,8 @@ def _close(robot: FleetRobot) -> None:
         if robot.closed:
             return
         robot.closed = True
+    if robot.gate is not None:
+        robot.gate.drop(robot.name)  # the others no longer wait for its reads
     loop = robot.loop
     if loop is None:  # the fleet failed before this robot was set up
         robot.log.close()

@@ -159,6 +159,7 @@ class LoopConfig:
     compensate: bool = True  # predict the pose and the reference to the actuation instant; shape for the lag
     stop_requested: Callable[[], bool] = lambda: False  # polled at step boundaries (Ctrl-C, SIGTERM)
     remote_stop: Callable[[], bool] = lambda: False  # polled at step boundaries: a stop over Zenoh
+    after_sense: Callable[[int], None] | None = None  # told step k has read its encoders (a fleet's gate)
 
 
 def run_loop(
@@ -362,6 +363,8 @@ class ControlLoop:
             status = StepStatus.sense_fail  # the robot keeps its last command; odometry catches up next read
             replied = self.clock.monotonic()
             sampled = asked + self.timing.one_way  # what the pose would have been: for the log only
+        if self.config.after_sense is not None:
+            self.config.after_sense(k)
         pose = self.odometry.update(enc) if enc is not None else self.odometry.pose
         actuation = self.timing.actuation_time(replied)
         ref = np.full(2, math.nan)  # until the window is known to be finite
