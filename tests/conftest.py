@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import urllib.parse
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -21,6 +22,7 @@ import pytest
 
 from drivers.device import Khepera4
 from khepera_rhc import link
+from khepera_rhc.interrupts import STOP_SIGNALS, interrupts
 from khepera_rhc.params import DEFAULT_ROBOT
 
 HARDWARE_ENV = "KHEPERA_PORT"
@@ -33,6 +35,18 @@ def hardware_port() -> str:
     if not port:
         pytest.skip(f"no robot: set {HARDWARE_ENV}=/dev/rfcomm0 to run the hardware-safe tests")
     return port
+
+
+@pytest.fixture(autouse=True)
+def stop_signals_given_back() -> Iterator[None]:
+    """Each test starts with the stop-signal handlers the session had. The CLI takes SIGINT, SIGTERM and
+    SIGHUP for good (its process only exits after a run), so a test that runs it in this process would
+    otherwise leave them ignored for every later test."""
+    handlers = {sig: signal.getsignal(sig) for sig in STOP_SIGNALS}
+    yield
+    interrupts.restore()
+    for sig, handler in handlers.items():
+        signal.signal(sig, handler)
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:

@@ -306,20 +306,12 @@ def track_in_process(workdir: Path, name: str, *args: str, capsys: pytest.Captur
     """What `track` (cli_runs.track) does, by the CLI's own entry point in this process: no interpreter
     to start for an input that is refused before anything moves."""
     from khepera_rhc.cli import app
-    from khepera_rhc.interrupts import STOP_SIGNALS, interrupts
 
     log = workdir / f"{name}.csv"
     argv = ["track", *args, "--no-live", "--log", str(log), "--mock"]
-    handlers = {sig: signal.getsignal(sig) for sig in STOP_SIGNALS}
     started = time.monotonic()
-    try:
-        with pytest.raises(SystemExit) as ended:
-            app(argv, prog_name="khepera-rhc")
-    finally:
-        # The CLI takes the stop signals for good (its process only exits after a run): give them back.
-        interrupts.restore()
-        for sig, handler in handlers.items():
-            signal.signal(sig, handler)
+    with pytest.raises(SystemExit) as ended:  # the stop signals it takes are given back by conftest.py
+        app(argv, prog_name="khepera-rhc")
     out, err = capsys.readouterr()
     code = ended.value.code if isinstance(ended.value.code, int) else 1
     return Run(argv, code, out, err, time.monotonic() - started, log, log.with_suffix(".mock.jsonl"))

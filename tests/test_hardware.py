@@ -1,7 +1,7 @@
 """The hardware-safe subset against a real robot: `KHEPERA_PORT=/dev/rfcomm0 pytest -m hardware`.
 
 Skipped without KHEPERA_PORT. Safe: ping commands nothing; the circle is 5 s at the default speed
-limit (250) from where the robot stands, and every way out sends D,0,0 (checked in the summary).
+limit from where the robot stands, and every way out sends D,0,0 (checked in the summary).
 Give the robot about 0.6 m of free floor around it.
 """
 
@@ -30,4 +30,4 @@ def test_a_five_second_circle_on_the_robot(hardware_port: str, tmp_path: Path) -
     summary = run.summary
     assert summary["exit"] == "completed" and summary["stopped"]  # the robot acknowledged D,0,0
     assert len(rows) == summary["planned_steps"]
-    assert max(abs(int(r[c])) for r in rows for c in ("cmd_left", "cmd_right")) <= 250
+    assert max(abs(int(r[c])) for r in rows for c in ("cmd_left", "cmd_right")) <= summary["robot"]["max_speed"]
