@@ -23,6 +23,8 @@ class Command:
     wheels: Array  # [w_R, w_L] rad/s, what the controller wants sent
     demand: Array  # [w_R, w_L] rad/s the law asked for before its own saturation (== wheels if none)
     status: str = "ok"  # "ok" or "fallback" (the RHC used its offline gain)
+    # rhc only: Q_k of the step's invariant ellipsoid {xi : xi' Q^-1 xi <= 1} (m^2), for the recorders
+    ellipsoid_q: Array | None = None
 
 
 class Controller(Protocol):

@@ -1,12 +1,13 @@
-"""The fast online step: problem (23) with cvxpy as the modelling layer and Clarabel called directly.
+"""The Clarabel path (`solver = "clarabel"`): the scaled problem (23) with cvxpy as the modelling layer and
+Clarabel called directly.
 
 cvxpy's per-call overhead (parameter propagation through the reduction chain, building the solver data,
 a new Clarabel solver every call, unpacking the solution) costs more than Clarabel itself. Here it is all
 paid once, at construction:
 
-1. The problem is the one `rhc.online_model` defines, the same object the plain path solves.
+1. The problem is the one `lmi_cvxpy.online_model` defines, the same object the plain path solves.
 2. cvxpy canonicalizes it once for Clarabel. The conic data (A, b) that cvxpy would hand to Clarabel is
-   affine in the parameters p = (xi, rows) (DPP), so it is probed at p = 0 and at the six unit vectors,
+   affine in the parameters p = (xi, rows, q0) (DPP), so it is probed at p = 0 and at the ten unit vectors,
    through `problem.get_problem_data(CLARABEL)` itself, so every cvxpy convention (the sign of A, the
    scaled upper-triangle PSD cones, the cone order) is cvxpy's own. The result is stored as one dense
    matrix per output: A.data = MA @ [1, p], b = Mb @ [1, p], over the union of the sparsity patterns.
@@ -14,9 +15,9 @@ paid once, at construction:
 3. The primal solution maps back to Q and Y linearly; that map is probed the same way, through cvxpy's
    own inverse chain (`chain.invert`), so the symmetric-variable packing is cvxpy's too.
 4. Each step: A's nonzeros and b are one matrix-vector product each, written into a CSC matrix whose
-   structure is fixed, and handed to `clarabel.DefaultSolver` with the settings cvxpy uses (Clarabel's
-   defaults), so Clarabel solves exactly the problem the plain path gives it and returns the same
-   iterates (the tests see differences of 1e-15).
+   structure is fixed, and handed to `clarabel.DefaultSolver` with the settings the plain path passes
+   through cvxpy (Clarabel's defaults, tolerances CLARABEL_TOLERANCE), so Clarabel solves exactly the
+   problem the plain path gives it and returns the same iterates (the tests see differences of 1e-15).
 
 Why a new solver each step rather than `solver.update(A=..., b=...)`: Clarabel allows data updates only
 with chordal decomposition off, and then it solves a differently decomposed cone program. Problem (23)
@@ -27,10 +28,11 @@ is not faster: the in-place update saves the 0.1 ms setup (chordal analysis, sym
 but the undecomposed problem's iterations cost about as much more (docs/performance.md). Presolve,
 which drops rows with infinite bounds (23) does not have, is off: it changes nothing and costs setup.
 
-Status: only Clarabel's `Solved` gives a gain, the same rule as the plain path, where cvxpy maps
-`AlmostSolved` to OPTIMAL_INACCURATE and OnlineProblem rejects it. Anything else returns None, and the
-controller applies the offline gain, which is always feasible (Q_k <= Q0 keeps it so). Clarabel is an
-interior-point solver without warm start, so there is none.
+Status: only Clarabel's `Solved` gives a solution, the same rule as the plain path, where cvxpy maps
+`AlmostSolved` to OPTIMAL_INACCURATE and PlainOnlineProblem rejects it. Anything else returns None, and
+the controller applies the offline gain, which is always feasible (Q_k <= Q0 keeps it so). A `Solved`
+point is still only nearly feasible (Clarabel's tolerance): the controller certifies it (lmi23.certify)
+before using it. Clarabel is an interior-point solver without warm start, so there is none.
 """
 
 from __future__ import annotations
@@ -42,20 +44,28 @@ import clarabel
 import cvxpy as cp
 import numpy as np
 import scipy.sparse as sp
-from cvxpy.reductions.solution import Solution
+from cvxpy.reductions.solution import Solution as CvxpySolution
 from cvxpy.reductions.solvers.conic_solvers.clarabel_conif import dims_to_solver_cones
 
-from khepera_rhc.controllers.rhc import OfflineSolution, OnlineModel, RHCParams, online_model
-from khepera_rhc.params import RobotParams
+from khepera_rhc.controllers.lmi23 import Array, Instance, Solution, Weights
+from khepera_rhc.controllers.lmi_cvxpy import CLARABEL_TOLERANCE, OnlineModel, online_model
 
-Array = np.ndarray
-
-N_PARAMS = 6  # xi (2) and the two rows of H(theta) (4, row-major)
+N_PARAMS = 10  # xi / |xi| (2), the two scaled rows of H(theta) (4, row-major), Q0 / |xi|^2 (4, row-major)
 
 
 def _set_parameters(model: OnlineModel, p: Array) -> None:
     model.xi.value = p[:2].reshape(2, 1)
-    model.rows.value = p[2:].reshape(2, 2)
+    model.rows.value = p[2:6].reshape(2, 2)
+    model.q0.value = p[6:].reshape(2, 2)
+
+
+def _parameters(instance: Instance) -> Array:
+    p = np.empty(N_PARAMS + 1)
+    p[0] = 1.0
+    p[1:3] = instance.xi_unit
+    p[3:7] = np.ravel(instance.rows)
+    p[7:] = np.ravel(instance.q0)
+    return p
 
 
 def _conic_data(model: OnlineModel, p: Array) -> tuple[Array, Array, Array, Any]:
@@ -67,21 +77,23 @@ def _conic_data(model: OnlineModel, p: Array) -> tuple[Array, Array, Array, Any]
     return sp.csc_matrix(data["A"]).toarray(), np.asarray(data["b"], float), np.asarray(data["c"], float), data["dims"]
 
 
-def clarabel_settings() -> Any:
-    """Clarabel's defaults, as cvxpy uses them in the plain path, quiet. Presolve only drops rows with
-    infinite bounds, which (23) has none of: off, it saves its setup and changes nothing."""
+def clarabel_settings(tolerance: float = CLARABEL_TOLERANCE) -> Any:
+    """Clarabel's defaults, quiet, with its gap and feasibility tolerances set to `tolerance` (as the
+    plain path passes them through cvxpy). Presolve only drops rows with infinite bounds, which (23) has
+    none of: off, it saves its setup and changes nothing."""
     settings = clarabel.DefaultSettings()
     settings.verbose = False
     settings.presolve_enable = False
+    settings.tol_gap_abs = settings.tol_gap_rel = settings.tol_feas = tolerance
     return settings
 
 
 class FastOnlineProblem:
     """Problem (23) from `online_model`, its Clarabel data computed by precomputed affine maps and
-    solved by Clarabel directly; `solve` has OnlineProblem.solve's contract."""
+    solved by Clarabel directly; `solve` has PlainOnlineProblem.solve's contract."""
 
-    def __init__(self, robot: RobotParams, params: RHCParams, offline: OfflineSolution):
-        self.model = online_model(robot, params, offline)
+    def __init__(self, weights: Weights, tolerance: float = CLARABEL_TOLERANCE):
+        self.model = online_model(weights)
         model = self.model
 
         # 2. The affine map from p to (A, b), probed through cvxpy's own pipeline.
@@ -122,14 +134,14 @@ class FastOnlineProblem:
 
         # 4. The fixed parts of each step's Clarabel call; A's values are overwritten in place.
         self._cones = dims_to_solver_cones(dims)
-        self._settings = clarabel_settings()
+        self._settings = clarabel_settings(tolerance)
         n = A0.shape[1]
         self._P = sp.csc_matrix((n, n))
         self._A = self._matrix(self._MA[:, 0].copy())
         self._solver: Any = None
         self.last_status = ""
         self.last_iterations = 0
-        self.last_clarabel_s = 0.0  # Clarabel's set-up and solve in the last call, s
+        self.last_solver_s = 0.0  # Clarabel's set-up and solve in the last call, s
         self._x: Array | None = None
 
     def last_solution(self) -> tuple[Array, Array, float] | None:
@@ -158,7 +170,7 @@ class FastOnlineProblem:
             if j < n:
                 x[j] = 1.0
             # What the Clarabel interface's own invert() hands up the chain for a solved problem.
-            solution = Solution(cp.OPTIMAL, 0.0, {inverse_data[-1][chain.solver.VAR_ID]: x}, {}, {})
+            solution = CvxpySolution(cp.OPTIMAL, 0.0, {inverse_data[-1][chain.solver.VAR_ID]: x}, {}, {})
             for reduction, inverse in reversed(list(zip(chain.reductions[:-1], inverse_data[:-1]))):
                 solution = reduction.invert(solution, inverse)
             values = solution.primal_vars
@@ -172,17 +184,15 @@ class FastOnlineProblem:
                 Jq[:, j], Jy[:, j], Jg[j] = q, y, g
         return Jq, Jy, Jg
 
-    def data(self, xi: Array, rows: Array) -> tuple[Array, Array]:
-        """The nonzeros of A and the vector b that Clarabel solves at (xi, rows)."""
-        p = np.empty(N_PARAMS + 1)
-        p[0] = 1.0
-        p[1:3] = np.ravel(xi)
-        p[3:] = np.ravel(rows)
+    def data(self, instance: Instance) -> tuple[Array, Array]:
+        """The nonzeros of A and the vector b that Clarabel solves for the instance."""
+        p = _parameters(instance)
         return self._MA @ p, self._Mb @ p
 
-    def solve(self, xi: Array, rows: Array) -> Array | None:
-        """The gain Y Q^-1, or None when Clarabel does not return `Solved` (same contract as OnlineProblem)."""
-        a, b = self.data(xi, rows)
+    def solve(self, instance: Instance, start: Solution | None = None) -> Solution | None:
+        """(Q, Y, gamma) of the scaled problem, or None when Clarabel does not return `Solved`.
+        Clarabel has no warm start: `start` is not used."""
+        a, b = self.data(instance)
         self._x = None
         if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
             self.last_status = "non-finite input"
@@ -191,19 +201,12 @@ class FastOnlineProblem:
         tick = time.perf_counter()
         self._solver = clarabel.DefaultSolver(self._P, self._q, self._A, b, self._cones, self._settings)
         solution = self._solver.solve()
-        self.last_clarabel_s = time.perf_counter() - tick
+        self.last_solver_s = time.perf_counter() - tick
         self.last_status = str(solution.status)
         self.last_iterations = solution.iterations
         if self.last_status != "Solved":
             return None
-        x = self._x = np.asarray(solution.x)
-        q11, q12, q21, q22 = self._Jq @ x
-        y11, y12, y21, y22 = self._Jy @ x
-        det = q11 * q22 - q12 * q21
-        if not det > 0:  # Q > 0 at any solved point; never trust a gain from a singular Q
-            return None
-        # Y Q^-1 with the 2x2 inverse written out.
-        return (
-            np.array([[y11 * q22 - y12 * q21, y12 * q11 - y11 * q12], [y21 * q22 - y22 * q21, y22 * q11 - y21 * q12]])
-            / det
-        )
+        self._x = np.asarray(solution.x)
+        found = self.last_solution()
+        assert found is not None
+        return Solution(*found)

@@ -9,33 +9,57 @@ The law (24): u = -Y Q^-1 xi, [v, omega] = T_FL(theta) u, [w_R, w_L] = T^-1 [v, 
 
 from __future__ import annotations
 
+import importlib.util
+import logging
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass
-from typing import Any
+from dataclasses import dataclass, replace
+from typing import Any, Protocol
 
-import cvxpy as cp
 import numpy as np
 
+from khepera_rhc.controllers import lmi_cvxpy
 from khepera_rhc.controllers.base import Command, saturated_command, unicycle_matrix, wheels_from_unicycle
+from khepera_rhc.controllers.lmi23 import (
+    Array,
+    Instance,
+    Solution,
+    Weights,
+    certify,
+    scaled_instance,
+    strictly_feasible_point,
+)
+from khepera_rhc.controllers.lmi_cvxpy import OfflineSolution
 from khepera_rhc.errors import UsageError
 from khepera_rhc.params import RobotParams, check_positive_definite, override
 from khepera_rhc.reference import ReferenceWindow
 
-Array = np.ndarray
+log = logging.getLogger(__name__)
+
+SOLVERS = ("ipm", "clarabel", "cvxpy")
+
+
+class OnlineSolver(Protocol):
+    """A solve path for the scaled problem (23): a candidate (Q, Y, gamma), certified by the controller."""
+
+    last_status: str
+    last_iterations: int
+
+    def solve(self, instance: Instance, start: Solution) -> Solution | None: ...
 
 
 @dataclass(frozen=True)
 class RHCParams:
     b: float = 0.1  # m, distance of point B ahead of the axle centre
-    Qx: tuple = ((1.0, 0.0), (0.0, 1.0))
-    Qu: tuple = ((0.001, 0.0), (0.0, 0.001))
+    Qx: tuple[tuple[float, float], tuple[float, float]] = ((1.0, 0.0), (0.0, 1.0))
+    Qu: tuple[tuple[float, float], tuple[float, float]] = ((0.001, 0.0), (0.0, 0.001))
     # The paper gives no vision radius d_r: 1 m covers every error of its two trajectories
     # (the eight starts 0.6 m from r(0)) with room to spare.
     vision_radius: float = 1.0  # m, d_r of Assumption 1
-    # "fast": problem (23) handed to Clarabel directly (fast_lmi.py), the same solution as "cvxpy",
-    # the plain problem.solve() path kept as the reference.
-    solver: str = "fast"
+    # "ipm": the structured interior-point method (ipm.py, needs numba; without it "clarabel" is used);
+    # "clarabel": Clarabel called directly (fast_lmi.py); "cvxpy": plain problem.solve(), the reference.
+    # Every path solves the |xi|-scaled problem and every solution is certified before it is applied.
+    solver: str = "ipm"
 
     def validate(self, where: str) -> None:
         if not self.b > 0:
@@ -44,8 +68,8 @@ class RHCParams:
             raise UsageError(f"{where}.vision_radius must be > 0 (m), got {self.vision_radius}")
         check_positive_definite(self.Qx, f"{where}.Qx")
         check_positive_definite(self.Qu, f"{where}.Qu")
-        if self.solver not in ("fast", "cvxpy"):
-            raise UsageError(f"{where}.solver must be 'fast' or 'cvxpy', got {self.solver!r}")
+        if self.solver not in SOLVERS:
+            raise UsageError(f"{where}.solver must be one of {', '.join(SOLVERS)}, got {self.solver!r}")
 
 
 def input_ball_radius(robot: RobotParams, b: float) -> float:
@@ -63,135 +87,39 @@ def linearizing_matrix(theta: float, b: float) -> Array:
 def input_constraint_rows(robot: RobotParams, theta: float, b: float) -> Array:
     """Rows 3 and 4 of H(theta) = H_d T^-1 T_FL(theta) (9)-(10); rows 1 and 2 are their negatives."""
     t_inv = np.linalg.inv(unicycle_matrix(robot))
-    return t_inv @ linearizing_matrix(theta, b) / robot.max_wheel_rad_s
+    return np.asarray(t_inv @ linearizing_matrix(theta, b) / robot.max_wheel_rad_s, dtype=float)
 
 
-def psd(block: Any) -> Any:
-    """A PSD constraint on an expression symmetric by construction (cvxpy wants it explicit)."""
-    return (block + block.T) / 2 >> 0
-
-
-def _invariance_lmi(Q: Any, Y: Any, gamma: Any, Ts: float, sqrt_qx: Array, sqrt_qu: Array) -> Any:
-    """(20c)/(23c) with A = I2, B = Ts I2."""
-    z = np.zeros((2, 2))
-    AQBY = Q + Ts * Y
-    return psd(
-        cp.bmat(
-            [
-                [Q, AQBY.T, (sqrt_qx @ Q).T, (sqrt_qu @ Y).T],
-                [AQBY, Q, z, z],
-                [sqrt_qx @ Q, z, gamma * np.eye(2), z],
-                [sqrt_qu @ Y, z, z, gamma * np.eye(2)],
-            ]
-        )
-    )
+def weights(robot: RobotParams, params: RHCParams) -> Weights:
+    return Weights(robot.sample_time, _sqrtm(params.Qx), _sqrtm(params.Qu))
 
 
 def _sqrtm(matrix: Any) -> Array:
     values, vectors = np.linalg.eigh(np.array(matrix, dtype=float))
-    return vectors @ np.diag(np.sqrt(values)) @ vectors.T
-
-
-@dataclass(frozen=True)
-class OfflineSolution:
-    Q: Array
-    Y: Array
-    gamma: float
-
-    @property
-    def gain(self) -> Array:
-        """K0 = Y0 Q0^-1: u = -K0 xi."""
-        return np.linalg.solve(self.Q.T, self.Y.T).T
+    return np.asarray(vectors @ np.diag(np.sqrt(values)) @ vectors.T, dtype=float)
 
 
 def solve_offline(robot: RobotParams, params: RHCParams, xi0: Array) -> OfflineSolution:
     """Problem (20) of Proposition 1."""
-    Q = cp.Variable((2, 2), symmetric=True)
-    Y = cp.Variable((2, 2))
-    gamma = cp.Variable()
-    r_u = input_ball_radius(robot, params.b)
-    xi = np.asarray(xi0, dtype=float).reshape(2, 1)
-    constraints = [
-        psd(cp.bmat([[np.ones((1, 1)), xi.T], [xi, Q]])),
-        _invariance_lmi(Q, Y, gamma, robot.sample_time, _sqrtm(params.Qx), _sqrtm(params.Qu)),
-        psd(cp.bmat([[r_u**2 * np.eye(2), Y], [Y.T, Q]])),
-        Q - params.vision_radius**2 * np.eye(2) >> 0,
-    ]
-    problem = cp.Problem(cp.Minimize(gamma), constraints)
-    try:
-        problem.solve(solver=cp.CLARABEL)
-    except cp.SolverError:
-        pass  # reported below with the problem's status
-    if problem.status != cp.OPTIMAL:
-        outcome = problem.status or "not solved (the solver failed)"
-        raise UsageError(
-            f"the offline RHC problem (20) is {outcome} for |xi(0)| = {np.linalg.norm(xi):.3f} m, "
-            f"d_r = {params.vision_radius} m: start closer to r(0) or change the weights"
-        )
-    return OfflineSolution(np.array(Q.value), np.array(Y.value), float(gamma.value))
+    return lmi_cvxpy.solve_offline(weights(robot, params), input_ball_radius(robot, params.b), params.vision_radius, xi0)
 
 
-@dataclass(frozen=True)
-class OnlineModel:
-    """Problem (23) as one cvxpy problem with Parameters `xi` (2x1) and `rows` (rows 3 and 4 of H(theta)).
-
-    Both solve paths (OnlineProblem here, FastOnlineProblem in fast_lmi.py) are built from this one
-    definition."""
-
-    problem: cp.Problem
-    Q: cp.Variable
-    Y: cp.Variable
-    gamma: cp.Variable
-    xi: cp.Parameter
-    rows: cp.Parameter
+def numba_available() -> bool:
+    return importlib.util.find_spec("numba") is not None
 
 
-def online_model(robot: RobotParams, params: RHCParams, offline: OfflineSolution) -> OnlineModel:
-    """Problem (23): minimize gamma s.t. (23a), (23c), (23d) for rows 3 and 4 of H(theta), (23e)."""
-    Q = cp.Variable((2, 2), symmetric=True)
-    Y = cp.Variable((2, 2))
-    gamma = cp.Variable()
-    xi = cp.Parameter((2, 1))
-    rows = cp.Parameter((2, 2))  # rows 3 and 4 of H(theta)
-    constraints = [
-        psd(cp.bmat([[np.ones((1, 1)), xi.T], [xi, Q]])),
-        _invariance_lmi(Q, Y, gamma, robot.sample_time, _sqrtm(params.Qx), _sqrtm(params.Qu)),
-        # (23d): rows 1 and 2 are the negatives of 3 and 4 and give the same LMIs.
-        *[psd(cp.bmat([[Q, (rows[i : i + 1, :] @ Y).T], [rows[i : i + 1, :] @ Y, np.ones((1, 1))]])) for i in range(2)],
-        offline.Q - Q >> 0,
-    ]
-    problem = cp.Problem(cp.Minimize(gamma), constraints)
-    assert problem.is_dpp()
-    return OnlineModel(problem, Q, Y, gamma, xi, rows)
+def online_solver(solver: str, problem_weights: Weights) -> OnlineSolver:
+    """The solve path by name; "ipm" needs numba (loaded, or compiled and cached, here: never in the loop)."""
+    if solver == "ipm":
+        from khepera_rhc.controllers import ipm
 
+        ipm.warm_up(problem_weights)
+        return ipm.IpmOnlineProblem(problem_weights)
+    if solver == "clarabel":
+        from khepera_rhc.controllers.fast_lmi import FastOnlineProblem
 
-class OnlineProblem:
-    """Problem (23) compiled once with cvxpy Parameters: the plain reference path (`solver = "cvxpy"`)."""
-
-    def __init__(self, robot: RobotParams, params: RHCParams, offline: OfflineSolution):
-        self.model = online_model(robot, params, offline)
-        self.problem = self.model.problem
-        self.Q, self.Y, self.gamma = self.model.Q, self.model.Y, self.model.gamma
-        self.xi, self.rows = self.model.xi, self.model.rows
-
-    def solve(self, xi: Array, rows: Array) -> Array | None:
-        """The gain Y Q^-1, or None when the solver does not return an optimal solution."""
-        self.xi.value = np.asarray(xi, dtype=float).reshape(2, 1)
-        self.rows.value = rows
-        try:
-            self.problem.solve(solver=cp.CLARABEL)
-        except cp.SolverError:
-            return None
-        if self.problem.status != cp.OPTIMAL or self.Q.value is None:
-            return None
-        if not np.linalg.det(self.Q.value) > 0:  # Q > 0 at any solved point; never trust a singular Q
-            return None
-        return np.linalg.solve(self.Q.value.T, self.Y.value.T).T
-
-
-# m (74 encoder pulses): below it the online problem is ill-posed (no attained optimum at xi = 0) and
-# Clarabel often stops short of `Solved` (14-30 % of solves between 0.1 and 0.2 mm).
-DEGENERATE_ERROR = 5e-4
+        return FastOnlineProblem(problem_weights)
+    return lmi_cvxpy.PlainOnlineProblem(problem_weights)
 
 
 class RecedingHorizonController:
@@ -204,49 +132,72 @@ class RecedingHorizonController:
         self.params = params
         self.online = online
         self.name = "rhc" if online else "rhc-offline"
+        self.weights = weights(robot, params)
         self.offline: OfflineSolution | None = None
-        self._problem: Any = None
-        self.last_solve_s = 0.0
+        self._problem: OnlineSolver | None = None
+        # The solve path in use: params.solver, or "clarabel" when "ipm" is asked for without numba.
+        self.solver = params.solver
+        # What the last online step applied: the certified scaled solution and |xi| (None: offline gain).
+        self.last_solution: Solution | None = None
+        self.last_scale = 0.0
+        self.last_candidate = False  # the solver returned a candidate (certified or not)
 
     def start(self, pose: Array, reference: ReferenceWindow) -> None:
         xi0 = reference.current - np.asarray(pose[:2], dtype=float)
         self.offline = solve_offline(self.robot, self.params, xi0)
         if self.online:
-            self._problem = self._make_online_problem(self.offline)
+            self._problem = self._make_online_problem()
 
-    def _make_online_problem(self, offline: OfflineSolution) -> Any:
-        if self.params.solver == "fast":
-            from khepera_rhc.controllers.fast_lmi import FastOnlineProblem
-
-            return FastOnlineProblem(self.robot, self.params, offline)
-        return OnlineProblem(self.robot, self.params, offline)
+    def _make_online_problem(self) -> OnlineSolver:
+        if self.solver == "ipm" and not numba_available():
+            log.warning("rhc: numba is not installed; solving (23) with Clarabel (pip install 'khepera-rhc[numba]')")
+            self.solver = "clarabel"
+        return online_solver(self.solver, self.weights)
 
     def gain(self, theta: float, xi: Array) -> tuple[Array, str]:
         """The gain Y Q^-1 applied at this step and the row status."""
         assert self.offline is not None, "start() must be called before step()"
+        self.last_solution = None
+        self.last_candidate = False
         if not self.online:
             return self.offline.gain, "ok"
-        if float(np.hypot(*xi)) < DEGENERATE_ERROR:
-            # Problem (23) has no attained optimum at xi = 0 (Q may shrink to 0) and is at the solver's
-            # tolerance just above it; the offline gain is feasible for (23), and at this error any
-            # admissible command is a few speed units at most.
-            return self.offline.gain, "ok"
-        gain = self._problem.solve(xi, input_constraint_rows(self.robot, theta, self.params.b))
-        if gain is None or not np.all(np.isfinite(gain)):
+        xi = np.asarray(xi, dtype=float)
+        scale = math.hypot(xi[0], xi[1])
+        if not math.isfinite(scale):
             return self.offline.gain, "fallback"
+        if scale == 0.0:
+            return self.offline.gain, "ok"  # on the reference: u = -K xi = 0 for any gain
+        instance = scaled_instance(xi, input_constraint_rows(self.robot, theta, self.params.b), self.offline.Q)
+        interior = strictly_feasible_point(instance, self.weights)
+        if interior is None:
+            return self.offline.gain, "fallback"  # xi outside E0: (23) is infeasible
+        assert self._problem is not None
+        candidate = self._problem.solve(instance, interior)
+        self.last_candidate = candidate is not None
+        solution = None if candidate is None else certify(instance, self.weights, candidate, interior)
+        if solution is None:
+            return self.offline.gain, "fallback"
+        gain = solution.gain
+        if not np.all(np.isfinite(gain)):
+            return self.offline.gain, "fallback"
+        self.last_solution = solution
+        self.last_scale = scale
         return gain, "ok"
 
     def step(self, pose: Array, reference: ReferenceWindow) -> Command:
+        assert self.offline is not None, "start() must be called before step()"
         theta = float(pose[2])
         xi = reference.current - np.asarray(pose[:2], dtype=float)
         gain, status = self.gain(theta, xi)
         u = -gain @ xi
         v, omega = linearizing_matrix(theta, self.params.b) @ u
+        solution = self.last_solution
+        ellipsoid = self.offline.Q if solution is None else solution.Q * self.last_scale**2
         if status == "fallback" or not self.online:
             # K0 respects the limit only inside E0; outside it (Assumption 1 broken) saturate.
-            return saturated_command(self.robot, v, omega, status)
+            return replace(saturated_command(self.robot, v, omega, status), ellipsoid_q=ellipsoid)
         demand = wheels_from_unicycle(self.robot, v, omega)
-        return Command(wheels=demand, demand=demand, status=status)
+        return Command(wheels=demand, demand=demand, status=status, ellipsoid_q=ellipsoid)
 
 
 def _params(overrides: Mapping[str, Any], name: str) -> RHCParams:

@@ -1,0 +1,145 @@
+"""Problems (20) and (23) written in cvxpy: the offline solve, and the one definition of the scaled online
+problem that both cvxpy-based paths use (`solver = "cvxpy"` here, `"clarabel"` in fast_lmi.py)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import cvxpy as cp
+import numpy as np
+
+from khepera_rhc.controllers.lmi23 import Array, Instance, Solution, Weights
+from khepera_rhc.errors import UsageError
+
+# Clarabel's gap and feasibility tolerances on the online problem. Its defaults (1e-8) return points that
+# fail the certificate on about 8 % of random instances (up to about 1e-8 outside a block); at 1e-9 every
+# one of 300 passed (docs/performance.md).
+CLARABEL_TOLERANCE = 1e-9
+CLARABEL_OPTIONS = {"tol_gap_abs": CLARABEL_TOLERANCE, "tol_gap_rel": CLARABEL_TOLERANCE, "tol_feas": CLARABEL_TOLERANCE}
+
+
+def psd(block: Any) -> Any:
+    """A PSD constraint on an expression symmetric by construction (cvxpy wants it explicit)."""
+    return (block + block.T) / 2 >> 0
+
+
+def invariance_lmi(Q: Any, Y: Any, gamma: Any, weights: Weights) -> Any:
+    """(20c)/(23c) with A = I2, B = Ts I2."""
+    z = np.zeros((2, 2))
+    closed = Q + weights.sample_time * Y
+    sqrt_qx, sqrt_qu = weights.sqrt_qx, weights.sqrt_qu
+    return psd(
+        cp.bmat(
+            [
+                [Q, closed.T, (sqrt_qx @ Q).T, (sqrt_qu @ Y).T],
+                [closed, Q, z, z],
+                [sqrt_qx @ Q, z, gamma * np.eye(2), z],
+                [sqrt_qu @ Y, z, z, gamma * np.eye(2)],
+            ]
+        )
+    )
+
+
+@dataclass(frozen=True)
+class OfflineSolution:
+    Q: Array
+    Y: Array
+    gamma: float
+
+    @property
+    def gain(self) -> Array:
+        """K0 = Y0 Q0^-1: u = -K0 xi."""
+        return np.linalg.solve(self.Q.T, self.Y.T).T
+
+
+def solve_offline(weights: Weights, ball_radius: float, vision_radius: float, xi0: Array) -> OfflineSolution:
+    """Problem (20) of Proposition 1 for the input ball of radius r_u and vision radius d_r."""
+    Q = cp.Variable((2, 2), symmetric=True)
+    Y = cp.Variable((2, 2))
+    gamma = cp.Variable()
+    xi = np.asarray(xi0, dtype=float).reshape(2, 1)
+    constraints = [
+        psd(cp.bmat([[np.ones((1, 1)), xi.T], [xi, Q]])),
+        invariance_lmi(Q, Y, gamma, weights),
+        psd(cp.bmat([[ball_radius**2 * np.eye(2), Y], [Y.T, Q]])),
+        Q - vision_radius**2 * np.eye(2) >> 0,
+    ]
+    problem = cp.Problem(cp.Minimize(gamma), constraints)
+    try:
+        problem.solve(solver=cp.CLARABEL)
+    except cp.SolverError:
+        pass  # reported below with the problem's status
+    if problem.status != cp.OPTIMAL:
+        outcome = problem.status or "not solved (the solver failed)"
+        raise UsageError(
+            f"the offline RHC problem (20) is {outcome} for |xi(0)| = {np.linalg.norm(xi):.3f} m, "
+            f"d_r = {vision_radius} m: start closer to r(0) or change the weights"
+        )
+    return OfflineSolution(np.array(Q.value), np.array(Y.value), float(gamma.value))
+
+
+@dataclass(frozen=True)
+class OnlineModel:
+    """The scaled problem (23) as one cvxpy problem with Parameters `xi` (xi / |xi|, 2x1), `rows`
+    (|xi| times rows 3 and 4 of H(theta)) and `q0` (Q0 / |xi|^2; symmetrized in the constraint)."""
+
+    problem: cp.Problem
+    Q: cp.Variable
+    Y: cp.Variable
+    gamma: cp.Variable
+    xi: cp.Parameter
+    rows: cp.Parameter
+    q0: cp.Parameter
+
+    def set(self, instance: Instance) -> None:
+        self.xi.value = instance.xi_unit.reshape(2, 1)
+        self.rows.value = instance.rows
+        self.q0.value = instance.q0
+
+    def solution(self) -> Solution | None:
+        if self.Q.value is None or self.Y.value is None or self.gamma.value is None:
+            return None
+        return Solution(np.array(self.Q.value, dtype=float), np.array(self.Y.value, dtype=float), float(self.gamma.value))
+
+
+def online_model(weights: Weights) -> OnlineModel:
+    """Problem (23), scaled: minimize gamma s.t. (23a), (23c), (23d) for rows 3 and 4 of H(theta), (23e)."""
+    Q = cp.Variable((2, 2), symmetric=True)
+    Y = cp.Variable((2, 2))
+    gamma = cp.Variable()
+    xi = cp.Parameter((2, 1))
+    rows = cp.Parameter((2, 2))
+    q0 = cp.Parameter((2, 2))
+    constraints = [
+        psd(cp.bmat([[np.ones((1, 1)), xi.T], [xi, Q]])),
+        invariance_lmi(Q, Y, gamma, weights),
+        # (23d): rows 1 and 2 are the negatives of 3 and 4 and give the same LMIs.
+        *[psd(cp.bmat([[Q, (rows[i : i + 1, :] @ Y).T], [rows[i : i + 1, :] @ Y, np.ones((1, 1))]])) for i in range(2)],
+        psd(q0 - Q),
+    ]
+    problem = cp.Problem(cp.Minimize(gamma), constraints)
+    assert problem.is_dpp()
+    return OnlineModel(problem, Q, Y, gamma, xi, rows, q0)
+
+
+class PlainOnlineProblem:
+    """The plain reference path (`solver = "cvxpy"`): the model compiled once, `problem.solve()` each step."""
+
+    def __init__(self, weights: Weights):
+        self.model = online_model(weights)
+        self.last_status = ""
+        self.last_iterations = 0
+
+    def solve(self, instance: Instance, start: Solution) -> Solution | None:
+        """The optimal (Q, Y, gamma) of the scaled problem, or None when the solver does not say optimal."""
+        self.model.set(instance)
+        try:
+            self.model.problem.solve(solver=cp.CLARABEL, **CLARABEL_OPTIONS)
+        except cp.SolverError:
+            self.last_status = "solver error"
+            return None
+        self.last_status = str(self.model.problem.status)
+        if self.model.problem.status != cp.OPTIMAL:
+            return None
+        return self.model.solution()
