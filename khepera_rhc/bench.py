@@ -1,11 +1,14 @@
 """`khepera-rhc bench`: the default controller's per-step computation against the plain cvxpy path.
 
 Both controllers are the online RHC law with the same offline solution (problem (20) solved for the
-eight's start, xi(0) = r(0) - p_c(0)); one uses the default solver path ("fast", fast_lmi.py), the
-other the plain cvxpy `problem.solve()` ("cvxpy"). Each of N random admissible states (theta uniform
-in [-pi, pi), xi uniform inside the offline ellipsoid E0) is given to both, in alternating order so
-that both see the same machine, and the time of `controller.step()` (what the loop's solve_ms
-measures: the online problem, the law (24) and the wheel speeds) is recorded.
+eight's start, xi(0) = r(0) - p_c(0)); one uses the default solver path (`ipm`, or `clarabel` without
+numba), the other the plain cvxpy `problem.solve()` ("cvxpy"). Each of N random admissible states (theta
+uniform in [-pi, pi), xi uniform inside the offline ellipsoid E0) is given to both, in alternating order
+so that both see the same machine, and the time of `controller.step()` (what the loop's solve_ms
+measures: the scaled problem (23), its certificate, the law (24) and the wheel speeds) is recorded.
+Untimed, each default-path solution's gamma is compared with an accurate reference (Clarabel at
+tolerance 1e-10 on the same scaled problem): the optimum of (23) is a face, not a point, so solutions
+are compared by objective and certified feasibility, never by the returned (Q, Y).
 """
 
 from __future__ import annotations
@@ -48,11 +51,16 @@ def resident_mb(pid: int | str = "self") -> float | None:
     return None
 
 
+REFERENCE_TOLERANCE = 1e-10
+
+
 def measure(steps: int, seed: int = 0) -> dict[str, Any]:
     """Time both paths over the same `steps` states; returns the JSON object `bench --json` prints."""
     if steps < 1:
         raise UsageError(f"--steps must be at least 1, got {steps}")
-    from khepera_rhc.controllers.rhc import RecedingHorizonController, RHCParams, make_online
+    from khepera_rhc.controllers.fast_lmi import FastOnlineProblem
+    from khepera_rhc.controllers.lmi23 import scaled_instance, strictly_feasible_point
+    from khepera_rhc.controllers.rhc import RecedingHorizonController, RHCParams, input_constraint_rows, make_online
     from khepera_rhc.params import robot_preset
     from khepera_rhc.reference import ReferenceSource
     from khepera_rhc.trajectories import EIGHT
@@ -79,8 +87,11 @@ def measure(steps: int, seed: int = 0) -> dict[str, Any]:
     rss_before = resident_mb()
     times: dict[int, list[float]] = {id(fast): [], id(plain): []}
     fallbacks = {id(fast): 0, id(plain): 0}
-    clarabel_ms: list[float] = []  # inside the default path's step: Clarabel's set-up and solve
+    candidates = {id(fast): 0, id(plain): 0}  # steps where the solver returned a solution
+    certified = {id(fast): 0, id(plain): 0}  # of those, the ones that passed the certificate
+    solver_ms: list[float] = []  # inside the default path's step: the solver alone
     iterations: list[int] = []
+    gammas: list[float | None] = []
     for k in range(steps):
         order = (fast, plain) if k % 2 == 0 else (plain, fast)
         for controller in order:
@@ -89,40 +100,59 @@ def measure(steps: int, seed: int = 0) -> dict[str, Any]:
             command = controller.step(p, window)
             times[id(controller)].append((time.perf_counter() - tick) * 1000)
             fallbacks[id(controller)] += command.status == "fallback"
-            if controller is fast and hasattr(fast._problem, "last_clarabel_s"):
-                clarabel_ms.append(fast._problem.last_clarabel_s * 1000)
-                iterations.append(fast._problem.last_iterations)
+            candidates[id(controller)] += controller.last_candidate
+            certified[id(controller)] += controller.last_solution is not None
+            if controller is fast:
+                gammas.append(None if fast.last_solution is None else fast.last_solution.gamma)
+                solver = fast._problem
+                if solver is not None and hasattr(solver, "last_solver_s"):
+                    solver_ms.append(solver.last_solver_s * 1000)
+                    iterations.append(solver.last_iterations)
 
-    # Untimed: the gains themselves, to show both paths return the same solution.
-    gain_difference = 0.0
+    # Untimed: the default path's gamma against the accurate reference on the same scaled instances.
+    reference = FastOnlineProblem(fast.weights, tolerance=REFERENCE_TOLERANCE)
+    gamma_errors: list[float] = []
     for k in range(steps):
-        fast_gain, _ = fast.gain(float(theta[k]), xi[k])
-        plain_gain, _ = plain.gain(float(theta[k]), xi[k])
-        gain_difference = max(gain_difference, float(np.max(np.abs(fast_gain - plain_gain))))
+        found = gammas[k]
+        if found is None:
+            continue
+        instance = scaled_instance(xi[k], input_constraint_rows(robot, theta[k], fast.params.b), fast.offline.Q)
+        interior = strictly_feasible_point(instance, fast.weights)
+        assert interior is not None
+        best = reference.solve(instance, interior)
+        if best is not None:
+            gamma_errors.append(abs(found - best.gamma) / abs(best.gamma))
 
-    rss_growth = resident_mb() - rss_before
+    rss_growth = (resident_mb() or 0.0) - (rss_before or 0.0)
     median, p99, worst = percentiles(times[id(fast)], 50, 99, 100)
     base_median, base_p99, base_worst = percentiles(times[id(plain)], 50, 99, 100)
+
+    def fraction(path: RecedingHorizonController) -> float | None:
+        return certified[id(path)] / candidates[id(path)] if candidates[id(path)] else None
+
     return {
+        "solver": fast.solver,
         "median_ms": median,
         "p99_ms": p99,
         "max_ms": worst,
         "steps": steps,
+        "certified": fraction(fast),
+        "fallbacks": fallbacks[id(fast)],
+        "gamma_rel_err_max": max(gamma_errors) if gamma_errors else None,
+        "gamma_compared": len(gamma_errors),
         "baseline_median_ms": base_median,
         "baseline_p99_ms": base_p99,
         "baseline_max_ms": base_worst,
         "speedup": base_median / median,
-        "max_abs_gain_difference": gain_difference,
-        "clarabel_median_ms": percentiles(clarabel_ms, 50)[0],
-        "clarabel_iterations_mean": float(np.mean(iterations)) if iterations else None,
-        "solver": fast.params.solver,
-        "default_solver": default_solver,
-        "fallbacks": fallbacks[id(fast)],
+        "baseline_certified": fraction(plain),
         "baseline_fallbacks": fallbacks[id(plain)],
+        "solver_median_ms": percentiles(solver_ms, 50)[0],
+        "iterations_mean": float(np.mean(iterations)) if iterations else None,
+        "default_solver": default_solver,
         "seed": seed,
         "robot": robot.name,
-        # Memory: the process's peak resident set, and how much it grew over the timed and compared
-        # steps (a leak per step would show here).
+        # Memory: the process's peak resident set, and how much it grew over the timed steps (a leak per
+        # step would show here).
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         "rss_growth_mb": rss_growth,
     }
@@ -138,13 +168,18 @@ def run_bench(steps: int, as_json: bool, seed: int) -> dict[str, Any]:
 
     table = Table(title=f"RHC step time over {steps} random admissible states (seed {seed}, {result['robot']})")
     table.add_column("path")
-    for column in ("median ms", "p99 ms", "max ms", "fallbacks"):
+    for column in ("median ms", "p99 ms", "max ms", "certified", "fallbacks"):
         table.add_column(column, justify="right")
+
+    def share(value: float | None) -> str:
+        return "-" if value is None else f"{100 * value:.1f} %"
+
     table.add_row(
         f"{result['solver']} (default)",
         f"{result['median_ms']:.3f}",
         f"{result['p99_ms']:.3f}",
         f"{result['max_ms']:.3f}",
+        share(result["certified"]),
         str(result["fallbacks"]),
     )
     table.add_row(
@@ -152,6 +187,7 @@ def run_bench(steps: int, as_json: bool, seed: int) -> dict[str, Any]:
         f"{result['baseline_median_ms']:.3f}",
         f"{result['baseline_p99_ms']:.3f}",
         f"{result['baseline_max_ms']:.3f}",
+        share(result["baseline_certified"]),
         str(result["baseline_fallbacks"]),
     )
     console = Console()
@@ -159,14 +195,15 @@ def run_bench(steps: int, as_json: bool, seed: int) -> dict[str, Any]:
     console.print(
         f"speedup (median) {result['speedup']:.2f}x · "
         f"p99 ratio {result['baseline_p99_ms'] / result['p99_ms']:.2f}x · "
-        f"max |gain difference| {result['max_abs_gain_difference']:.1e}"
+        "max relative gamma error against Clarabel at 1e-10 "
+        + ("-" if result["gamma_rel_err_max"] is None else f"{result['gamma_rel_err_max']:.1e}")
     )
     console.print(
         f"memory: peak RSS {result['peak_rss_mb']:.1f} MiB, growth over the steps {result['rss_growth_mb']:+.2f} MiB"
     )
-    if result["clarabel_median_ms"] is not None:
+    if result["solver_median_ms"] is not None:
         console.print(
-            f"of the default step: Clarabel set-up + solve median {result['clarabel_median_ms']:.3f} ms "
-            f"({result['clarabel_iterations_mean']:.1f} iterations on average)"
+            f"of the default step: the solver alone median {result['solver_median_ms']:.3f} ms "
+            f"({result['iterations_mean']:.1f} iterations on average)"
         )
     return result

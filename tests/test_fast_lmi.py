@@ -1,4 +1,5 @@
-"""The fast online step (fast_lmi.py) against the plain cvxpy path: the same problem, the same solution."""
+"""The Clarabel path (fast_lmi.py) against the plain cvxpy path: the same scaled problem, the same
+Clarabel call, so the same solution; the solver registry; the bench's report."""
 
 import math
 
@@ -8,16 +9,19 @@ import pytest
 import scipy.sparse as sp
 
 from khepera_rhc.bench import admissible_states, measure
+from khepera_rhc.controllers import lmi23
 from khepera_rhc.controllers.base import unicycle_matrix
 from khepera_rhc.controllers.fast_lmi import FastOnlineProblem
+from khepera_rhc.controllers.ipm import IpmOnlineProblem
+from khepera_rhc.controllers.lmi_cvxpy import PlainOnlineProblem
 from khepera_rhc.controllers.rhc import (
-    OnlineProblem,
     RecedingHorizonController,
     RHCParams,
     input_constraint_rows,
     linearizing_matrix,
     make_online,
     solve_offline,
+    weights,
 )
 from khepera_rhc.errors import UsageError
 from khepera_rhc.params import PRESETS
@@ -25,9 +29,9 @@ from khepera_rhc.params import PRESETS
 pytestmark = pytest.mark.filterwarnings("ignore:Solution may be inaccurate")  # the plain path, near 0
 
 # Both paths hand Clarabel the same cone program with the same settings, so they agree to rounding
-# (1e-15 measured). A looser match would not mean "the same solution": (23) minimizes gamma alone, its
-# optimal (Q, Y) are not unique, and a differently posed but equivalent program (chordal decomposition
-# off, other tolerances) moves the gain by up to 4e-2 while gamma agrees to 1e-6.
+# (1e-15 measured). This is a test of the data map, not of the solution: (23) minimizes gamma alone, its
+# optimal (Q, Y) are not unique, and different solvers are compared by gamma and certified feasibility
+# (tests/test_solvers.py).
 GAIN_TOL = 1e-9
 
 
@@ -36,7 +40,12 @@ def setup(request):
     robot = PRESETS[request.param]
     params = RHCParams()
     offline = solve_offline(robot, params, np.array([-0.6, 0.0]))  # the eight's start
-    return robot, params, offline, FastOnlineProblem(robot, params, offline), OnlineProblem(robot, params, offline)
+    problem_weights = weights(robot, params)
+    return robot, params, offline, FastOnlineProblem(problem_weights), PlainOnlineProblem(problem_weights)
+
+
+def instance(robot, params, offline, theta, xi):
+    return lmi23.scaled_instance(xi, input_constraint_rows(robot, theta, params.b), offline.Q)
 
 
 def e0_point(offline, angle, fraction):
@@ -50,7 +59,7 @@ def cases(offline, n=50, seed=0):
     rng = np.random.default_rng(seed)
     fractions = list(np.sqrt(rng.uniform(0, 1, n - 16)))
     fractions += [1 - 10.0**-e for e in (2, 3, 4, 6, 8, 10)] + [1.0]  # towards and on the boundary of E0
-    fractions += [10.0**-e for e in (1, 2, 3, 4, 5, 6, 8, 10)] + [0.0]  # towards and at xi = 0
+    fractions += [10.0**-e for e in (1, 2, 3, 4, 5, 6, 8, 10)] + [1e-3]  # towards xi = 0
     for fraction in fractions:
         yield float(rng.uniform(-math.pi, math.pi)), e0_point(offline, rng.uniform(0, 2 * math.pi), fraction)
 
@@ -60,10 +69,10 @@ def test_conic_data_is_what_cvxpy_hands_to_clarabel(setup):
     rng = np.random.default_rng(1)
     for _ in range(5):
         theta, xi = rng.uniform(-math.pi, math.pi), rng.normal(size=2) * 0.3
-        rows = input_constraint_rows(robot, theta, params.b)
-        a, b = fast.data(xi, rows)
-        plain.xi.value, plain.rows.value = xi.reshape(2, 1), rows
-        data, _, _ = plain.problem.get_problem_data(cp.CLARABEL)
+        scaled = instance(robot, params, offline, theta, xi)
+        a, b = fast.data(scaled)
+        plain.model.set(scaled)
+        data, _, _ = plain.model.problem.get_problem_data(cp.CLARABEL)
         mapped = sp.csc_matrix((a, fast._indices, fast._indptr), shape=fast._shape).toarray()
         assert np.allclose(mapped, sp.csc_matrix(data["A"]).toarray(), rtol=0, atol=1e-12)
         assert np.allclose(b, data["b"], rtol=0, atol=1e-12)
@@ -74,53 +83,62 @@ def test_fast_equals_plain_over_random_states(setup):
     robot, params, offline, fast, plain = setup
     solved = 0
     for theta, xi in cases(offline):
-        rows = input_constraint_rows(robot, theta, params.b)
-        fast_gain, plain_gain = fast.solve(xi, rows), plain.solve(xi, rows)
-        assert (fast_gain is None) == (plain_gain is None), (theta, xi, fast.last_status, plain.problem.status)
-        if fast_gain is None:
+        if not np.hypot(*xi) > 0 or xi @ np.linalg.solve(offline.Q, xi) >= 1:
+            continue
+        scaled = instance(robot, params, offline, theta, xi)
+        start = lmi23.strictly_feasible_point(scaled, weights(robot, params))
+        fast_found, plain_found = fast.solve(scaled, start), plain.solve(scaled, start)
+        assert (fast_found is None) == (plain_found is None), (theta, xi, fast.last_status, plain.last_status)
+        if fast_found is None:
             continue
         solved += 1
-        np.testing.assert_allclose(fast_gain, plain_gain, rtol=0, atol=GAIN_TOL)
-        assert fast.last_gamma() == pytest.approx(float(plain.gamma.value), rel=1e-9)
-    assert solved >= 40  # the sweep is not vacuous: all but the degenerate neighbourhood of 0 solve
+        np.testing.assert_allclose(fast_found.gain, plain_found.gain, rtol=0, atol=GAIN_TOL)
+        assert fast_found.gamma == pytest.approx(plain_found.gamma, rel=1e-9)
+    assert solved >= 40  # the sweep is not vacuous: scaled, every state inside E0 solves
 
 
 def test_wheel_speeds_respect_the_limit(setup):
-    """The default controller's command, online gain or (when the solver is not sure: AlmostSolved near
-    the boundary of E0 or near 0) the offline fallback, stays inside the wheel limit."""
+    """The default controller's command, certified online gain or offline fallback, stays inside the
+    wheel limit, to rounding."""
     robot, params, offline, _, _ = setup
     controller = RecedingHorizonController(robot, params)
     controller.offline = offline
-    controller._problem = controller._make_online_problem(offline)
-    assert isinstance(controller._problem, FastOnlineProblem)
-    statuses = []
+    controller._problem = controller._make_online_problem()
+    assert isinstance(controller._problem, IpmOnlineProblem)
+    solved = 0
     for theta, xi in cases(offline, seed=2):
         gain, status = controller.gain(theta, xi)
-        statuses.append(status)
         v, omega = linearizing_matrix(theta, params.b) @ (-gain @ xi)
         wheels = np.linalg.solve(unicycle_matrix(robot), [v, omega])
-        assert np.max(np.abs(wheels)) <= robot.max_wheel_rad_s * (1 + 1e-4), (theta, xi, status)
-    assert statuses.count("ok") >= 40
+        assert np.max(np.abs(wheels)) <= robot.max_wheel_rad_s * (1 + 1e-9), (theta, xi, status)
+        # Within 1e-4 of the boundary of E0, (23) is nearly infeasible (Q0 >= Q >= xi xi' leaves Q ~ Q0)
+        # and the solver may not converge; the offline gain is then (nearly) the only feasible one.
+        if 1 - xi @ np.linalg.solve(offline.Q, xi) >= 1e-4:
+            assert status == "ok", (theta, xi)
+            solved += 1
+    assert solved >= 45
 
 
 def test_outside_e0_is_infeasible_on_both_paths(setup):
     robot, params, offline, fast, plain = setup
     for theta, fraction in [(0.3, 1.5), (-2.0, 3.0), (2.9, 1.05)]:
         xi = e0_point(offline, theta, fraction)
-        rows = input_constraint_rows(robot, theta, params.b)
-        assert fast.solve(xi, rows) is None
-        assert plain.solve(xi, rows) is None
+        scaled = instance(robot, params, offline, theta, xi)
+        start = lmi23.Solution(offline.Q, offline.Y, offline.gamma)
+        assert fast.solve(scaled, start) is None
+        assert plain.solve(scaled, start) is None
         assert fast.last_status != "Solved"
 
 
 def test_non_finite_input_returns_none(setup):
-    robot, params, _, fast, _ = setup
-    assert fast.solve(np.array([np.nan, 0.0]), input_constraint_rows(robot, 0.0, params.b)) is None
+    robot, params, offline, fast, _ = setup
+    scaled = lmi23.Instance(1.0, np.array([np.nan, 0.0]), input_constraint_rows(robot, 0.0, params.b), offline.Q)
+    assert fast.solve(scaled, None) is None
 
 
-def test_fast_is_the_default_and_cvxpy_stays_selectable():
+def test_ipm_is_the_default_and_the_others_stay_selectable():
     robot = PRESETS["khepera4"]
-    assert RHCParams().solver == "fast"
+    assert RHCParams().solver == "ipm"
     window_pose = np.array([0.6, 0.0, math.pi])
     from khepera_rhc.reference import ReferenceSource
     from khepera_rhc.trajectories import EIGHT
@@ -128,12 +146,23 @@ def test_fast_is_the_default_and_cvxpy_stays_selectable():
     window = ReferenceSource(EIGHT, robot.sample_time).window(0)
     default = make_online(robot, {})
     default.start(window_pose, window)
-    assert isinstance(default._problem, FastOnlineProblem)
-    plain = RecedingHorizonController(robot, RHCParams(solver="cvxpy"))
-    plain.start(window_pose, window)
-    assert isinstance(plain._problem, OnlineProblem)
-    a, b = default.step(window_pose, window), plain.step(window_pose, window)
-    np.testing.assert_allclose(a.wheels, b.wheels, rtol=0, atol=1e-9)
+    assert isinstance(default._problem, IpmOnlineProblem)
+    pose = window_pose + [0.2, -0.1, 0.3]
+    commands = {"ipm": default.step(pose, window)}
+    for name, kind in (("clarabel", FastOnlineProblem), ("cvxpy", PlainOnlineProblem)):
+        other = RecedingHorizonController(robot, RHCParams(solver=name))
+        other.start(window_pose, window)
+        assert isinstance(other._problem, kind)
+        commands[name] = other.step(pose, window)
+    assert all(command.status == "ok" for command in commands.values())
+    # The optimum is a face: the commands differ, but each is certified and within the limit.
+    for command in commands.values():
+        assert np.max(np.abs(command.wheels)) <= robot.max_wheel_rad_s * (1 + 1e-9)
+
+
+def test_unknown_solver_is_refused():
+    with pytest.raises(UsageError, match="solver must be one of ipm, clarabel, cvxpy"):
+        make_online(PRESETS["khepera4"], {"solver": "fast"})
 
 
 def test_admissible_states_lie_in_e0(setup):
@@ -145,10 +174,12 @@ def test_admissible_states_lie_in_e0(setup):
 
 
 def test_bench_reports_both_paths():
-    result = measure(3, seed=0)
+    result = measure(4, seed=0)
     for key in ("median_ms", "p99_ms", "max_ms", "baseline_median_ms", "baseline_p99_ms", "speedup"):
         assert result[key] > 0
-    assert result["steps"] == 3 and result["max_abs_gain_difference"] <= GAIN_TOL
+    assert result["steps"] == 4 and result["solver"] == "ipm"
+    assert result["certified"] == 1.0 and result["fallbacks"] == 0
+    assert result["gamma_compared"] == 4 and 0 <= result["gamma_rel_err_max"] <= 1e-6
 
 
 def test_bench_rejects_no_steps():

@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 
 from khepera_rhc.controllers.base import unicycle_matrix
 from khepera_rhc.controllers.rhc import (
-    DEGENERATE_ERROR,
+    SOLVERS,
     RecedingHorizonController,
     RHCParams,
     input_ball_radius,
@@ -40,10 +40,10 @@ def point_in_e0(direction_angle, radius_fraction):
     return root @ (radius_fraction * np.array([math.cos(direction_angle), math.sin(direction_angle)]))
 
 
-def online_controller(solver):
+def online_controller(solver="ipm"):
     controller = RecedingHorizonController(ROBOT, RHCParams(solver=solver))
     controller.offline = OFFLINE
-    controller._problem = controller._make_online_problem(OFFLINE)
+    controller._problem = controller._make_online_problem()
     return controller
 
 
@@ -82,22 +82,65 @@ def test_offline_fallback_satisfies_the_online_constraints(theta, angle, fractio
     assert np.max(np.diag(spread)) <= 1 + TOL
 
 
+DEFAULT = online_controller()
+
+
 @settings(max_examples=40, deadline=None)
-@given(theta=st.floats(-math.pi, math.pi), angle=st.floats(0, 2 * math.pi), fraction=st.floats(0, 0.999))
-def test_online_problem_feasible_inside_e0_and_respects_the_wheel_limit(theta, angle, fraction):
-    """Proposition 2: for any orientation and error inside E0 the online problem is feasible."""
-    controller = online_controller("cvxpy")
-    xi = point_in_e0(angle, fraction)
-    if np.hypot(*xi) < 2 * DEGENERATE_ERROR:
-        xi = xi + 2 * DEGENERATE_ERROR  # the degenerate neighbourhood of 0 is covered below
-    gain, status = controller.gain(theta, xi)
-    assert status == "ok"
+@given(theta=st.floats(-math.pi, math.pi), angle=st.floats(0, 2 * math.pi), log_fraction=st.floats(-6, -0.0005))
+def test_online_problem_feasible_inside_e0_and_respects_the_wheel_limit(theta, angle, log_fraction):
+    """Proposition 2: for any orientation and error inside E0 the online problem is feasible; the
+    default path solves it, down to errors of a micrometre (no degenerate band), and the certified
+    gain keeps the wheels inside the limit (to rounding, not to a solver tolerance)."""
+    xi = point_in_e0(angle, 10.0**log_fraction)
+    gain, status = DEFAULT.gain(theta, xi)
+    assert status == "ok" and DEFAULT.last_solution is not None
     wheels = wheels_for(gain, theta, xi)
-    assert np.max(np.abs(wheels)) <= ROBOT.max_wheel_rad_s * (1 + 1e-4)
+    assert np.max(np.abs(wheels)) <= ROBOT.max_wheel_rad_s * (1 + 1e-9)
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_tiny_errors_are_solved_on_every_path(solver):
+    """The |xi|-scaled problem has the same data at 1 m and at 0.1 mm: no offline gain near xi = 0."""
+    controller = online_controller(solver)
+    for size in (1e-2, 1e-3, 1e-4):
+        for theta in (0.0, 1.0, -2.5):
+            gain, status = controller.gain(theta, np.array([size, -0.5 * size]))
+            assert status == "ok" and controller.last_solution is not None, (solver, size, theta)
+            assert not np.allclose(gain, OFFLINE.gain)
+
+
+def test_the_step_exposes_its_ellipsoid():
+    """Command.ellipsoid_q is Q_k of the applied step: it contains xi and lies inside E0 (Q_k <= Q0);
+    the offline Q0 when the offline gain is applied."""
+    window = ReferenceSource(EIGHT, ROBOT.sample_time).window(0)
+    xi = point_in_e0(2.0, 0.3)
+    command = DEFAULT.step(np.array([*(window.current - xi), 0.5]), window)
+    assert command.status == "ok" and command.ellipsoid_q is not None
+    q = command.ellipsoid_q
+    assert xi @ np.linalg.solve(q, xi) <= 1 + 1e-9
+    assert np.min(np.linalg.eigvalsh(OFFLINE.Q - q)) >= -1e-9 * np.max(np.abs(OFFLINE.Q))
+    far = point_in_e0(0.7, 1.0) * 3
+    command = DEFAULT.step(np.array([*(window.current - far), 0.4]), window)
+    assert command.status == "fallback"
+    np.testing.assert_array_equal(command.ellipsoid_q, OFFLINE.Q)
+
+
+def test_without_numba_the_default_is_clarabel(monkeypatch, caplog):
+    from khepera_rhc.controllers import rhc
+
+    monkeypatch.setattr(rhc, "numba_available", lambda: False)
+    controller = RecedingHorizonController(ROBOT, RHCParams())
+    window = ReferenceSource(EIGHT, ROBOT.sample_time).window(0)
+    with caplog.at_level("WARNING"):
+        controller.start(np.array(EIGHT.start_pose, dtype=float), window)
+    assert controller.solver == "clarabel"
+    assert any("numba is not installed" in record.getMessage() for record in caplog.records)
+    command = controller.step(np.array([*(window.current - [0.05, 0.02]), 0.3]), window)
+    assert command.status == "ok" and controller.last_solution is not None
 
 
 def test_zero_error_commands_nothing():
-    controller = online_controller("cvxpy")
+    controller = online_controller()
     window = ReferenceSource(EIGHT, ROBOT.sample_time).window(0)
     command = controller.step(np.array([*window.current, 1.0]), window)
     assert command.status == "ok" and np.all(command.wheels == 0)
@@ -105,15 +148,16 @@ def test_zero_error_commands_nothing():
 
 def test_online_law_is_less_conservative_than_offline():
     """Near the reference the online gain is larger: it uses the rhombus, not the inscribed ball."""
-    controller = online_controller("cvxpy")
+    controller = online_controller()
     xi = np.array([0.02, -0.01])
     gain, status = controller.gain(0.3, xi)
     assert status == "ok"
     assert np.linalg.norm(gain @ xi) > 2 * np.linalg.norm(OFFLINE.gain @ xi)
 
 
-def test_error_outside_e0_falls_back_and_stays_within_the_limit():
-    controller = online_controller("cvxpy")
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_error_outside_e0_falls_back_and_stays_within_the_limit(solver):
+    controller = online_controller(solver)
     far = point_in_e0(0.7, 1.0) * 3
     window = ReferenceSource(EIGHT, ROBOT.sample_time).window(0)
     pose = np.array([*(window.current - far), 0.4])

@@ -1,11 +1,11 @@
-"""Start-up (issue 5): --help, report and ping never import cvxpy (nor Clarabel, SciPy)."""
+"""Start-up (issues 5 and 13): --help, report and ping never import cvxpy (nor Clarabel, SciPy) nor numba."""
 
 import subprocess
 import sys
 
 import pytest
 
-HEAVY = ("cvxpy", "clarabel", "scipy")
+HEAVY = ("cvxpy", "clarabel", "scipy", "numba", "llvmlite")
 
 
 def heavy_imports(*args):
@@ -55,4 +55,4 @@ def test_report_does_not_import_the_solvers(run_log):
 
 def test_the_check_sees_cvxpy_where_it_is_used():
     code, heavy = heavy_imports("bench", "--steps", "1", "--json")
-    assert code == 0 and "cvxpy" in heavy
+    assert code == 0 and "cvxpy" in heavy and "numba" in heavy

@@ -45,7 +45,8 @@ def make_controller(name: str, robot: RobotParams, overrides: Mapping[str, Any] 
         if exc.name == module_name:
             raise UsageError(f"controller {name!r} is not implemented yet") from None
         raise
-    return getattr(module, factory)(robot, dict(overrides or {}))
+    controller: Controller = getattr(module, factory)(robot, dict(overrides or {}))
+    return controller
 
 
 __all__ = ["Command", "Controller", "make_controller", "available", "REGISTRY", "DESCRIPTIONS"]

@@ -72,7 +72,8 @@ def saturated_command(robot: RobotParams, v: float, omega: float, status: str = 
 def clip_wheels(robot: RobotParams, wheels: Array) -> Array:
     """Clip each wheel to +-W on its own (changes the direction of motion, unlike saturate_unicycle)."""
     w_max = robot.max_wheel_rad_s
-    return np.clip(wheels, -w_max, w_max)
+    clipped: Array = np.clip(wheels, -w_max, w_max)
+    return clipped
 
 
 def wrap_angle(angle: float) -> float:

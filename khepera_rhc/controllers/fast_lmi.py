@@ -133,7 +133,8 @@ class FastOnlineProblem:
         self._Jq, self._Jy, self._Jg = self._solution_map(A0.shape[1])
 
         # 4. The fixed parts of each step's Clarabel call; A's values are overwritten in place.
-        self._cones = dims_to_solver_cones(dims)
+        to_cones: Any = dims_to_solver_cones  # untyped in cvxpy
+        self._cones = to_cones(dims)
         self._settings = clarabel_settings(tolerance)
         n = A0.shape[1]
         self._P = sp.csc_matrix((n, n))

@@ -32,7 +32,16 @@ from typing import Any
 import numba
 import numpy as np
 
-from khepera_rhc.controllers.lmi23 import Instance, Solution, Weights, strictly_feasible_point
+from khepera_rhc.controllers.lmi23 import (
+    Instance,
+    Solution,
+    Weights,
+    cache_is_warm,
+    compiled_functions,
+    pack,
+    strictly_feasible_point,
+    unpack,
+)
 
 log = logging.getLogger(__name__)
 
@@ -507,7 +516,11 @@ def fixed_data(weights: Weights) -> np.ndarray:
     """F[j, 0] = constant term, F[j, 1 + i] = coefficient of x_i, with every part that does not change
     from step to step; `_fill` writes the rest."""
     F = np.zeros((N_BLOCK, 1 + N_VAR, 8, 8))
-    unit_q = [np.array([[1.0, 0.0], [0.0, 0.0]]), np.array([[0.0, 1.0], [1.0, 0.0]]), np.array([[0.0, 0.0], [0.0, 1.0]])]
+    unit_q = [
+        np.array([[1.0, 0.0], [0.0, 0.0]]),
+        np.array([[0.0, 1.0], [1.0, 0.0]]),
+        np.array([[0.0, 0.0], [0.0, 1.0]]),
+    ]
     unit_y = [np.eye(2)[:, [a]] @ np.eye(2)[[b], :] for a in range(2) for b in range(2)]
     F[0, 0, 0, 0] = 1.0
     F[2, 0, 2, 2] = 1.0
@@ -535,15 +548,6 @@ def fixed_data(weights: Weights) -> np.ndarray:
     return F
 
 
-def pack(solution: Solution) -> np.ndarray:
-    Q, Y = solution.Q, solution.Y
-    return np.array([Q[0, 0], 0.5 * (Q[0, 1] + Q[1, 0]), Q[1, 1], Y[0, 0], Y[0, 1], Y[1, 0], Y[1, 1], solution.gamma])
-
-
-def unpack(x: np.ndarray) -> Solution:
-    return Solution(np.array([[x[0], x[1]], [x[1], x[2]]]), np.array([[x[3], x[4]], [x[5], x[6]]]), float(x[7]))
-
-
 class IpmOnlineProblem:
     """Problem (23) by the structured interior-point method; `solve` returns the scaled solution or None."""
 
@@ -561,26 +565,17 @@ class IpmOnlineProblem:
         code = _kernel(self._F, x, MU0_FACTOR * start.gamma, MAX_ITERATIONS, TOLERANCE, self._result)
         self.last_solver_s = time.perf_counter() - tick
         self.last_iterations = int(self._result[0])
-        self.last_status = {CONVERGED: "Solved", NOT_POSITIVE: "NumericalError", NO_CONVERGENCE: "MaxIterations"}[
-            code
-        ]
+        self.last_status = {CONVERGED: "Solved", NOT_POSITIVE: "NumericalError", NO_CONVERGENCE: "MaxIterations"}[code]
         if code != CONVERGED:
             return None
         return unpack(x)
 
 
-def cache_is_warm() -> bool:
-    """Whether numba's on-disk cache holds the kernel compiled from this source (numba's own index)."""
-    try:
-        return bool(_kernel._cache._cache_file._load_index())
-    except Exception:  # numba internals moved: report cold, which costs only the message
-        return False
-
-
 def warm_up(weights: Weights) -> None:
     """Load the compiled kernels, or compile them (a one-line message first): the offline stage's job, so
     that the first step in the loop costs what every other does."""
-    if not cache_is_warm():
+    kernels = (_cholesky, _lower_inverse, _min_eigenvalue, _max_step, _fill, _solve_newton, _breakdown, _kernel)
+    if not cache_is_warm(*kernels, *compiled_functions()):
         log.warning("rhc: compiling the ipm solver for this machine (once; cached for later runs)")
     problem = IpmOnlineProblem(weights)
     instance = Instance(1.0, np.array([1.0, 0.0]), np.array([[1.0, 1.0], [1.0, -1.0]]), 4.0 * np.eye(2))

@@ -30,6 +30,7 @@ from typing import Any
 
 import cvxpy as cp
 import numpy as np
+from cvxpy.atoms.sum_squares import sum_squares
 
 from khepera_rhc.controllers.base import Command, saturated_command, unicycle_matrix, wrap_angle
 from khepera_rhc.controllers.tracking import MpcWeights, prediction_matrices, require_horizon
@@ -66,7 +67,7 @@ class KuhneMpc:
         self._free = cp.Parameter(3 * n)  # Qx^1/2 F x~(k)
         self._feedforward = cp.Parameter(2 * n)  # [u_r(k); ...]
         wheels = to_wheels @ (self._feedforward + self._deviation)
-        cost = cp.sum_squares(self._gain @ self._deviation + self._free) + cp.sum_squares(input_root @ self._deviation)
+        cost = sum_squares(self._gain @ self._deviation + self._free) + sum_squares(input_root @ self._deviation)
         limit = robot.max_wheel_rad_s
         self._problem = cp.Problem(cp.Minimize(cost), [wheels <= limit, wheels >= -limit])
         assert self._problem.is_dpp()
@@ -94,7 +95,8 @@ class KuhneMpc:
         self._free.value = self._state_root @ (f @ error)
         self._feedforward.value = np.column_stack([speed, reference.turn_rate[:n]]).ravel()
         try:
-            self._problem.solve(solver=SOLVER, **SOLVER_OPTIONS)
+            problem: Any = self._problem  # cvxpy's solve is untyped
+            problem.solve(solver=SOLVER, **SOLVER_OPTIONS)
         except cp.SolverError:
             return None
         if self._problem.status not in SOLVED or self._deviation.value is None:

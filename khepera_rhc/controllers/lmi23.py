@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -42,6 +43,19 @@ class Weights:
     sample_time: float
     sqrt_qx: Array
     sqrt_qu: Array
+    qx: Array
+    qu: Array
+
+    @classmethod
+    def of(cls, sample_time: float, qx: Array, qu: Array) -> Weights:
+        """From the weights Qx, Qu themselves (symmetric positive definite)."""
+        sqrt_qx, sqrt_qu = _sqrtm(qx), _sqrtm(qu)
+        return cls(sample_time, sqrt_qx, sqrt_qu, sqrt_qx @ sqrt_qx, sqrt_qu @ sqrt_qu)
+
+
+def _sqrtm(matrix: Any) -> Array:
+    values, vectors = np.linalg.eigh(np.array(matrix, dtype=float))
+    return np.asarray(vectors @ np.diag(np.sqrt(values)) @ vectors.T, dtype=np.float64)
 
 
 @dataclass(frozen=True)
@@ -70,7 +84,7 @@ class Solution:
 
     @property
     def gain(self) -> Array:
-        return np.linalg.solve(self.Q.T, self.Y.T).T
+        return np.asarray(np.linalg.solve(self.Q.T, self.Y.T).T, dtype=np.float64)
 
     def toward(self, other: Solution, fraction: float) -> Solution:
         """(1 - fraction) self + fraction other."""
@@ -129,12 +143,188 @@ def lmi_blocks(instance: Instance, weights: Weights, solution: Solution) -> list
     return blocks
 
 
-def _largest_eigenvalue_of_product(A: Array, B: Array) -> float:
-    """lambda_max(A B) for symmetric positive definite 2x2 A, B (real eigenvalues), in closed form."""
-    p = A @ B
-    half_trace = 0.5 * float(p[0, 0] + p[1, 1])
-    det = float(p[0, 0] * p[1, 1] - p[0, 1] * p[1, 0])
-    return half_trace + math.sqrt(max(half_trace * half_trace - det, 0.0))
+def _compile(function: Any) -> Any:
+    """numba-compiled (cached on disk) when numba is installed, plain Python otherwise: one source."""
+    try:
+        import numba
+    except ImportError:
+        return function
+    return numba.njit(cache=True, nogil=True)(function)
+
+
+def cache_is_warm(*functions: Any) -> bool:
+    """Whether numba's on-disk cache holds these compiled functions for their current source (numba's own
+    index); plain Python functions count as warm."""
+    for function in functions:
+        cache = getattr(function, "_cache", None)
+        if cache is None:
+            continue
+        try:
+            if not cache._cache_file._load_index():
+                return False
+        except Exception:  # numba internals moved: report cold, which costs only a message
+            return False
+    return True
+
+
+def compiled_functions() -> tuple[Any, ...]:
+    return (_interior_point, _positive_with_margin, _blocks_pass, _certify)
+
+
+def pack(solution: Solution) -> Array:
+    """x = (q11, q12, q22, y11, y12, y21, y22, gamma), the variables of (23)."""
+    Q, Y = solution.Q, solution.Y
+    return np.array([Q[0, 0], 0.5 * (Q[0, 1] + Q[1, 0]), Q[1, 1], Y[0, 0], Y[0, 1], Y[1, 0], Y[1, 1], solution.gamma])
+
+
+def unpack(x: Array) -> Solution:
+    return Solution(np.array([[x[0], x[1]], [x[1], x[2]]]), np.array([[x[3], x[4]], [x[5], x[6]]]), float(x[7]))
+
+
+@_compile
+def _interior_point(xi: Any, rows: Any, q0: Any, ts: float, qx: Any, qu: Any, x: Any) -> bool:
+    """strictly_feasible_point on arrays: x as in `pack`; False when xi is not strictly inside E0."""
+    det = q0[0, 0] * q0[1, 1] - q0[0, 1] * q0[1, 0]
+    if not det > 0.0:
+        return False
+    level = (q0[1, 1] * xi[0] * xi[0] - (q0[0, 1] + q0[1, 0]) * xi[0] * xi[1] + q0[0, 0] * xi[1] * xi[1]) / det
+    if not level < 1.0:
+        return False
+    t = min(2.0 * level, 0.5 * (1.0 + level))
+    q11 = t * q0[0, 0]
+    q12 = t * 0.5 * (q0[0, 1] + q0[1, 0])
+    q22 = t * q0[1, 1]
+    spread = 0.0
+    for r in range(2):
+        h1 = rows[r, 0]
+        h2 = rows[r, 1]
+        spread = max(spread, h1 * h1 * q11 + 2.0 * h1 * h2 * q12 + h2 * h2 * q22)
+    k_limit = 0.9 / math.sqrt(spread) if spread > 0.0 else math.inf
+    best_gamma = math.inf
+    best_k = 0.0
+    for fraction in (0.25, 0.5, 0.75, 1.0, 1.25):
+        k = min(fraction / ts, k_limit)
+        contraction = 1.0 - (1.0 - k * ts) ** 2
+        # lambda_max(Q (Qx + k^2 Qu)): real eigenvalues (a product of positive definite matrices)
+        g11 = qx[0, 0] + k * k * qu[0, 0]
+        g12 = qx[0, 1] + k * k * qu[0, 1]
+        g21 = qx[1, 0] + k * k * qu[1, 0]
+        g22 = qx[1, 1] + k * k * qu[1, 1]
+        p11 = q11 * g11 + q12 * g21
+        p12 = q11 * g12 + q12 * g22
+        p21 = q12 * g11 + q22 * g21
+        p22 = q12 * g12 + q22 * g22
+        half_trace = 0.5 * (p11 + p22)
+        largest = half_trace + math.sqrt(max(half_trace * half_trace - (p11 * p22 - p12 * p21), 0.0))
+        gamma = largest / contraction
+        if gamma < best_gamma:
+            best_gamma = gamma
+            best_k = k
+    x[0] = q11
+    x[1] = q12
+    x[2] = q22
+    x[3] = -best_k * q11
+    x[4] = -best_k * q12
+    x[5] = -best_k * q12
+    x[6] = -best_k * q22
+    x[7] = 1.5 * best_gamma
+    return True
+
+
+@_compile
+def _positive_with_margin(B: Any, m: int, margin: float, L: Any) -> bool:
+    """Cholesky of B[:m, :m] - margin max|diag B| I; False if it fails or B is not finite."""
+    size = 0.0
+    for i in range(m):
+        size = max(size, abs(B[i, i]))
+    if not math.isfinite(size):
+        return False
+    shift = margin * size
+    for j in range(m):
+        s = B[j, j] - shift
+        for k in range(j):
+            s -= L[j, k] * L[j, k]
+        if not s > 0.0:
+            return False
+        d = math.sqrt(s)
+        L[j, j] = d
+        for i in range(j + 1, m):
+            t = B[i, j]
+            for k in range(j):
+                t -= L[i, k] * L[j, k]
+            if not math.isfinite(t):
+                return False
+            L[i, j] = t / d
+    return True
+
+
+@_compile
+def _blocks_pass(xi: Any, rows: Any, q0: Any, ts: float, sx: Any, su: Any, x: Any, B: Any, L: Any) -> bool:
+    """(23a), (23c), (23d) for both rows and (23e) at x, each written out from the paper and tested."""
+    q11, q12, q22 = x[0], x[1], x[2]
+    Q = ((q11, q12), (q12, q22))
+    Y = ((x[3], x[4]), (x[5], x[6]))
+    gamma = x[7]
+    # (23a): [[1, xi'], [xi, Q]]
+    B[0, 0] = 1.0
+    for a in range(2):
+        B[0, 1 + a] = xi[a]
+        B[1 + a, 0] = xi[a]
+        for b in range(2):
+            B[1 + a, 1 + b] = Q[a][b]
+    if not _positive_with_margin(B, 3, CERTIFICATE_MARGIN, L):
+        return False
+    # (23c): [[Q, (Q + Ts Y)', (Sx Q)', (Su Y)'], [Q + Ts Y, Q, 0, 0], [Sx Q, 0, g I, 0], [Su Y, 0, 0, g I]]
+    for a in range(8):
+        for b in range(8):
+            B[a, b] = 0.0
+    for a in range(2):
+        for b in range(2):
+            closed = Q[a][b] + ts * Y[a][b]
+            state = sx[a, 0] * Q[0][b] + sx[a, 1] * Q[1][b]
+            control = su[a, 0] * Y[0][b] + su[a, 1] * Y[1][b]
+            B[a, b] = Q[a][b]
+            B[2 + a, 2 + b] = Q[a][b]
+            B[2 + a, b] = closed
+            B[b, 2 + a] = closed
+            B[4 + a, b] = state
+            B[b, 4 + a] = state
+            B[6 + a, b] = control
+            B[b, 6 + a] = control
+    for a in range(4, 8):
+        B[a, a] = gamma
+    if not _positive_with_margin(B, 8, CERTIFICATE_MARGIN, L):
+        return False
+    # (23d): [[Q, Y' h'], [h Y, 1]] for each row h
+    for r in range(2):
+        for a in range(2):
+            hy = rows[r, 0] * Y[0][a] + rows[r, 1] * Y[1][a]
+            B[2, a] = hy
+            B[a, 2] = hy
+            for b in range(2):
+                B[a, b] = Q[a][b]
+        B[2, 2] = 1.0
+        if not _positive_with_margin(B, 3, CERTIFICATE_MARGIN, L):
+            return False
+    # (23e): Q0 - Q
+    for a in range(2):
+        for b in range(2):
+            B[a, b] = 0.5 * (q0[a, b] + q0[b, a]) - Q[a][b]
+    ok: bool = _positive_with_margin(B, 2, CERTIFICATE_MARGIN, L)
+    return ok
+
+
+@_compile
+def _certify(
+    xi: Any, rows: Any, q0: Any, ts: float, sx: Any, su: Any, x: Any, interior: Any, point: Any, B: Any, L: Any
+) -> bool:
+    """certify on arrays: the accepted point into `point`."""
+    for fraction in CERTIFICATE_SHRINKS:
+        for i in range(8):
+            point[i] = (1.0 - fraction) * x[i] + fraction * interior[i]
+        if _blocks_pass(xi, rows, q0, ts, sx, su, point, B, L):
+            return True
+    return False
 
 
 def strictly_feasible_point(instance: Instance, weights: Weights) -> Solution | None:
@@ -144,50 +334,46 @@ def strictly_feasible_point(instance: Instance, weights: Weights) -> Solution | 
     (23d) reads k^2 t h Q0 h' < 1. For such (Q, Y), (23c) holds exactly when gamma exceeds
     lambda_max(Q (Qx + k^2 Qu)) / (1 - (1 - k Ts)^2) (its Schur complement); k is the best of a few
     values that keep (23d) strict, gamma 1.5 times that bound."""
-    level = instance.e0_level
-    if not level < 1.0:
+    x = np.empty(8)
+    if not _interior_point(
+        instance.xi_unit, instance.rows, instance.q0, weights.sample_time, weights.qx, weights.qu, x
+    ):
         return None
-    t = min(2.0 * level, 0.5 * (1.0 + level))
-    Q = t * instance.q0
-    spread = max(float(h @ Q @ h) for h in instance.rows)
-    ts = weights.sample_time
-    k_limit = 0.9 / math.sqrt(spread) if spread > 0 else math.inf
-    qx = weights.sqrt_qx @ weights.sqrt_qx
-    qu = weights.sqrt_qu @ weights.sqrt_qu
-    best_gamma, best_k = math.inf, 0.0
-    for fraction in (0.25, 0.5, 0.75, 1.0, 1.25):
-        k = min(fraction / ts, k_limit)
-        contraction = 1.0 - (1.0 - k * ts) ** 2
-        gamma = _largest_eigenvalue_of_product(Q, qx + k * k * qu) / contraction
-        if gamma < best_gamma:
-            best_gamma, best_k = gamma, k
-    return Solution(Q, -best_k * Q, 1.5 * best_gamma)
+    return unpack(x)
 
 
-def _blocks_pass(blocks: list[Array]) -> bool:
-    """Every block positive definite with the relative margin, by one Cholesky of their block diagonal."""
-    total = sum(block.shape[0] for block in blocks)
-    diagonal = np.zeros((total, total))
-    at = 0
-    for block in blocks:
-        m = block.shape[0]
-        if not np.all(np.isfinite(block)):
-            return False
-        size = float(np.max(np.abs(np.diag(block))))
-        diagonal[at : at + m, at : at + m] = block - CERTIFICATE_MARGIN * size * np.eye(m)
-        at += m
-    try:
-        np.linalg.cholesky(diagonal)
-    except np.linalg.LinAlgError:
-        return False
-    return True
+def blocks_pass(instance: Instance, weights: Weights, solution: Solution) -> bool:
+    """Whether the five blocks of (23) at `solution` pass the Cholesky test with the margin, unshrunk."""
+    return bool(
+        _blocks_pass(
+            instance.xi_unit,
+            instance.rows,
+            instance.q0,
+            weights.sample_time,
+            weights.sqrt_qx,
+            weights.sqrt_qu,
+            pack(solution),
+            np.zeros((8, 8)),
+            np.zeros((8, 8)),
+        )
+    )
 
 
 def certify(instance: Instance, weights: Weights, candidate: Solution, interior: Solution) -> Solution | None:
     """The candidate, shrunk as little as the ladder allows toward `interior`, if it passes (23a), (23c),
     (23d) and (23e) with the margin; otherwise None (the controller then applies the offline gain)."""
-    for fraction in CERTIFICATE_SHRINKS:
-        point = candidate.toward(interior, fraction)
-        if _blocks_pass(lmi_blocks(instance, weights, point)):
-            return point
-    return None
+    point = np.empty(8)
+    accepted = _certify(
+        instance.xi_unit,
+        instance.rows,
+        instance.q0,
+        weights.sample_time,
+        weights.sqrt_qx,
+        weights.sqrt_qu,
+        pack(candidate),
+        pack(interior),
+        point,
+        np.zeros((8, 8)),
+        np.zeros((8, 8)),
+    )
+    return unpack(point) if accepted else None

@@ -8,15 +8,28 @@ from typing import Any
 
 import cvxpy as cp
 import numpy as np
+from cvxpy.atoms.affine.bmat import bmat as untyped_bmat
 
 from khepera_rhc.controllers.lmi23 import Array, Instance, Solution, Weights
 from khepera_rhc.errors import UsageError
+
+bmat: Any = untyped_bmat  # cvxpy's bmat is untyped
 
 # Clarabel's gap and feasibility tolerances on the online problem. Its defaults (1e-8) return points that
 # fail the certificate on about 8 % of random instances (up to about 1e-8 outside a block); at 1e-9 every
 # one of 300 passed (docs/performance.md).
 CLARABEL_TOLERANCE = 1e-9
-CLARABEL_OPTIONS = {"tol_gap_abs": CLARABEL_TOLERANCE, "tol_gap_rel": CLARABEL_TOLERANCE, "tol_feas": CLARABEL_TOLERANCE}
+CLARABEL_OPTIONS = {
+    "tol_gap_abs": CLARABEL_TOLERANCE,
+    "tol_gap_rel": CLARABEL_TOLERANCE,
+    "tol_feas": CLARABEL_TOLERANCE,
+}
+
+
+def solve(problem: cp.Problem, **options: Any) -> None:
+    """problem.solve with Clarabel (cvxpy's solve is untyped)."""
+    untyped: Any = problem
+    untyped.solve(solver=cp.CLARABEL, **options)
 
 
 def psd(block: Any) -> Any:
@@ -30,7 +43,7 @@ def invariance_lmi(Q: Any, Y: Any, gamma: Any, weights: Weights) -> Any:
     closed = Q + weights.sample_time * Y
     sqrt_qx, sqrt_qu = weights.sqrt_qx, weights.sqrt_qu
     return psd(
-        cp.bmat(
+        bmat(
             [
                 [Q, closed.T, (sqrt_qx @ Q).T, (sqrt_qu @ Y).T],
                 [closed, Q, z, z],
@@ -50,7 +63,7 @@ class OfflineSolution:
     @property
     def gain(self) -> Array:
         """K0 = Y0 Q0^-1: u = -K0 xi."""
-        return np.linalg.solve(self.Q.T, self.Y.T).T
+        return np.asarray(np.linalg.solve(self.Q.T, self.Y.T).T, dtype=np.float64)
 
 
 def solve_offline(weights: Weights, ball_radius: float, vision_radius: float, xi0: Array) -> OfflineSolution:
@@ -60,14 +73,14 @@ def solve_offline(weights: Weights, ball_radius: float, vision_radius: float, xi
     gamma = cp.Variable()
     xi = np.asarray(xi0, dtype=float).reshape(2, 1)
     constraints = [
-        psd(cp.bmat([[np.ones((1, 1)), xi.T], [xi, Q]])),
+        psd(bmat([[np.ones((1, 1)), xi.T], [xi, Q]])),
         invariance_lmi(Q, Y, gamma, weights),
-        psd(cp.bmat([[ball_radius**2 * np.eye(2), Y], [Y.T, Q]])),
+        psd(bmat([[ball_radius**2 * np.eye(2), Y], [Y.T, Q]])),
         Q - vision_radius**2 * np.eye(2) >> 0,
     ]
     problem = cp.Problem(cp.Minimize(gamma), constraints)
     try:
-        problem.solve(solver=cp.CLARABEL)
+        solve(problem)
     except cp.SolverError:
         pass  # reported below with the problem's status
     if problem.status != cp.OPTIMAL:
@@ -76,7 +89,9 @@ def solve_offline(weights: Weights, ball_radius: float, vision_radius: float, xi
             f"the offline RHC problem (20) is {outcome} for |xi(0)| = {np.linalg.norm(xi):.3f} m, "
             f"d_r = {vision_radius} m: start closer to r(0) or change the weights"
         )
-    return OfflineSolution(np.array(Q.value), np.array(Y.value), float(gamma.value))
+    return OfflineSolution(
+        np.array(Q.value, dtype=np.float64), np.array(Y.value, dtype=np.float64), float(np.asarray(gamma.value))
+    )
 
 
 @dataclass(frozen=True)
@@ -100,7 +115,11 @@ class OnlineModel:
     def solution(self) -> Solution | None:
         if self.Q.value is None or self.Y.value is None or self.gamma.value is None:
             return None
-        return Solution(np.array(self.Q.value, dtype=float), np.array(self.Y.value, dtype=float), float(self.gamma.value))
+        return Solution(
+            np.array(self.Q.value, dtype=np.float64),
+            np.array(self.Y.value, dtype=np.float64),
+            float(np.asarray(self.gamma.value)),
+        )
 
 
 def online_model(weights: Weights) -> OnlineModel:
@@ -112,10 +131,10 @@ def online_model(weights: Weights) -> OnlineModel:
     rows = cp.Parameter((2, 2))
     q0 = cp.Parameter((2, 2))
     constraints = [
-        psd(cp.bmat([[np.ones((1, 1)), xi.T], [xi, Q]])),
+        psd(bmat([[np.ones((1, 1)), xi.T], [xi, Q]])),
         invariance_lmi(Q, Y, gamma, weights),
         # (23d): rows 1 and 2 are the negatives of 3 and 4 and give the same LMIs.
-        *[psd(cp.bmat([[Q, (rows[i : i + 1, :] @ Y).T], [rows[i : i + 1, :] @ Y, np.ones((1, 1))]])) for i in range(2)],
+        *[psd(bmat([[Q, (rows[i : i + 1, :] @ Y).T], [rows[i : i + 1, :] @ Y, np.ones((1, 1))]])) for i in range(2)],
         psd(q0 - Q),
     ]
     problem = cp.Problem(cp.Minimize(gamma), constraints)
@@ -135,7 +154,7 @@ class PlainOnlineProblem:
         """The optimal (Q, Y, gamma) of the scaled problem, or None when the solver does not say optimal."""
         self.model.set(instance)
         try:
-            self.model.problem.solve(solver=cp.CLARABEL, **CLARABEL_OPTIONS)
+            solve(self.model.problem, **CLARABEL_OPTIONS)
         except cp.SolverError:
             self.last_status = "solver error"
             return None

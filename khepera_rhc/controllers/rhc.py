@@ -91,17 +91,14 @@ def input_constraint_rows(robot: RobotParams, theta: float, b: float) -> Array:
 
 
 def weights(robot: RobotParams, params: RHCParams) -> Weights:
-    return Weights(robot.sample_time, _sqrtm(params.Qx), _sqrtm(params.Qu))
-
-
-def _sqrtm(matrix: Any) -> Array:
-    values, vectors = np.linalg.eigh(np.array(matrix, dtype=float))
-    return np.asarray(vectors @ np.diag(np.sqrt(values)) @ vectors.T, dtype=float)
+    return Weights.of(robot.sample_time, np.array(params.Qx, dtype=float), np.array(params.Qu, dtype=float))
 
 
 def solve_offline(robot: RobotParams, params: RHCParams, xi0: Array) -> OfflineSolution:
     """Problem (20) of Proposition 1."""
-    return lmi_cvxpy.solve_offline(weights(robot, params), input_ball_radius(robot, params.b), params.vision_radius, xi0)
+    return lmi_cvxpy.solve_offline(
+        weights(robot, params), input_ball_radius(robot, params.b), params.vision_radius, xi0
+    )
 
 
 def numba_available() -> bool:
@@ -147,6 +144,10 @@ class RecedingHorizonController:
         self.offline = solve_offline(self.robot, self.params, xi0)
         if self.online:
             self._problem = self._make_online_problem()
+            # One solve and certificate now: whatever loads or compiles on first use (numba's cache,
+            # cvxpy's canonicalization) is paid in this offline stage, never in step 0 of the loop.
+            self.gain(0.0, 0.5 * xi0 if np.hypot(*xi0) > 0 else np.array([1e-3, 0.0]))
+            self.last_solution, self.last_candidate = None, False
 
     def _make_online_problem(self) -> OnlineSolver:
         if self.solver == "ipm" and not numba_available():
@@ -201,7 +202,7 @@ class RecedingHorizonController:
 
 
 def _params(overrides: Mapping[str, Any], name: str) -> RHCParams:
-    params = override(RHCParams(), overrides, f"controller.{name}")
+    params: RHCParams = override(RHCParams(), overrides, f"controller.{name}")
     params.validate(f"controller.{name}")
     return params
 
