@@ -126,6 +126,7 @@ def measure(steps: int, seed: int = 0) -> dict[str, Any]:
     rss_growth = (resident_mb() or 0.0) - (rss_before or 0.0)
     median, p99, worst = percentiles(times[id(fast)], 50, 99, 100)
     base_median, base_p99, base_worst = percentiles(times[id(plain)], 50, 99, 100)
+    assert median is not None and base_median is not None  # steps >= 1
 
     def fraction(path: RecedingHorizonController) -> float | None:
         return certified[id(path)] / candidates[id(path)] if candidates[id(path)] else None
