@@ -123,7 +123,8 @@ def measure(steps: int, seed: int = 0) -> dict[str, Any]:
         if best is not None:
             gamma_errors.append(abs(found - best.gamma) / abs(best.gamma))
 
-    rss_growth = (resident_mb() or 0.0) - (rss_before or 0.0)
+    rss_after = resident_mb()
+    rss_growth = None if rss_after is None or rss_before is None else rss_after - rss_before
     median, p99, worst = percentiles(times[id(fast)], 50, 99, 100)
     base_median, base_p99, base_worst = percentiles(times[id(plain)], 50, 99, 100)
     assert median is not None and base_median is not None  # steps >= 1
