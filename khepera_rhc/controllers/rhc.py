@@ -196,9 +196,10 @@ class RecedingHorizonController:
         ellipsoid = self.offline.Q if solution is None else solution.Q * self.last_scale**2
         if status == "fallback" or not self.online:
             # K0 respects the limit only inside E0; outside it (Assumption 1 broken) saturate.
-            return replace(saturated_command(self.robot, v, omega, status), ellipsoid_q=ellipsoid)
+            saturated = saturated_command(self.robot, v, omega, status)
+            return replace(saturated, ellipsoid_q=ellipsoid, ellipsoid_centre=reference.current)
         demand = wheels_from_unicycle(self.robot, v, omega)
-        return Command(wheels=demand, demand=demand, status=status, ellipsoid_q=ellipsoid)
+        return Command(demand, demand, status, ellipsoid_q=ellipsoid, ellipsoid_centre=reference.current)
 
 
 def _params(overrides: Mapping[str, Any], name: str) -> RHCParams:
