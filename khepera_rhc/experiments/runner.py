@@ -84,13 +84,21 @@ def check_available(name: str) -> str | None:
 
 
 def simulate_case(controller: str, trajectory: str, experiment: int, log_path: Path) -> RunResult:
+    from khepera_rhc.results import RunMode
     from khepera_rhc.run import RunOptions, execute, prepare
 
     result = RunResult(controller, trajectory, experiment, "failed", log=log_path)
     tick = time.perf_counter()
     try:
         prepared = prepare(
-            RunOptions(trajectory=trajectory, controller=controller, robot=PRESET, experiment=experiment, log=log_path)
+            RunOptions(
+                mode=RunMode.simulate,
+                trajectory=trajectory,
+                controller=controller,
+                robot=PRESET,
+                experiment=experiment,
+                log=log_path,
+            )
         )
         summary = execute(prepared)
     except RunFailed as exc:
