@@ -43,11 +43,16 @@ def test_very_verbose_adds_the_details():
 def test_quiet_keeps_the_drivers_warnings_for_verbose(tmp_path):
     # A robot that stops answering: the stop at close is not acknowledged. Quiet, the command's one line
     # says so; the driver's own warning about it appears with -v. Simulated time: it takes no waiting.
+    from khepera_rhc.interrupts import interrupts
+
     port = "kh4mock://?clock=virtual&stall_after_requests=10"
     runs = []
-    for flags, name in (([], "quiet"), (["-v"], "loud")):
-        args = [*flags, "track", "circle", "--port", port, "--duration", "3", "--no-live"]
-        runs.append(CliRunner().invoke(app, [*args, "--log", str(tmp_path / f"{name}.csv")]))
+    try:
+        for flags, name in (([], "quiet"), (["-v"], "loud")):
+            args = [*flags, "track", "circle", "--port", port, "--duration", "3", "--no-live"]
+            runs.append(CliRunner().invoke(app, [*args, "--log", str(tmp_path / f"{name}.csv")]))
+    finally:
+        interrupts.restore()  # a run takes the stop signals for the rest of the process: give them back
     quiet, loud = runs
     assert quiet.exit_code == loud.exit_code == 1, (quiet.output, loud.output)
     assert len(quiet.stderr.strip().splitlines()) == 1 and "D,0,0 was not acknowledged" in quiet.stderr
