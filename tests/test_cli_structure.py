@@ -41,8 +41,8 @@ def test_very_verbose_adds_the_details():
 
 
 def test_quiet_keeps_the_drivers_warnings_for_verbose(tmp_path):
-    # A robot that stops answering: the stop at close is not acknowledged. Quiet, the command's one line
-    # says so; the driver's own warning about it appears with -v. Simulated time: it takes no waiting.
+    # A robot that stops answering. Quiet, the command's one line says what ended the run; the driver's
+    # own account of it (retries, give-ups, warnings) appears with -v. Simulated time: no waiting.
     from khepera_rhc.interrupts import interrupts
 
     port = "kh4mock://?clock=virtual&stall_after_requests=10"
@@ -55,6 +55,7 @@ def test_quiet_keeps_the_drivers_warnings_for_verbose(tmp_path):
         interrupts.restore()  # a run takes the stop signals for the rest of the process: give them back
     quiet, loud = runs
     assert quiet.exit_code == loud.exit_code == 1, (quiet.output, loud.output)
-    assert len(quiet.stderr.strip().splitlines()) == 1 and "D,0,0 was not acknowledged" in quiet.stderr
-    assert "khepera-rhc: drivers." not in quiet.stderr
-    assert any("D,0,0 at close not acknowledged" in line for line in loud.stderr.splitlines())
+    assert len(quiet.stderr.strip().splitlines()) == 1, quiet.stderr
+    assert "link-lost" in quiet.stderr and "khepera-rhc: drivers." not in quiet.stderr
+    # the driver's account: its retries, the requests it gave up on, the stop at close not acknowledged
+    assert any(line.startswith("khepera-rhc: drivers.") for line in loud.stderr.splitlines()), loud.stderr
