@@ -410,23 +410,27 @@ def dashboard(robots: Sequence[FleetRobot], live: bool) -> Iterator[Callable[[],
     from rich.table import Table
 
     def table() -> Table:
-        grid = Table(title=f"fleet · {len(robots)} robots", expand=False)
-        for column in ("robot", "trajectory", "k", "t s", "pose x, y, θ", "error mm", "cmd L, R", "status", "exit"):
-            grid.add_column(column)
+        # Narrow, unwrapped columns: one line per robot on an 80-column terminal.
+        grid = Table(
+            title=f"fleet · {len(robots)} robots", box=None, padding=(0, 1, 0, 0), header_style="bold underline"
+        )
+        for column in ("robot", "k", "t s", "x m", "y m", "θ", "err mm", "cmd", "status", "exit"):
+            grid.add_column(column, no_wrap=True, overflow="ellipsis")
         for robot in robots:
             row = robot.last.row
             if row is None:
-                grid.add_row(robot.name, robot.prepared.trajectory.name, "-", "-", "-", "-", "-", "-", robot.exit)
+                grid.add_row(robot.name, *["-"] * 8, robot.exit)
                 continue
             error = "-" if not math.isfinite(row.error) else f"{row.error * 1000:.1f}"
             grid.add_row(
                 robot.name,
-                robot.prepared.trajectory.name,
                 str(row.k),
                 f"{row.t:.2f}",
-                f"{row.x:+.3f}, {row.y:+.3f}, {row.theta:+.2f}",
+                f"{row.x:+.3f}",
+                f"{row.y:+.3f}",
+                f"{row.theta:+.2f}",
                 error,
-                f"{row.cmd_left:+d}, {row.cmd_right:+d}",
+                f"{row.cmd_left:+d},{row.cmd_right:+d}",
                 row.status,
                 robot.exit,
             )
