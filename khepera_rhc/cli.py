@@ -362,7 +362,7 @@ def fleet(
     fleet_file: Path = typer.Argument(
         ...,
         metavar="FLEET.toml",
-        help="[[robot]] tables: name, port or mock = true, trajectory (built-in, CSV or zenoh), "
+        help="\\[\\[robot]] tables: name, port or mock = true, trajectory (built-in, CSV or zenoh), "
         "optional start, controller, config",
     ),
     duration: float | None = typer.Option(None, help="seconds to run every robot; default: each trajectory's length"),
