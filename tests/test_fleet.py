@@ -176,3 +176,26 @@ def test_a_remote_stop_ends_one_robot_of_a_fleet_over_zenoh(tmp_path):
     assert len(seen["a"]) > len(seen["b"]) >= 4
     for name in ("a", "b"):
         assert_left_stopped(mock_entries(logs / f"{name}.mock.jsonl"))
+
+
+def test_the_sense_gate_holds_compute_until_every_robot_has_sensed_or_is_dropped():
+    import threading
+
+    from khepera_rhc.fleet import SenseGate
+
+    gate = SenseGate(["a", "b", "c"], timeout=5.0)
+    released: list[str] = []
+    waiter = threading.Thread(target=lambda: (gate.sensed("a", 0), released.append("a")))
+    waiter.start()
+    waiter.join(0.2)
+    assert waiter.is_alive() and not released  # b and c have not read step 0 yet
+    late = threading.Thread(target=gate.sensed, args=("b", 0))  # b has read: c is still missing
+    late.start()
+    late.join(0.2)
+    assert late.is_alive() and waiter.is_alive()
+    gate.drop("c")  # c's link failed: nobody waits for it
+    waiter.join(2.0)
+    late.join(2.0)
+    assert released == ["a"] and not late.is_alive()
+    lonely = SenseGate(["a", "b"], timeout=0.1)
+    lonely.sensed("a", 0)  # b never comes: the wait ends at the timeout
