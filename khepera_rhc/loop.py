@@ -18,7 +18,7 @@ import numpy as np
 
 from drivers.protocol import clamp_speed
 from khepera_rhc.compensation import LinkTiming, WheelModel, shape
-from khepera_rhc.controllers.base import Controller
+from khepera_rhc.controllers.base import Command, Controller
 from khepera_rhc.metrics import percentiles, tracking_indices
 from khepera_rhc.odometry import Odometry
 from khepera_rhc.params import RobotParams
@@ -85,6 +85,7 @@ class LoopStats:
     solve_ms: list[float] = field(default_factory=list)
     period_ms: list[float] = field(default_factory=list)
     last_row: StepRow | None = None
+    last_command: Command | None = None  # the controller's output this step (None if it did not run): for observers
 
 
 class RemoteStop(Exception):
@@ -371,6 +372,7 @@ class ControlLoop:
         solve_ms, clamped = None, 0
         demand: tuple[float | None, float | None] = (None, None)
         target: tuple[int, int] | None = None  # set once a command has passed every check
+        stats.last_command = None
         try:
             with np.errstate(**FLOAT_ERRORS):
                 # The window is computed every step, so Experiment 2's differences see every point. With
@@ -392,7 +394,7 @@ class ControlLoop:
                         seen, wheels_then = self.wheels.predict(pose, sampled, actuation)
                         if not np.all(np.isfinite(seen)):
                             raise InvalidCommand(f"non-finite predicted pose {seen.tolist()}")
-                    command = self.controller.step(seen.copy(), window)
+                    command = stats.last_command = self.controller.step(seen.copy(), window)
                     solve_ms = (time.perf_counter() - tick) * 1000
                     status = command.status
                     wanted = to_wheel_units(robot, command.wheels)
