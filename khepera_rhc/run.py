@@ -358,11 +358,10 @@ def _default_device(prepared: Prepared) -> Iterator[tuple[Any, Any]]:
     options = prepared.options
     robot = prepared.config.robot
     if options.mode == RunMode.simulate:
-        from khepera_rhc.loop import RealClock
-        from khepera_rhc.sim import IdealRobot, SimClock, SimLink
+        from khepera_rhc.sim import IdealRobot, PacedClock, SimClock, SimLink
 
         # A streamed reference arrives in real time: the simulation waits for it, step by step.
-        clock: Any = RealClock() if prepared.streamed else SimClock()  # the robot reads only monotonic()
+        clock = PacedClock() if prepared.streamed else SimClock()
         delayed = SimLink(latency=options.latency_ms / 1000, jitter=options.jitter_ms / 1000)
         yield IdealRobot(robot, prepared.start_pose, clock, robot.max_speed, delayed, options.motor_lag), clock
         return

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 import random
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TypeVar
@@ -55,6 +56,22 @@ class SimClock:
 
     def sleep_until(self, deadline: float) -> None:
         self.now = max(self.now, deadline)
+
+
+class PacedClock(SimClock):
+    """Simulated time paced by the wall clock, for a streamed reference: sleeping to a deadline waits
+    until that much real time has passed since the start, then jumps there. The robot's motion stays
+    exact (simulated time) while the points arrive in real time."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._origin = time.monotonic()
+
+    def sleep_until(self, deadline: float) -> None:
+        remaining = self._origin + deadline - time.monotonic()
+        if remaining > 0:
+            time.sleep(remaining)
+        super().sleep_until(deadline)
 
 
 class IdealRobot:
