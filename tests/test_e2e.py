@@ -151,8 +151,9 @@ SCENARIOS: dict[str, Callable[[Path], Run]] = {
     "garble": lambda w: run_in(w, "garble", "circle", "--duration", SHORT, mock_args="--garble 0.1 --seed 1"),
     "truncate": lambda w: run_in(w, "truncate", "circle", "--duration", SHORT, mock_args="--truncate 0.1 --seed 2"),
     "error-rate": lambda w: run_in(w, "dollar", "circle", "--duration", SHORT, mock_args="--error-rate 0.2 --seed 3"),
+    # --latency is one way each way: a 10-20 ms round trip.
     "latency": lambda w: run_in(
-        w, "latency", "circle", "--duration", SHORT, mock_args="--latency 10 --jitter 10 --seed 4"
+        w, "latency", "circle", "--duration", SHORT, mock_args="--latency 5 --jitter 5 --seed 4"
     ),
     "ignore-first": lambda w: run_in(w, "quirk", "circle", "--duration", "2", mock_args="--ignore-first"),
     "motor-lag": lambda w: run_in(w, "lag", "circle", "--duration", SHORT, mock_args="--motor-lag 0.1"),
