@@ -1,6 +1,7 @@
 """`khepera-rhc report LOG.csv [--plot PATH.png]`: the indices and the figure of any logged run.
 
-Light on purpose: csv, numpy and the run log; no controller, no cvxpy. matplotlib only with --plot.
+Light on purpose: csv, numpy and the run log; no controller, no cvxpy. matplotlib only with --plot, the
+Foxglove SDK only with --mcap.
 """
 
 from __future__ import annotations
@@ -208,7 +209,11 @@ def format_report(info: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def run_report(log: Path, plot: Path | None) -> dict[str, Any]:
+def run_report(log: Path, plot: Path | None, mcap: Path | None = None, overwrite: bool = False) -> dict[str, Any]:
+    if mcap is not None:
+        from khepera_rhc.recording import check_mcap_path
+
+        check_mcap_path(Path(mcap), overwrite)  # refused before anything is printed or written
     run = load_run(Path(log), NEEDED + (PLOT_COLUMNS if plot is not None else ()))
     info = describe(run)
     print(format_report(info))
@@ -218,4 +223,36 @@ def run_report(log: Path, plot: Path | None) -> dict[str, Any]:
         draw_run(run.columns, Path(plot), run.summary, true_path=_truth(run)[1])
         info["plot"] = str(plot)
         print(f"figure: {plot}")
+    if mcap is not None:
+        steps = convert_log(Path(log), Path(mcap), overwrite)
+        info["mcap"] = str(mcap)
+        print(f"mcap: {mcap} ({steps} steps on the Foxglove channels)")
     return info
+
+
+def convert_log(log: Path, out: Path, overwrite: bool = False, name: str | None = None) -> int:
+    """`report LOG.csv --mcap OUT.mcap`: a finished run to the live channels; returns the steps written."""
+    from khepera_rhc.observers import DEFAULT_NAME, RunInfo
+    from khepera_rhc.params import DEFAULT_ROBOT
+    from khepera_rhc.recording import Sink, check_mcap_path, log_times_ns, record_rows, rows_from_log
+
+    check_mcap_path(out, overwrite)
+    run = load_run(Path(log), ("t", "error", "x", "y", "theta", "x_ref", "y_ref"))
+    try:
+        rows = rows_from_log(run.rows)
+    except UsageError as exc:
+        raise UsageError(f"run log {log}: {exc}") from None
+    summary = run.summary or {}
+    reference = np.column_stack([run.columns["x_ref"], run.columns["y_ref"]])
+    reference = reference[np.all(np.isfinite(reference), axis=1)]
+    info = RunInfo(
+        name=name or str(summary.get("name") or DEFAULT_NAME),
+        trajectory=str(summary.get("trajectory", Path(log).stem)),
+        controller=str(summary.get("controller", "?")),
+        sample_time=float((summary.get("robot") or {}).get("sample_time", DEFAULT_ROBOT.sample_time)),
+        max_speed=int((summary.get("robot") or {}).get("max_speed", DEFAULT_ROBOT.max_speed)),
+        total_steps=len(rows),
+        reference_path=reference,  # a finished run's whole reference is known: sent once, as live
+    )
+    with Sink(out, None, overwrite) as sink:
+        return record_rows(sink, info.name, rows, log_times_ns(rows, run.summary, log), info, run.summary)
