@@ -598,6 +598,15 @@ def test_hangup_leaves_the_server_deaf_even_after_a_reconnect(tmp_path: Path) ->
             port = serial.serial_for_url(device, timeout=0.01)
             assert ask(port, b"B\n") == b"b,C,2\r\n"
             port.close()
+    with mock_process(["--tcp", "127.0.0.1:0", "--hangup"]) as url:  # TCP: the client leaving hangs up
+        host, tcp_port = url.removeprefix("socket://").split(":")
+        with socket.create_connection((host, int(tcp_port)), timeout=2) as conn:
+            conn.sendall(b"B\n")
+            assert conn.recv(64) == b"b,C,2\r\n"
+        with socket.create_connection((host, int(tcp_port)), timeout=QUIET) as conn:
+            conn.sendall(b"B\n")
+            with pytest.raises(TimeoutError):
+                conn.recv(64)
     wire = Wire("--hangup")
     assert wire.ask(0.0, b"B\n")[1] == b"b,C,2\r\n"
     wire.session.hang_up()
