@@ -153,7 +153,7 @@ def test_bad_replies_are_retried_or_logged_and_the_run_goes_on(tmp_path: Path, f
 
 
 def test_latency_and_jitter_keep_the_schedule(tmp_path: Path) -> None:
-    run = run_in_process(tmp_path, "latency", "circle", latency=10, jitter=10, seed=4)
+    run = run_in_process(tmp_path, "latency", "circle", latency=5, jitter=5, seed=4)  # one way each way
     assert run.returncode == 0, run.describe()
     rows = assert_log_complete(run)
     summary = run.summary
