@@ -10,7 +10,7 @@ whether the robot was left stopped (the mock's last executed command is D,0,0, o
 and whether the log is complete (every row whole and parseable, the summary written).
 
 The real-time runs are independent, so they are started together when this module starts (a few at a
-time) and each test waits for its own; the module takes little more than the longest, the 24 s soak.
+time) and each test waits for its own; the 24 s soak starts alone once they have ended.
 The full eight runs on the in-process mock (`kh4mock://`) on a virtual clock, in test_kh4mock_runs.py:
 it computes flat out, so it must not share the CPU with these real-time runs.
 """
@@ -26,6 +26,7 @@ import termios
 import time
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import wait as futures_wait
 from pathlib import Path
 
 import pytest
@@ -50,6 +51,7 @@ from cli_runs import (
 pytestmark = pytest.mark.realtime
 
 SOAK_SECONDS = 24  # the short soak (test_soak.py has the 10-minute one)
+ALONE = {"soak"}  # runs started only once the others have ended
 WORKERS = 5  # runs at once: they mostly sleep between steps; more would crowd start-up on 2 cores
 LONG = "20"  # s: runs that a fault (or a signal) is expected to end early
 
@@ -138,8 +140,7 @@ def run_in(workdir: Path, name: str, *args: str, mock_args: str | None = None) -
 
 
 SCENARIOS: dict[str, Callable[[Path], Run]] = {
-    # the soak first: it is the longest
-    "soak": lambda w: soak_run(w, SOAK_SECONDS),
+    "soak": lambda w: soak_run(w, SOAK_SECONDS),  # alone, after the others (ALONE)
     "live": live_on_a_terminal,
     "sigint": lambda w: signalled(w, "sigint", [signal.SIGINT]),
     "sigterm": lambda w: signalled(w, "sigterm", [signal.SIGTERM]),
@@ -156,15 +157,22 @@ SCENARIOS: dict[str, Callable[[Path], Run]] = {
 
 @pytest.fixture(scope="module", autouse=True)
 def scheduled(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Future]]:
-    """Start, at once, every run the selected tests of this module ask for."""
+    """Start, at once, every run the selected tests of this module ask for; the soak once they are done."""
     wanted = {
         item.callspec.params["run"]
         for item in request.session.items
         if item.module is request.module and "run" in getattr(getattr(item, "callspec", None), "params", {})
     }
     workdir = tmp_path_factory.mktemp("e2e")
-    with ThreadPoolExecutor(max_workers=WORKERS) as pool:
-        futures = {name: pool.submit(SCENARIOS[name], workdir) for name in SCENARIOS if name in wanted}
+    with ThreadPoolExecutor(max_workers=WORKERS) as pool, ThreadPoolExecutor(max_workers=1) as alone:
+        futures = {name: pool.submit(SCENARIOS[name], workdir) for name in SCENARIOS if name in wanted - ALONE}
+        others = list(futures.values())
+
+        def after_the_others(name: str) -> Run:
+            futures_wait(others)  # the soak checks the schedule to the millisecond: no start-ups beside it
+            return SCENARIOS[name](workdir)
+
+        futures |= {name: alone.submit(after_the_others, name) for name in ALONE & wanted}
         yield futures
         for future in futures.values():
             future.cancel()
@@ -179,7 +187,7 @@ def runs(*names: str):
     return pytest.mark.parametrize("run", names, indirect=True)
 
 
-# --- issue 6: the short soak, alongside the other real-time runs --------------------------------
+# --- issue 6: the short soak, started as soon as the other real-time runs have ended -------------
 
 
 @runs("soak")
