@@ -154,6 +154,17 @@ def main() -> None:
     if not args.no_mock:
         parts += ["", "mock in real time (IAE of odometry):", "", table(results, "track")]
         parts += ["", "mock in real time (IAE of the mock's true pose):", "", table(results, "track", "true_IAE")]
+        parts += [
+            "",
+            "mock runs: failed steps (sense-fail + actuate-fail), deadline misses, estimated delay p50/p99:",
+            "",
+        ]
+        parts += [
+            f"- {r['trajectory']} {r['controller']} {r['condition']}: {r['failed_steps']} failed, "
+            f"{r['deadline_misses']} misses, delay {r['delay_ms']['p50']:.1f}/{r['delay_ms']['p99']:.1f} ms"
+            for r in results
+            if r["mode"] == "track" and "failed_steps" in r
+        ]
     parts += ["", *verdicts(results)]
     parts += [f"FAILED: {r['command']}: {r.get('error')}" for r in failed]
     text = "\n".join(parts)

@@ -16,6 +16,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from drivers.errors import ReplyTimeout
 from drivers.protocol import clamp_speed
 from khepera_rhc.compensation import LinkTiming, WheelModel, shape
 from khepera_rhc.controllers.base import Controller
@@ -416,8 +417,12 @@ class ControlLoop:
                     effect = self.timing.served_at(written, acked)
                     self.wheels.commanded(effect, self.sent)
                     delay_ms = (effect - sampled) * 1000
-                except self.link_errors:
+                except self.link_errors as exc:
                     status = StepStatus.actuate_fail
+                    if isinstance(exc, ReplyTimeout):
+                        # On a delayed link a timeout is mostly a late acknowledgement of a command the
+                        # robot did carry out: predict with it (the log's cmd columns stay acknowledged-only).
+                        self.wheels.commanded(written + self.timing.one_way, target)
         stats.failed_steps += status in (StepStatus.sense_fail, StepStatus.actuate_fail)
         stats.max_abs_cmd = max(stats.max_abs_cmd, abs(self.sent[0]), abs(self.sent[1]))
         # A miss: this step's work ran into the next step's slot.

@@ -291,3 +291,36 @@ def test_a_mock_run_holds_the_true_metrics(tmp_path):
     assert truth["final_odometry_error_m"] < 1e-3  # the same geometry on both sides
     assert truth["IAE"] == pytest.approx(summary["metrics"]["IAE"], rel=0.02)
     assert summary["delay"]["p50"] is not None and summary["round_trip_ms"] > 0
+
+
+def test_a_late_acknowledged_command_is_still_predicted_with(tmp_path):
+    """A D whose reply misses the step's deadline was carried out on a delayed link: the prediction of the
+    next step integrates it; without that the predicted pose would stand still."""
+
+    class LateAcks(IdealRobot):
+        def set_speeds(self, left, right, deadline=None):
+            sent = super().set_speeds(left, right)  # the robot acts on it ...
+            if left or right:
+                raise ReplyTimeout("D", "late")  # ... but the acknowledgement comes too late
+            return sent
+
+    from khepera_rhc.loop import ControlLoop, LoopConfig
+    from khepera_rhc.runlog import RunLog
+
+    clock = SimClock()
+    robot = LateAcks(PRESETS["paper"], (0.6, 0.0, math.pi), clock)
+    source = ReferenceSource(load_trajectory("eight"), 0.15, 1)
+    from khepera_rhc.controllers import make_controller
+
+    controller = make_controller("fl-pd", PRESETS["paper"])
+    controller.start(np.array([0.6, 0.0, math.pi]), source.window(0, controller.horizon))
+    source = ReferenceSource(load_trajectory("eight"), 0.15, 1)
+    loop = ControlLoop(
+        robot, controller, source, PRESETS["paper"], LoopConfig(steps=2, start_pose=(0.6, 0.0, math.pi)),
+        RunLog(tmp_path / "late.csv"), clock, None,
+    )  # fmt: skip
+    assert loop.begin() and loop.step(0, 0.0)
+    assert loop.sent == (0, 0) and robot.commands[-1] != (0, 0)  # not acknowledged, but carried out
+    moved, _ = loop.wheels.predict(np.array([0.6, 0.0, math.pi]), 0.15, 0.3)
+    assert moved[0] < 0.6 - 1e-3  # the robot is predicted to drive on towards -x
+    loop.finish()
