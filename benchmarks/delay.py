@@ -128,9 +128,11 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2, help="simulations run at once")
     parser.add_argument("--markdown", type=Path, help="write the tables and verdicts to this file")
     parser.add_argument("--json", type=Path, help="write one object per run to this file")
+    parser.add_argument("--keep", type=Path, help="keep every run's log and summary in this directory")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="khepera-delay-") as tmp:
-        workdir = Path(tmp)
+        workdir = args.keep or Path(tmp)
+        workdir.mkdir(parents=True, exist_ok=True)
         (workdir / "lag.toml").write_text(f"[robot]\nmotor_lag = {LINK['motor_lag']}\n")
         jobs = [
             ("simulate", t, c, cond) for c in args.controllers.split(",") for t in TRAJECTORIES for cond in CONDITIONS

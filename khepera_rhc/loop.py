@@ -203,6 +203,7 @@ class ControlLoop:
         self.timing = LinkTiming()
         self.wheels = WheelModel(robot, robot.motor_lag)
         self.round_trip = 0.0  # s, measured at connect
+        self.last_sampled = 0.0  # when the encoders behind the odometry pose were sampled (loop clock)
         self.start = 0.0  # step 0's deadline: t = 0 of the log
 
     def run(self) -> LoopStats:
@@ -278,7 +279,7 @@ class ControlLoop:
             # Sensing and actuation each need good replies: encoders that answer while every wheel command
             # fails would otherwise leave the robot on its last command for the whole run.
             self.last_sensed = self.last_actuated = deadline
-            self.start = deadline
+            self.start = self.last_sampled = deadline
             self.wheels.advance(deadline)
         self.clock.sleep_until(deadline)
         self._check_stop_request()
@@ -358,11 +359,13 @@ class ControlLoop:
         try:
             enc = self.device.read_encoders(deadline=sense_by)
             self.last_sensed = replied = self.clock.monotonic()
-            sampled = self.timing.served_at(asked, replied)
+            sampled = self.last_sampled = self.timing.served_at(asked, replied)
         except self.link_errors:
             status = StepStatus.sense_fail  # the robot keeps its last command; odometry catches up next read
             replied = self.clock.monotonic()
-            sampled = asked + self.timing.one_way  # what the pose would have been: for the log only
+            # The row's pose is still the last reading's: its time too, so a missed reading is no error
+            # sample (a stale pose against a newer reference) and adds nothing to the indices.
+            sampled = self.last_sampled
         pose = self.odometry.update(enc) if enc is not None else self.odometry.pose
         actuation = self.timing.actuation_time(replied)
         ref = np.full(2, math.nan)  # until the window is known to be finite

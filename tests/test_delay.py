@@ -324,3 +324,26 @@ def test_a_late_acknowledged_command_is_still_predicted_with(tmp_path):
     moved, _ = loop.wheels.predict(np.array([0.6, 0.0, math.pi]), 0.15, 0.3)
     assert moved[0] < 0.6 - 1e-3  # the robot is predicted to drive on towards -x
     loop.finish()
+
+
+def test_a_missed_reading_keeps_the_previous_poses_time_and_error(tmp_path):
+    class MissesRead6(IdealRobot):
+        reads = 0
+
+        def read_encoders(self, deadline=None):
+            self.reads += 1
+            if self.reads == 8:  # the connect read, step 0's ... step 6's
+                raise ReplyTimeout("R", "lost")
+            return super().read_encoders(deadline)
+
+    @contextmanager
+    def device(p):
+        clock = SimClock()
+        yield MissesRead6(p.config.robot, p.start_pose, clock, link=SimLink(latency=0.02)), clock
+
+    execute(prepare(RunOptions("circle", log=tmp_path / "miss.csv", duration=1.5)), device_factory=device)
+    rows = read_log(tmp_path / "miss.csv")
+    assert rows[6]["status"] == "sense-fail" and rows[5]["status"] == "ok"
+    for column in ("t_sample", "x", "x_ref", "error"):
+        assert rows[6][column] == rows[5][column]
+    assert float(rows[7]["t_sample"]) == pytest.approx(7 * 0.15 + 0.02)
