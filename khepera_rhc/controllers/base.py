@@ -23,6 +23,10 @@ class Command:
     wheels: Array  # [w_R, w_L] rad/s, what the controller wants sent
     demand: Array  # [w_R, w_L] rad/s the law asked for before its own saturation (== wheels if none)
     status: str = "ok"  # "ok" or "fallback" (the RHC used its offline gain)
+    # rhc only, for the recorders: Q_k of the step's invariant ellipsoid {xi : xi' Q^-1 xi <= 1} (m^2), and
+    # the reference point it is centred on (the r(k) the law used, which delay compensation moves ahead)
+    ellipsoid_q: Array | None = None
+    ellipsoid_centre: Array | None = None
 
 
 class Controller(Protocol):
@@ -70,7 +74,8 @@ def saturated_command(robot: RobotParams, v: float, omega: float, status: str = 
 def clip_wheels(robot: RobotParams, wheels: Array) -> Array:
     """Clip each wheel to +-W on its own (changes the direction of motion, unlike saturate_unicycle)."""
     w_max = robot.max_wheel_rad_s
-    return np.clip(wheels, -w_max, w_max)
+    clipped: Array = np.clip(wheels, -w_max, w_max)
+    return clipped
 
 
 def wrap_angle(angle: float) -> float:
