@@ -66,6 +66,7 @@ def link_errors() -> tuple[type[BaseException], ...]:
 class LoopStats:
     total_steps: int
     steps: int = 0
+    index_origin: float = 0.0  # s, where the indices' time starts: the first step with a reference
     deadline_misses: int = 0
     fallbacks: int = 0
     clamps: int = 0
@@ -489,6 +490,8 @@ def stop_robot(device: Device, budget: float = STOP_BUDGET, clock: Clock | None 
 def _record(stats: LoopStats, row: StepRow) -> None:
     stats.steps += 1
     if row.status != StepStatus.no_reference:  # a robot held for want of a streamed point tracks nothing
+        if not stats.t:
+            stats.index_origin = row.t  # k Ts of the first step with a reference: 0 unless a stream began late
         stats.t.append(row.t if row.t_sample is None else row.t_sample)
         stats.errors.append(row.error)
     if row.delay_ms is not None:
@@ -508,7 +511,7 @@ def summarize(stats: LoopStats, **context: Any) -> RunSummary:
     with np.errstate(all="ignore"):  # the indices of a run that blew up are inf: say so, quietly
         # Timed from the first step with a reference (k = 0 unless a stream started late), so the
         # wait for a planner does not weight the initial error in ITAE and ITSE.
-        metrics = tracking_indices(np.asarray(stats.t) - (stats.t[0] if stats.t else 0.0), stats.errors)
+        metrics = tracking_indices(np.asarray(stats.t) - stats.index_origin, stats.errors)
     return RunSummary(
         **context,
         steps=stats.steps,

@@ -17,6 +17,7 @@ import numpy as np
 from khepera_rhc.errors import UsageError
 from khepera_rhc.metrics import percentiles, tracking_indices
 from khepera_rhc.plots import DEFAULT_LIMIT, PLOT_COLUMNS, speed_limit, summary_beside, to_columns
+from khepera_rhc.results import StepStatus
 
 NEEDED = ("t", "error")  # what the indices need; the figure needs PLOT_COLUMNS
 OPTIONAL = (
@@ -79,12 +80,23 @@ def load_run(path: Path, needed: tuple[str, ...] = NEEDED) -> LoggedRun:
         columns = to_columns(rows, dict.fromkeys(names))
     except ValueError as exc:
         raise UsageError(f"run log {path}: {exc}") from None
+    tracked = _tracked(rows)
     for c in NEEDED:
-        if not np.all(np.isfinite(columns[c])):
-            bad = int(np.argmin(np.isfinite(columns[c])))
+        if not np.all(np.isfinite(columns[c][tracked])):
+            bad = int(np.argmin(np.isfinite(columns[c]) | ~tracked))
             raise UsageError(f"run log {path}: row {bad + 1}: column {c} is empty or not finite")
+    if not tracked.any():
+        notes.append("no step had a streamed reference point: the indices are zero")
+    elif not tracked.all():
+        notes.append(f"{int(np.sum(~tracked))} steps held for want of a streamed reference are left out of the indices")
     statuses = Counter(r.get("status") or "?" for r in rows) if "status" in header else Counter()
     return LoggedRun(path, rows, columns, statuses, summary_beside(path), notes)
+
+
+def _tracked(rows: list[dict]) -> np.ndarray:
+    """Rows with a reference: a robot held for want of a streamed point (no-reference) tracks nothing,
+    and the indices leave it out, as the run's summary does."""
+    return np.array([r.get("status") != StepStatus.no_reference for r in rows], dtype=bool)
 
 
 def _ragged(row: dict) -> bool:
@@ -101,7 +113,7 @@ def describe(run: LoggedRun) -> dict[str, Any]:
         "steps": len(t),
         "t_start": float(t[0]),
         "t_end": float(t[-1]),
-        "metrics": tracking_indices(_index_time(cols), cols["error"]),
+        "metrics": _indices(run),
         "limit": limit,
         "statuses": dict(run.statuses),
         "fallbacks": run.statuses.get("fallback", 0),
@@ -137,6 +149,15 @@ def describe(run: LoggedRun) -> dict[str, Any]:
         out["run"] = {k: s.get(k) for k in ("trajectory", "controller", "experiment", "mode", "exit", "error")}
         out["deadline_misses"] = s.get("deadline_misses")
     return out
+
+
+def _indices(run: LoggedRun) -> dict[str, float]:
+    """Over the steps with a reference, timed from the first of them (as the loop's summary)."""
+    tracked = _tracked(run.rows)
+    if not tracked.any():
+        return tracking_indices([], [])
+    t = _index_time(run.columns)[tracked] - run.columns["t"][int(np.argmax(tracked))]
+    return tracking_indices(t, run.columns["error"][tracked])
 
 
 def _index_time(cols: dict[str, np.ndarray]) -> np.ndarray:

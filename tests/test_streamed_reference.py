@@ -176,3 +176,27 @@ def test_state_json_has_numbers_as_numbers_and_null_for_nan():
     row = {"k": 3, "x": 0.5, "x_ref": float("nan"), "enc_left": None, "status": "no-reference"}
     assert json.loads(to_json(row)) == {"k": 3, "x": 0.5, "x_ref": None, "enc_left": None, "status": "no-reference"}
     assert jsonable({"a": [np.float64(1.5), float("inf")]}) == {"a": [1.5, None]}
+
+
+def test_report_of_a_streamed_run_leaves_the_held_steps_out_as_the_summary_does(tmp_path):
+    from khepera_rhc.loop import summarize
+    from khepera_rhc.report import describe, load_run
+    from khepera_rhc.results import RunExit
+
+    clock = SimClock()
+    source = StreamedReference(START, TS, clock=clock.monotonic)
+    loop, _ = _loop(tmp_path, source, clock)
+    assert loop.begin()
+    for k in range(12):
+        if k >= 4:  # the planner starts late: four held steps first
+            x, y = EIGHT.position((k - 4) * TS)
+            source.offer(point(x, y, (k - 4) * TS))
+        loop.step(k, k * TS)
+    stats = loop.finish()
+    loop.log.close()
+    assert stats.exit == RunExit.completed
+    context = dict.fromkeys(("trajectory", "controller", "robot", "controller_params", "port", "log", "started_at"))
+    from_summary = summarize(stats, **context, experiment=2, start_pose=list(START), mode="simulate").metrics
+    from_report = describe(load_run(loop.log.path))["metrics"]
+    assert from_report == pytest.approx(from_summary, rel=1e-6)
+    assert from_summary["IAE"] > 0 and stats.index_origin == pytest.approx(4 * TS)
