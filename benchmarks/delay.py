@@ -128,9 +128,11 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2, help="simulations run at once")
     parser.add_argument("--markdown", type=Path, help="write the tables and verdicts to this file")
     parser.add_argument("--json", type=Path, help="write one object per run to this file")
+    parser.add_argument("--keep", type=Path, help="keep every run's log and summary in this directory")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="khepera-delay-") as tmp:
-        workdir = Path(tmp)
+        workdir = args.keep or Path(tmp)
+        workdir.mkdir(parents=True, exist_ok=True)
         (workdir / "lag.toml").write_text(f"[robot]\nmotor_lag = {LINK['motor_lag']}\n")
         jobs = [
             ("simulate", t, c, cond) for c in args.controllers.split(",") for t in TRAJECTORIES for cond in CONDITIONS
@@ -154,6 +156,17 @@ def main() -> None:
     if not args.no_mock:
         parts += ["", "mock in real time (IAE of odometry):", "", table(results, "track")]
         parts += ["", "mock in real time (IAE of the mock's true pose):", "", table(results, "track", "true_IAE")]
+        parts += [
+            "",
+            "mock runs: failed steps (sense-fail + actuate-fail), deadline misses, estimated delay p50/p99:",
+            "",
+        ]
+        parts += [
+            f"- {r['trajectory']} {r['controller']} {r['condition']}: {r['failed_steps']} failed, "
+            f"{r['deadline_misses']} misses, delay {r['delay_ms']['p50']:.1f}/{r['delay_ms']['p99']:.1f} ms"
+            for r in results
+            if r["mode"] == "track" and "failed_steps" in r
+        ]
     parts += ["", *verdicts(results)]
     parts += [f"FAILED: {r['command']}: {r.get('error')}" for r in failed]
     text = "\n".join(parts)
