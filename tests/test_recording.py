@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import asyncio
 import csv
+import dataclasses
 import json
 import math
 import socket
@@ -26,6 +27,7 @@ mcap_reader = pytest.importorskip("mcap.reader")
 mcap_protobuf = pytest.importorskip("mcap_protobuf.decoder")
 
 from khepera_rhc.errors import UsageError  # noqa: E402
+from khepera_rhc.params import DEFAULT_ROBOT  # noqa: E402
 from khepera_rhc.recording import (  # noqa: E402 - after the skips: the extra may be missing
     ReferenceHeading,
     check_mcap_path,
@@ -448,3 +450,43 @@ def test_a_fleet_records_every_robot_in_one_file_on_one_clock(tmp_path: Path) ->
     other_logs = [*argv[:at], str(tmp_path / "other"), *argv[at + 1 :]]  # the same --mcap, fresh logs
     again = subprocess.run(other_logs, capture_output=True, text=True, timeout=60, stdin=subprocess.DEVNULL)
     assert again.returncode == 2 and "exists" in again.stderr, again.stderr
+
+
+def test_a_client_that_subscribes_mid_run_is_sent_the_reference_path() -> None:
+    """The known path goes out once with the first step; a live viewer that subscribes later gets it
+    again with the next step (entity ids travel as plain bytes in the protobuf payload)."""
+    from khepera_rhc.observers import RunInfo
+    from khepera_rhc.recording import RecordingOptions
+
+    sink, (channels,) = RecordingOptions(None, "127.0.0.1:0").open([NAME])
+    path = np.column_stack([np.linspace(0, 1, 50), np.zeros(50)])
+    row = StepRow(0, 0.0, 0.0, 0.0, 0.0, 0.1, 0.0, 0.1, 0, 0, 0, 0, None, None, "ok")
+
+    async def client() -> list[bytes]:
+        import websockets
+
+        scenes: list[bytes] = []
+        async with websockets.connect(f"ws://127.0.0.1:{sink.port}", subprotocols=["foxglove.sdk.v1"]) as ws:
+            scene_id = None
+            while scene_id is None:
+                message = json.loads(await asyncio.wait_for(ws.recv(), 5))
+                if message["op"] == "advertise":
+                    scene_id = next((c["id"] for c in message["channels"] if c["topic"] == f"/{NAME}/scene"), None)
+            await ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": 7, "channelId": scene_id}]}))
+            await asyncio.sleep(0.3)  # the server has taken the subscription
+            for k in (5, 6):
+                channels.on_step(dataclasses.replace(row, k=k), None)
+            while len(scenes) < 2:
+                frame = await asyncio.wait_for(ws.recv(), 5)
+                if isinstance(frame, bytes) and frame[0] == 1:
+                    scenes.append(frame[13:])  # opcode, subscription (u32), log time (u64), payload
+        return scenes
+
+    with sink:
+        robot = DEFAULT_ROBOT
+        channels.on_start(RunInfo(NAME, "line", "rhc", robot.sample_time, robot.max_speed, 10, path))
+        for k in range(5):  # steps before anyone watches; the first carries the path
+            channels.on_step(dataclasses.replace(row, k=k), None)
+        first, second = asyncio.run(client())
+    assert b"reference-path" in first and b"travelled-0" in first
+    assert b"reference-path" not in second  # once per subscription, not every step
