@@ -8,7 +8,7 @@ ellipsoid {xi : xi' Q_k^-1 xi <= 1} around r(k)), `/NAME/summary` (JSON). Log ti
 nanoseconds, so the robots of a fleet line up.
 
 The SDK encodes and queues in native code (the server drops the oldest messages for a slow client
-rather than wait), so a step costs the loop a few tens of microseconds (benchmarks/recording.py);
+rather than wait), so a step costs the loop under 0.1 ms of CPU on average (benchmarks/recording.py);
 the travelled path is sent in chunks so that cost does not grow with the run's length.
 """
 
