@@ -56,3 +56,17 @@ def test_report_does_not_import_the_solvers(run_log):
 def test_the_check_sees_cvxpy_where_it_is_used():
     code, heavy = heavy_imports("bench", "--steps", "1", "--json")
     assert code == 0 and "cvxpy" in heavy and "numba" in heavy
+
+
+def test_the_solver_cache_is_prepared_ahead_of_the_first_run():
+    """`python -m khepera_rhc.solver_cache` (the quick start's step after install) leaves numba's cache
+    holding every compiled function the ipm path uses, so a run's offline stage only loads them."""
+    run = subprocess.run([sys.executable, "-m", "khepera_rhc.solver_cache"], capture_output=True, text=True)
+    assert run.returncode == 0 and "ipm solver ready" in run.stdout, run.stderr
+    check = (
+        "from khepera_rhc.controllers import ipm, lmi23; "
+        "kernels = [getattr(ipm, n) for n in dir(ipm) if hasattr(getattr(ipm, n), 'py_func')]; "
+        "print(len(kernels), lmi23.cache_is_warm(*kernels, *lmi23.compiled_functions()))"
+    )
+    count, warm = subprocess.run([sys.executable, "-c", check], capture_output=True, text=True).stdout.split()
+    assert int(count) >= 8 and warm == "True"

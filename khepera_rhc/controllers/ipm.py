@@ -37,6 +37,7 @@ from khepera_rhc.controllers.lmi23 import (
     Solution,
     Weights,
     cache_is_warm,
+    certify,
     compiled_functions,
     pack,
     strictly_feasible_point,
@@ -581,4 +582,6 @@ def warm_up(weights: Weights) -> None:
     instance = Instance(1.0, np.array([1.0, 0.0]), np.array([[1.0, 1.0], [1.0, -1.0]]), 4.0 * np.eye(2))
     start = strictly_feasible_point(instance, weights)
     assert start is not None
-    problem.solve(instance, start)
+    solution = problem.solve(instance, start)
+    if solution is not None:
+        certify(instance, weights, solution, start)  # compiled too, when numba is installed
