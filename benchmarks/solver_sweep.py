@@ -5,7 +5,7 @@ Instances: the states of the paper's runs (tests/data/rhc_states.csv: eight and 
 and 2, `--robot paper`), and random states inside E0 for both presets (theta uniform, direction uniform,
 |xi| / (the E0 radius in that direction) log-uniform from 1e-4 to 0.999). For each path: how many it
 solved, how many of those passed the certificate, the largest relative gamma error against Clarabel at
-tolerance 1e-10 (1e-9 where 1e-10 stops short of `Solved`), and the solver's median and p99 time.
+tolerance 1e-10 (1e-9, then 1e-8, where 1e-10 stops short of `Solved`), and the solver's median and p99 time.
 
     python benchmarks/solver_sweep.py [--random 1000] [--seed 0] [--json]
 """
@@ -65,14 +65,11 @@ def main() -> None:
     warnings.filterwarnings("ignore")
     offline_cache: dict[tuple[str, tuple[float, float]], Any] = {}
     paths: dict[str, dict[str, Any]] = {}
-    references: dict[str, tuple[FastOnlineProblem, FastOnlineProblem]] = {}
+    references: dict[str, tuple[FastOnlineProblem, ...]] = {}
     for robot_name in ("khepera4", "paper"):
         problem_weights = weights(PRESETS[robot_name], PARAMS)
         paths[robot_name] = {name: online_solver(name, problem_weights) for name in SOLVERS}
-        references[robot_name] = (
-            FastOnlineProblem(problem_weights, tolerance=1e-10),
-            FastOnlineProblem(problem_weights, tolerance=1e-9),
-        )
+        references[robot_name] = tuple(FastOnlineProblem(problem_weights, tolerance=t) for t in (1e-10, 1e-9, 1e-8))
     stats = {
         name: {"solved": 0, "certified": 0, "gamma_rel_err_max": 0.0, "times_ms": [], "instances": 0}
         for name in SOLVERS
@@ -120,7 +117,7 @@ def main() -> None:
     if args.json:
         print(json.dumps(result))
         return
-    print(f"{result['instances']} instances ({unreferenced} where Clarabel at 1e-10 and 1e-9 both stopped short)")
+    print(f"{result['instances']} instances ({unreferenced} where Clarabel at 1e-10, 1e-9 and 1e-8 all stopped short)")
     for name in SOLVERS:
         entry = result[name]
         print(

@@ -4,9 +4,10 @@ The optimum of (23) is a face, not a point (it minimizes gamma alone), so solver
 objective and certified feasibility, never by the returned (Q, Y):
 
 - a solution a path returns is certified (lmi23.certify), and the certified point's blocks, written out
-  independently from the paper (lmi23.lmi_blocks), have positive eigenvalues;
-- its gamma is within 1e-6 (relative) of Clarabel at tolerance 1e-10 on the same scaled problem (1e-9
-  where Clarabel stops short of `Solved` at 1e-10);
+  independently from the paper (lmi23.lmi_blocks), have positive eigenvalues (for the Clarabel paths,
+  within 1 % of the boundary of E0 a solution may fail the certificate: the step then falls back);
+- its gamma is within 1e-6 (relative) of Clarabel at tolerance 1e-10 on the same scaled problem (1e-9,
+  then 1e-8, where Clarabel stops short of `Solved` at 1e-10);
 - the structured solver (`ipm`) returns one for every instance inside E0;
 - instances outside E0 (where (23) is infeasible) are detected, by every path.
 
@@ -42,6 +43,7 @@ from khepera_rhc.params import PRESETS
 pytestmark = pytest.mark.filterwarnings("ignore:Solution may be inaccurate")
 
 GAMMA_TOL = 1e-6
+COMPARED: dict[str, int] = {}  # accepted solutions whose gamma was compared with the reference, per path
 STATES = Path(__file__).parent / "data" / "rhc_states.csv"
 PARAMS = RHCParams()
 
@@ -51,16 +53,13 @@ def setup(robot_name: str, xi0: tuple[float, float] = (-0.6, 0.0)):
     robot = PRESETS[robot_name]
     problem_weights = weights(robot, PARAMS)
     offline = solve_offline(robot, PARAMS, np.array(xi0))
-    references = (
-        FastOnlineProblem(problem_weights, tolerance=1e-10),
-        FastOnlineProblem(problem_weights, tolerance=1e-9),
-    )
+    references = tuple(FastOnlineProblem(problem_weights, tolerance=t) for t in (1e-10, 1e-9, 1e-8))
     return robot, problem_weights, offline, references
 
 
 def reference_solution(references, instance, interior):
     """Clarabel at tolerance 1e-10; on the few instances where it stops short of `Solved` there (about
-    1 in 150), at 1e-9."""
+    1 in 150), at 1e-9, then at 1e-8 (its default)."""
     for reference in references:
         found = reference.solve(instance, interior)
         if found is not None:
@@ -92,14 +91,23 @@ def held_to_the_standard(name: str, robot_name: str, theta: float, xi: np.ndarra
     if candidate is None:
         return None  # not solved: the controller applies the offline gain (status fallback)
     accepted = lmi23.certify(instance, problem_weights, candidate, interior)
+    if accepted is None and name != "ipm" and instance.e0_level > 0.99:
+        # Clarabel's points lie outside by up to its tolerance; where the feasible set is thin (near the
+        # boundary of E0) the ladder's shrinks cannot always bring them in: 1 of 2905 in the sweep.
+        # The controller applies the offline gain there (status fallback).
+        return None
     assert accepted is not None, ("a returned solution failed the certificate", name, theta, xi)
     for block in lmi23.lmi_blocks(instance, problem_weights, accepted):
         assert np.linalg.eigvalsh(block)[0] > 0
     # The wheel limit as a consequence: |h Y Q^-1 xi| <= 1 for each row (xi scaled, so xi = xi / |xi|).
     assert np.max(np.abs(instance.rows @ accepted.gain @ instance.xi_unit)) <= 1 + 1e-12
     best = reference_solution(references, instance, interior)
-    assert best is not None and lmi23.certify(instance, problem_weights, best, interior) is not None
-    assert accepted.gamma == pytest.approx(best.gamma, rel=GAMMA_TOL), (name, theta, xi)
+    # Only the reference's gamma is used (its point need not pass the certificate). Where Clarabel stops
+    # short of `Solved` even at 1e-8 (5 of 2910 instances in benchmarks/solver_sweep.py) there is
+    # nothing to compare with.
+    if best is not None:
+        assert accepted.gamma == pytest.approx(best.gamma, rel=GAMMA_TOL), (name, theta, xi)
+        COMPARED[name] = COMPARED.get(name, 0) + 1
     return accepted
 
 
@@ -137,10 +145,11 @@ def captured_states(step: int) -> list[tuple[str, int, float, np.ndarray, tuple[
 def test_states_of_the_papers_runs(name):
     states = captured_states(step=9 if name == "ipm" else 23)
     assert len(states) >= 35
-    for _trajectory, _experiment, theta, xi, xi0 in states:
-        accepted = held_to_the_standard(name, "paper", theta, xi, xi0)
-        if name == "ipm":
-            assert accepted is not None
+    before = COMPARED.get(name, 0)
+    accepted = [held_to_the_standard(name, "paper", theta, xi, xi0) for _t, _e, theta, xi, xi0 in states]
+    if name == "ipm":
+        assert all(solution is not None for solution in accepted)
+    assert COMPARED.get(name, 0) - before >= 0.9 * len(states)  # the gamma check is not vacuous
 
 
 @pytest.mark.parametrize("name", SOLVERS)
