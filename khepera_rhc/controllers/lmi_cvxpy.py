@@ -16,8 +16,8 @@ from khepera_rhc.errors import UsageError
 bmat: Any = untyped_bmat  # cvxpy's bmat is untyped
 
 # Clarabel's gap and feasibility tolerances on the online problem. Its defaults (1e-8) return points that
-# fail the certificate on about 8 % of random instances (up to about 1e-8 outside a block); at 1e-9 every
-# one of 300 passed (docs/performance.md).
+# fail the certificate on about 8 % of random instances (up to about 1e-8 outside a block); at 1e-9, 2904
+# of its 2905 solutions pass (benchmarks/solver_sweep.py, docs/performance.md).
 CLARABEL_TOLERANCE = 1e-9
 CLARABEL_OPTIONS = {
     "tol_gap_abs": CLARABEL_TOLERANCE,
