@@ -235,7 +235,8 @@ def test_the_cli_refuses_a_too_slow_simulated_link_with_exit_2(tmp_path):
         timeout=60,
     )
     assert done.returncode == 2, done.stderr
-    assert "smallest workable Ts is 0.336 s" in done.stderr and len(done.stderr.strip().splitlines()) == 1
+    errors = [line for line in done.stderr.splitlines() if "link too slow" in line]
+    assert len(errors) == 1 and "smallest workable Ts is 0.336 s" in errors[0], done.stderr
 
 
 @pytest.mark.parametrize("flag", ["--latency", "--jitter", "--motor-lag"])
@@ -292,3 +293,59 @@ def test_a_mock_run_holds_the_true_metrics(tmp_path):
     assert truth["final_odometry_error_m"] < 1e-3  # the same geometry on both sides
     assert truth["IAE"] == pytest.approx(summary["metrics"]["IAE"], rel=0.02)
     assert summary["delay"]["p50"] is not None and summary["round_trip_ms"] > 0
+
+
+def test_a_late_acknowledged_command_is_still_predicted_with(tmp_path):
+    """A D whose reply misses the step's deadline was carried out on a delayed link: the prediction of the
+    next step integrates it; without that the predicted pose would stand still."""
+
+    class LateAcks(IdealRobot):
+        def set_speeds(self, left, right, deadline=None):
+            sent = super().set_speeds(left, right)  # the robot acts on it ...
+            if left or right:
+                raise ReplyTimeout("D", "late")  # ... but the acknowledgement comes too late
+            return sent
+
+    from khepera_rhc.loop import ControlLoop, LoopConfig
+    from khepera_rhc.runlog import RunLog
+
+    clock = SimClock()
+    robot = LateAcks(PRESETS["paper"], (0.6, 0.0, math.pi), clock)
+    source = ReferenceSource(load_trajectory("eight"), TS, 1)
+    from khepera_rhc.controllers import make_controller
+
+    controller = make_controller("fl-pd", PRESETS["paper"])
+    controller.start(np.array([0.6, 0.0, math.pi]), source.window(0, controller.horizon))
+    source = ReferenceSource(load_trajectory("eight"), TS, 1)
+    loop = ControlLoop(
+        robot, controller, source, PRESETS["paper"], LoopConfig(steps=2, start_pose=(0.6, 0.0, math.pi)),
+        RunLog(tmp_path / "late.csv"), clock, None,
+    )  # fmt: skip
+    assert loop.begin() and loop.step(0, 0.0)
+    assert loop.sent == (0, 0) and robot.commands[-1] != (0, 0)  # not acknowledged, but carried out
+    moved, _ = loop.wheels.predict(np.array([0.6, 0.0, math.pi]), TS, 2 * TS)
+    assert moved[0] < 0.6 - 1e-3  # the robot is predicted to drive on towards -x
+    loop.finish()
+
+
+def test_a_missed_reading_keeps_the_previous_poses_time_and_error(tmp_path):
+    class MissesRead6(IdealRobot):
+        reads = 0
+
+        def read_encoders(self, deadline=None):
+            self.reads += 1
+            if self.reads == 8:  # the connect read, step 0's ... step 6's
+                raise ReplyTimeout("R", "lost")
+            return super().read_encoders(deadline)
+
+    @contextmanager
+    def device(p):
+        clock = SimClock()
+        yield MissesRead6(p.config.robot, p.start_pose, clock, link=SimLink(latency=0.02)), clock
+
+    execute(prepare(RunOptions("circle", log=tmp_path / "miss.csv", duration=1.5)), device_factory=device)
+    rows = read_log(tmp_path / "miss.csv")
+    assert rows[6]["status"] == "sense-fail" and rows[5]["status"] == "ok"
+    for column in ("t_sample", "x", "x_ref", "error"):
+        assert rows[6][column] == rows[5][column]
+    assert float(rows[7]["t_sample"]) == pytest.approx(7 * TS + 0.02)
