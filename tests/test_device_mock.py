@@ -300,6 +300,29 @@ def test_exchanges_over_a_real_pty(pty_mock: str) -> None:
 
 
 @pytest.mark.realtime
+def test_no_server_on_the_robots_tty_is_named_by_ping(tmp_path: Path) -> None:
+    # The mock as a robot tty with no kh4server: its default tty echoes B\n back as B\r\n.
+    with faulty(tmp_path, "--no-server") as port:
+        with pytest.raises(ServerNotRunning) as info:
+            link.ping(port)
+    text = str(info.value)
+    assert "kh4server is not running on the robot" in text and "got b'B\\r\\n'" in text and "\n" not in text
+
+
+@pytest.mark.realtime
+def test_a_server_hung_up_by_an_earlier_connection_says_to_restart_it(tmp_path: Path) -> None:
+    # kh4server after a Bluetooth hang-up: the first connection works, the next one is never served.
+    with faulty(tmp_path, "--hangup") as port:
+        with Khepera4.open(port) as device:
+            assert device.version() == Version("C", 2)
+        time.sleep(0.5)  # a reconnect comes later than the mock takes to see the hang-up
+        with pytest.raises(ReplyTimeout) as info:
+            link.ping(port)
+    text = str(info.value)
+    assert "no reply to B" in text and "restart kh4server on the robot" in text and "\n" not in text
+
+
+@pytest.mark.realtime
 def test_tcp_link(tmp_path: Path) -> None:
     with link.mock_process(["--tcp", "127.0.0.1:0"]) as url, Khepera4.open(url) as device:
         assert device.version() == Version("C", 2)
