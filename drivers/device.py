@@ -146,6 +146,10 @@ class Khepera4:
             if len(line) > MAX_REPLY:
                 raise MalformedReply(letter, "no end of line", bytes(line[:80]))
             if time.monotonic() >= until:
+                if line:  # what has arrived meanwhile may complete the line (`$` then `\r\n`)
+                    line += self._io(lambda: self._port.read(self._port.in_waiting or 0))
+                if b"\n" in line:
+                    break
                 if line:
                     raise MalformedReply(letter, "truncated (no end of line before the timeout)", bytes(line))
                 raise ReplyTimeout(letter, f"within {max(0.0, until - started):.2f} s")
@@ -169,10 +173,13 @@ class Khepera4:
         letter = chr(line[0])
         allowed = retries if retries is not None else (0 if deadline is None else math.inf)
         attempt = 0
+        previous: ReplyError | None = None  # the last real failure, reported if the deadline cuts the next short
         while True:
             until = time.monotonic() + self.timeout
             if deadline is not None:
                 until = min(until, deadline)
+            if until <= time.monotonic() and previous is not None:
+                raise previous  # not a timeout of its own: the deadline came between two attempts
             try:
                 if until <= time.monotonic():
                     raise ReplyTimeout(letter, "the deadline has passed")
@@ -185,6 +192,11 @@ class Khepera4:
                 self.stats.last_error = str(exc)
                 if attempt >= allowed or (deadline is not None and time.monotonic() >= deadline):
                     raise
+                previous = exc
+            except LinkError as exc:  # counted too: a dropped link is the run's last error
+                self.stats.errors += 1
+                self.stats.last_error = str(exc)
+                raise
             attempt += 1
             self.stats.retries += 1
 

@@ -7,6 +7,8 @@ Heavy modules (cvxpy, matplotlib, the controllers) are imported inside the comma
 
 from __future__ import annotations
 
+import os
+import sys
 from enum import StrEnum
 from pathlib import Path
 from typing import Annotated
@@ -30,8 +32,38 @@ class Robot(StrEnum):
     paper = "paper"
 
 
+def _say(text: str, err: bool = False) -> None:
+    """Print; a terminal that is gone or a closed pipe (EIO, EPIPE) must not change how the run ends."""
+    try:
+        typer.echo(text, err=err)
+    except OSError:
+        _detach(2 if err else 1)
+
+
+def _detach(fd: int) -> None:
+    # Further writes (and the interpreter's flush at exit) go nowhere instead of failing again.
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, fd)
+        os.close(devnull)
+    except OSError:
+        pass
+
+
+def _interrupted_line(exc: BaseException) -> str:
+    from khepera_rhc.interrupts import interrupts, signal_name
+
+    signum = interrupts.requested
+    by = f" by {getattr(exc, 'signal_name', None) or signal_name(signum)}" if signum is not None else ""
+    if not getattr(exc, "commanded", False):
+        return f"interrupted{by} before the robot was commanded; nothing was moving"
+    if getattr(exc, "stopped", False):
+        return f"interrupted{by}; robot sent D,0,0"
+    return f"interrupted{by}; D,0,0 was not acknowledged: the robot may still be moving"
+
+
 def _fail(message: str, code: int) -> None:
-    typer.echo(f"khepera-rhc: {message}", err=True)
+    _say(f"khepera-rhc: {message}", err=True)
     raise typer.Exit(code)
 
 
@@ -44,10 +76,7 @@ def _guarded(action):
     except RunFailed as exc:
         _fail(str(exc), EXIT_FAILED)
     except KeyboardInterrupt as exc:
-        if getattr(exc, "stopped", True):
-            typer.echo("khepera-rhc: interrupted; robot sent D,0,0", err=True)
-        else:
-            typer.echo("khepera-rhc: interrupted; D,0,0 was not acknowledged: the robot may still be moving", err=True)
+        _say(f"khepera-rhc: {_interrupted_line(exc)}", err=True)
         raise typer.Exit(EXIT_INTERRUPTED) from None
     except Exception as exc:  # the driver's typed errors: one line, no traceback
         from drivers.errors import KheperaError
@@ -84,6 +113,15 @@ LogOpt = Annotated[
     ),
 ]
 ExperimentOpt = Annotated[int, typer.Option(help="1: the reference and its derivatives known ahead; 2: only r(k)")]
+OverwriteOpt = Annotated[
+    bool, typer.Option("--overwrite", help="replace an existing log and its summary (refused otherwise)")
+]
+WorkspaceOpt = Annotated[
+    float | None,
+    typer.Option(
+        help="metres from the start the reference may reach (default 10); a point beyond is refused as bad input"
+    ),
+]
 
 
 def _run(options, live: bool | None) -> None:
@@ -103,7 +141,7 @@ def _run(options, live: bool | None) -> None:
     with telemetry:
         summary = execute(prepared, on_step=telemetry)
     m = summary["metrics"]
-    typer.echo(
+    _say(
         f"{summary['exit']}: {summary['steps']} steps, IAE {m['IAE']:.3f} ISE {m['ISE']:.3f} "
         f"ITAE {m['ITAE']:.3f} ITSE {m['ITSE']:.3f}, max |cmd| {summary['max_abs_cmd']}, "
         f"misses {summary['deadline_misses']}, fallbacks {summary['fallbacks']}\n"
@@ -133,6 +171,8 @@ def track(
         None, "--live/--no-live", help="live console telemetry; default: when stdout is a terminal"
     ),
     experiment: ExperimentOpt = 1,
+    overwrite: OverwriteOpt = False,
+    workspace: WorkspaceOpt = None,
     dead_time: float = typer.Option(1.0, help="seconds without a good reply before the link counts as lost"),
     mock_args: str | None = typer.Option(
         None,
@@ -161,6 +201,8 @@ def track(
             mock=mock,
             dead_time=dead_time,
             mock_args=split_mock_args(mock_args),
+            overwrite=overwrite,
+            **({} if workspace is None else {"workspace": workspace}),
         )
         _run(options, live)
 
@@ -181,6 +223,8 @@ def simulate(
         False, "--live/--no-live", help="console telemetry (off by default: it runs faster than real time)"
     ),
     experiment: ExperimentOpt = 1,
+    overwrite: OverwriteOpt = False,
+    workspace: WorkspaceOpt = None,
 ) -> None:
     """Run the same loop against an ideal kinematic robot, as fast as the computer allows."""
     from khepera_rhc.run import RunOptions
@@ -195,6 +239,8 @@ def simulate(
         max_speed=max_speed,
         log=log,
         experiment=experiment,
+        overwrite=overwrite,
+        **({} if workspace is None else {"workspace": workspace}),
     )
     _guarded(lambda: _run(options, live))
 
@@ -259,7 +305,16 @@ def bench(
 
 
 def main() -> None:
-    app()
+    try:
+        app()
+    finally:
+        from khepera_rhc.interrupts import interrupts
+
+        interrupts.block()  # a late signal must not change the exit code the run chose
+        try:
+            sys.stdout.flush()
+        except OSError:  # stdout closed (`| head -1`) or the terminal gone: exit quietly all the same
+            _detach(1)
 
 
 if __name__ == "__main__":

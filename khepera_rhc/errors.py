@@ -10,8 +10,10 @@ class RunFailed(Exception):
 
 
 class Interrupted(KeyboardInterrupt):
-    """Ctrl-C or SIGTERM ended a run, after the loop tried D,0,0: exit 130."""
+    """A stop signal ended a run, after the loop tried D,0,0: exit 130."""
 
-    def __init__(self, stopped: bool = True) -> None:
+    def __init__(self, stopped: bool = True, commanded: bool = True, signal_name: str | None = None) -> None:
         super().__init__()
         self.stopped = stopped  # the robot acknowledged the D,0,0 (or never moved)
+        self.commanded = commanded  # a wheel command was ever sent: the robot may have moved
+        self.signal_name = signal_name  # e.g. "SIGTERM"; None when not known

@@ -1,73 +1,132 @@
-"""Ctrl-C, SIGTERM and SIGHUP during a run: turned into one clean way out that stops the robot."""
+"""Termination signals during a run: turned into one clean way out that stops the robot.
+
+Every catchable signal whose default action would end the process (Ctrl-C, SIGTERM, SIGHUP when an ssh
+session drops, Ctrl-\\ SIGQUIT, SIGPIPE, SIGUSR1/2, SIGXCPU, the timer signals) ends a run the same way:
+the robot is sent D,0,0, the log and summary are completed, exit 130. SIGKILL and SIGSTOP cannot be
+caught: after SIGKILL the robot keeps its last command (the mock robot ends with its starter).
+"""
 
 from __future__ import annotations
 
 import contextlib
+import os
+import select
 import signal
+import stat
 from collections.abc import Iterator
 from typing import Any
 
-# SIGHUP too: an ssh session to the lab PC that drops must not leave the robot running.
-STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+_NAMES = (
+    "SIGINT",
+    "SIGTERM",
+    "SIGHUP",
+    "SIGQUIT",
+    "SIGPIPE",
+    "SIGUSR1",
+    "SIGUSR2",
+    "SIGXCPU",
+    "SIGALRM",
+    "SIGVTALRM",
+    "SIGPROF",
+    "SIGPWR",
+)
+STOP_SIGNALS: tuple[signal.Signals, ...] = tuple(getattr(signal, n) for n in _NAMES if hasattr(signal, n))
+
+
+def signal_name(signum: int) -> str:
+    try:
+        return signal.Signals(signum).name
+    except ValueError:
+        return f"signal {signum}"
+
+
+def _own_broken_pipe() -> bool:
+    """True when stdout or stderr is a pipe whose reader has gone (`track ... | head -1`): the SIGPIPE
+    came from our own write to it, which fails with EPIPE and is handled there. The run goes on."""
+    poller = select.poll()
+    for fd in (1, 2):
+        try:
+            if stat.S_ISFIFO(os.fstat(fd).st_mode):
+                poller.register(fd, select.POLLOUT)
+        except OSError:
+            continue
+    return any(events & select.POLLERR for _, events in poller.poll(0))
 
 
 class Interrupts:
-    """Ctrl-C, SIGTERM and SIGHUP during a run: while armed, the first one is recorded in `requested`
-    and disarms; disarmed, they are ignored. The loop polls `stop_requested()` at each step boundary and
-    ends the run there, stopping the robot.
+    """The stop signals of the process, in one of three states:
 
-    The handler raises nothing: an asynchronous KeyboardInterrupt can land between any two bytecodes,
-    for example just before the final D,0,0, and skip it. Polling costs at most one step of latency
-    (sleeps and serial reads resume after the handler, PEP 475). Once disarmed, a second Ctrl-C or a
-    SIGTERM after a Ctrl-C cannot cut short the way out either: ignored means SIG_IGN, not a Python
-    handler, because the interpreter resets Python handlers to the default as it exits.
+    - raising (`install()`): before the run touches the robot (reading inputs, which may block on a
+      FIFO; the controller's offline stage), a stop signal raises KeyboardInterrupt at once;
+    - polled (`poll()`): from the connection on, the first stop signal is recorded in `requested` and
+      the loop ends the run at the next step boundary, stopping the robot;
+    - disarmed (`disarm()`): once the robot has been stopped, further signals are ignored.
+
+    The handler never raises while polled: an asynchronous KeyboardInterrupt can land between any two
+    bytecodes, for example just before the final D,0,0, and skip it. Polling costs at most one step of
+    latency (sleeps and serial reads resume after the handler, PEP 475). Disarmed still means our Python
+    handler, which ignores the signal: switching to SIG_IGN while a second signal is pending makes the
+    interpreter print "Signal N ignored due to race condition". At the very end the CLI blocks them
+    (`block()`), because the interpreter resets Python handlers to the default as it exits.
     """
 
     def __init__(self) -> None:
         self.armed = False
+        self.raising = False
         self.requested: int | None = None  # the first stop signal received while armed
         self._previous: dict[int, Any] | None = None
 
     def _handle(self, signum: int, frame: Any) -> None:
-        if self.armed:
-            self.requested = signum
-            self.disarm()
+        if not self.armed:
+            return
+        if signum == signal.SIGPIPE and _own_broken_pipe():
+            return
+        self.requested = signum
+        self.armed = False
+        if self.raising:
+            self.raising = False
+            raise KeyboardInterrupt
 
     def stop_requested(self) -> bool:
         return self.requested is not None
 
     def install(self) -> bool:
-        """Take over the stop signals, armed; False if already done, or not on the main thread."""
+        """Take over the stop signals, armed and raising; False if already done (then only re-armed,
+        raising) or not on the main thread."""
         if self._previous is not None:
-            self.arm()
+            self.arm(raising=True)
             return False
         try:
             self._previous = {sig: signal.signal(sig, self._handle) for sig in STOP_SIGNALS}
         except ValueError:  # not the main thread (tests): leave signals alone
             return False
-        self.armed = True
         self.requested = None
+        self.arm(raising=True)
         return True
 
-    def arm(self) -> None:
-        self._set(self._handle)
+    def arm(self, raising: bool = False) -> None:
         self.armed = self._previous is not None
+        self.raising = raising and self.armed
+
+    def poll(self) -> None:
+        """From now on a stop signal is recorded, not raised: the robot may be moving."""
+        self.raising = False
 
     def disarm(self) -> None:
-        self.armed = False
-        self._set(signal.SIG_IGN)
+        self.armed = self.raising = False
 
-    def _set(self, handler: Any) -> None:
+    def block(self) -> None:
+        """For the last moments of the process: stop signals stay pending and never act."""
         if self._previous is not None:
-            for sig in STOP_SIGNALS:
-                signal.signal(sig, handler)
+            self.disarm()
+            signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
 
     def restore(self) -> None:
         if self._previous is not None:
             for sig, handler in self._previous.items():
                 signal.signal(sig, handler)
             self._previous = None
-        self.armed = False
+        self.disarm()
 
     @contextlib.contextmanager
     def installed(self) -> Iterator[None]:

@@ -22,7 +22,7 @@ from khepera_rhc.metrics import percentiles, tracking_indices
 from khepera_rhc.odometry import Odometry
 from khepera_rhc.params import RobotParams
 from khepera_rhc.reference import ReferenceSource, ReferenceWindow
-from khepera_rhc.runlog import RunLog, StepRow
+from khepera_rhc.runlog import LogWriteError, RunLog, StepRow
 
 SENSE_SHARE = 0.45  # of Ts: the encoder read and its retries end by then
 ACTUATE_SHARE = 0.9  # of Ts: the wheel command and its retries end by then
@@ -172,6 +172,8 @@ class ControlLoop:
             stats.exit, stats.error = "invalid-command", _invalid_reason(exc)
         except self.link_errors as exc:
             stats.exit, stats.error = "link-lost", str(exc)
+        except LogWriteError as exc:  # disk full, I/O error: the log has kept every whole row
+            stats.exit, stats.error = "error", str(exc)
         except Exception as exc:  # noqa: BLE001 - a robot must stop whatever broke; the CLI shows one line
             stats.exit, stats.error = "error", f"{type(exc).__name__}: {exc}"
             stats.traceback = traceback.format_exc()
@@ -210,6 +212,16 @@ class ControlLoop:
             if row.status == "invalid":
                 raise InvalidCommand(self.stats.error or "non-finite value")
             now = self.clock.monotonic()
+            stale = max(now - self.last_sensed, now - self.last_actuated)
+            if row.status == "overrun" and stale > self.config.dead_time:
+                # The link answered; the time went into computing the command.
+                self.stats.exit = "overrun"
+                self.stats.error = (
+                    f"controller {self.controller.name} overran the step: {row.solve_ms or 0:.0f} ms for one "
+                    f"command (Ts = {ts * 1000:.0f} ms), none sent for {self.config.dead_time:g} s; "
+                    "use a faster controller or a shorter horizon"
+                )
+                return
             for what, last in (("encoder reading", self.last_sensed), ("wheel command", self.last_actuated)):
                 if now - last > self.config.dead_time:
                     self.stats.exit = "link-lost"
@@ -267,12 +279,15 @@ class ControlLoop:
                 stats.clamps += clamped
                 stats.violations += any(math.isfinite(d) and abs(d) > limit + 0.5 for d in demand)
                 stats.fallbacks += status == "fallback"
-                stats.commanded = True  # from here the robot may have received it, acknowledged or not
-                try:
-                    self.sent = self.device.set_speeds(*target, deadline=actuate_by)
-                    self.last_actuated = self.clock.monotonic()
-                except self.link_errors:
-                    status = "actuate-fail"
+                if self.clock.monotonic() >= actuate_by:
+                    status = "overrun"  # the computation used up the command's slot: not the link's fault
+                else:
+                    stats.commanded = True  # from here the robot may have received it, acknowledged or not
+                    try:
+                        self.sent = self.device.set_speeds(*target, deadline=actuate_by)
+                        self.last_actuated = self.clock.monotonic()
+                    except self.link_errors:
+                        status = "actuate-fail"
         stats.failed_steps += status in ("sense-fail", "actuate-fail")
         stats.max_abs_cmd = max(stats.max_abs_cmd, abs(self.sent[0]), abs(self.sent[1]))
         # A miss: this step's work ran into the next step's slot.

@@ -51,20 +51,30 @@ class RobotParams:
         return units * self.rad_s_per_unit
 
     def validate(self) -> None:
-        checks = [
-            (self.wheel_radius > 0, "robot.wheel_radius must be > 0 (m)"),
-            (self.wheel_distance > 0, "robot.wheel_distance must be > 0 (m)"),
-            (self.pulses_per_rev > 0, "robot.pulses_per_rev must be > 0"),
-            (self.speed_unit > 0, "robot.speed_unit must be > 0 (m/s per speed unit)"),
-            (
-                1 <= self.max_speed <= FIRMWARE_MAX_SPEED,
-                f"max speed must be an integer from 1 to {FIRMWARE_MAX_SPEED} speed units, got {self.max_speed}",
-            ),
-            (self.sample_time > 0, "robot.sample_time (Ts) must be > 0 (s)"),
-        ]
-        for ok, message in checks:
-            if not ok or not _all_finite(self):
-                raise UsageError(message if not ok else "robot parameters must be finite numbers")
+        if not _all_finite(self):
+            raise UsageError("robot parameters must be finite numbers")
+        if not 1 <= self.max_speed <= FIRMWARE_MAX_SPEED:
+            raise UsageError(
+                f"max speed must be an integer from 1 to {FIRMWARE_MAX_SPEED} speed units, got {self.max_speed}"
+            )
+        for name, (low, high, unit) in ROBOT_BOUNDS.items():
+            value = getattr(self, name)
+            if not low <= value <= high:
+                raise UsageError(
+                    f"robot.{name} = {value:g} {unit} is outside the plausible range {low:g} to {high:g} {unit} "
+                    "for a small differential-drive robot"
+                )
+
+
+# Physical plausibility of a small differential-drive robot (the Khepera IV: R = 21 mm, D = 105.4 mm):
+# a value outside is a unit mistake (mm for m) or a typo, refused before anything moves.
+ROBOT_BOUNDS: dict[str, tuple[float, float, str]] = {
+    "wheel_radius": (0.005, 0.1, "m"),
+    "wheel_distance": (0.03, 0.5, "m"),
+    "pulses_per_rev": (100, 1_000_000, "pulses"),
+    "speed_unit": (1e-5, 1e-2, "m/s per speed unit"),
+    "sample_time": (0.01, 2.0, "s"),
+}
 
 
 def _all_finite(params: Any) -> bool:
@@ -95,7 +105,9 @@ def load_toml(path: Path) -> dict[str, Any]:
     except OSError as exc:
         raise UsageError(f"config file {path} cannot be read: {exc.strerror}") from None
     except tomllib.TOMLDecodeError as exc:
-        raise UsageError(f"config file {path} is not valid TOML: {exc}") from None
+        raise UsageError(f"config file {path} is not valid TOML: {' '.join(str(exc).split())}") from None
+    except UnicodeDecodeError as exc:
+        raise UsageError(f"config file {path} is not UTF-8 text (byte {exc.start}): TOML must be UTF-8") from None
 
 
 def override(instance: Any, values: Mapping[str, Any], section: str) -> Any:
@@ -170,6 +182,12 @@ def load_config(preset: str, path: Path | None, max_speed: int | None = None) ->
         raise UsageError("[controller] must hold tables such as [controller.rhc]")
     from khepera_rhc.controllers import REGISTRY  # the registry imports nothing heavy
 
+    for name, section in controllers.items():
+        if not isinstance(section, Mapping):
+            what = "an array of tables ([[...]])" if isinstance(section, list) else f"a value ({section!r})"
+            raise UsageError(
+                f"[controller.{name}] in {path} is {what}; write it as one table: [controller.{name}] then key = value lines"
+            )
     unknown = [name for name in controllers if name not in REGISTRY]
     if unknown:
         raise UsageError(

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import math
+import os
 import shlex
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -13,11 +15,11 @@ from pathlib import Path
 from typing import Any
 
 from khepera_rhc.errors import Interrupted, RunFailed, UsageError
-from khepera_rhc.interrupts import interrupts
+from khepera_rhc.interrupts import interrupts, signal_name
 from khepera_rhc.observers import DEFAULT_NAME, Observers, RunInfo, RunObserver
-from khepera_rhc.params import Config, load_config
-from khepera_rhc.runlog import RunLog, default_log_path
-from khepera_rhc.trajectories import Trajectory, load_trajectory, parse_pose
+from khepera_rhc.params import FIRMWARE_MAX_SPEED, Config, load_config
+from khepera_rhc.runlog import RunLog, check_log_target, default_log_path, summary_path_of
+from khepera_rhc.trajectories import DEFAULT_WORKSPACE, Trajectory, check_reachable, load_trajectory, parse_pose
 
 
 @dataclass
@@ -36,6 +38,8 @@ class RunOptions:
     dead_time: float = 1.0
     mock_args: tuple[str, ...] = ()
     name: str = DEFAULT_NAME  # the robot's name in published keys and recorded channels
+    overwrite: bool = False  # replace an existing log (refused otherwise)
+    workspace: float = DEFAULT_WORKSPACE  # m: the reference must stay this close to the start
 
 
 @dataclass
@@ -70,15 +74,55 @@ def prepare(options: RunOptions) -> Prepared:
         raise UsageError(f"--duration must be a positive number of seconds, got {duration}")
     if not (math.isfinite(options.dead_time) and options.dead_time > 0):
         raise UsageError(f"--dead-time must be a positive number of seconds, got {options.dead_time}")
+    if not (math.isfinite(options.workspace) and options.workspace > 0):
+        raise UsageError(f"--workspace must be a positive number of metres, got {options.workspace}")
     _check_mock_args(options)
     ts = config.robot.sample_time
     steps = int(math.floor(duration / ts + 1e-9)) + 1
-    log_path = Path(options.log or default_log_path(trajectory.name, options.controller))
-    if log_path.with_suffix(".json") == log_path:
+    top_speed = FIRMWARE_MAX_SPEED * config.robot.speed_unit  # m/s: both wheels at the motors' ceiling
+    check_reachable(trajectory, start_pose, options.workspace, top_speed)
+    log_path = _log_path(options, trajectory)
+    return Prepared(options, config, trajectory, start_pose, steps, log_path)
+
+
+def _log_path(options: RunOptions, trajectory: Trajectory) -> Path:
+    """The log's path, checked: a .csv path, never one of the run's inputs, never an existing file
+    unless --overwrite; the default path is made unique instead."""
+    if options.log is None:
+        log_path = default_log_path(trajectory.name, options.controller)
+        stem, number = log_path.stem, 1
+        while any(p.exists() for p in _outputs(log_path, options)):
+            number += 1
+            log_path = log_path.with_name(f"{stem}-{number}.csv")
+        return log_path
+    log_path = Path(options.log)
+    if summary_path_of(log_path) == log_path:
         raise UsageError(
             f"--log {log_path}: the JSON summary is written beside the log as <stem>.json; give a .csv path"
         )
-    return Prepared(options, config, trajectory, start_pose, steps, log_path)
+    inputs = [Path(options.trajectory)] if options.trajectory not in ("eight", "circle") else []
+    inputs += [options.config] if options.config is not None else []
+    for output in _outputs(log_path, options):
+        for given in inputs:
+            if _same_file(output, given):
+                raise UsageError(f"--log {log_path} would write {output}, which is an input of this run ({given})")
+    check_log_target(log_path, options.overwrite)
+    if options.mock:
+        mock_log = log_path.with_suffix(".mock.jsonl")
+        if os.path.lexists(mock_log) and not (options.overwrite and mock_log.is_file()):
+            raise UsageError(f"--log {log_path}: {mock_log} exists; pass --overwrite to replace it")
+    return log_path
+
+
+def _outputs(log_path: Path, options: RunOptions) -> list[Path]:
+    return [log_path, summary_path_of(log_path), *([log_path.with_suffix(".mock.jsonl")] if options.mock else [])]
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    try:
+        return a.resolve() == b.resolve() or (a.exists() and b.exists() and os.path.samefile(a, b))
+    except OSError:
+        return False
 
 
 def split_mock_args(text: str | None) -> tuple[str, ...]:
@@ -125,7 +169,9 @@ def execute(
     start_controller(
         controller, ReferenceSource(prepared.trajectory, robot.sample_time, options.experiment), prepared.start_pose
     )
-    log = RunLog(prepared.log_path)
+    # From the log on, a stop signal is polled, not raised: the run's way out must complete.
+    interrupts.poll()
+    log = RunLog(prepared.log_path, overwrite=options.overwrite)
     source = ReferenceSource(prepared.trajectory, robot.sample_time, options.experiment)
     loop_config = LoopConfig(
         steps=prepared.steps,
@@ -161,14 +207,15 @@ def execute(
     )
     cpu_start = time.process_time()
     stats = LoopStats(total_steps=prepared.steps, exit="error")
-    link_stats: Any = None
+    devices: list[Any] = []  # the device, once opened: its link counters even when connecting failed
     with interrupts.installed():
+        interrupts.poll()
         try:
             if interrupts.stop_requested():  # during the set-up: do not even connect
                 raise KeyboardInterrupt
-            factory = device_factory or _default_device
+            factory = device_factory or functools.partial(_default_device, opened=devices.append)
             with factory(prepared) as (device, clock):
-                link_stats = getattr(device, "stats", None)
+                devices.append(device)
                 try:
                     stats = run_loop(device, controller, source, robot, loop_config, log, clock, watchers)
                 finally:
@@ -179,19 +226,31 @@ def execute(
             stats.exit, stats.error = "link-lost", str(exc)
         finally:
             interrupts.disarm()  # also when connecting failed
-            log.close()
+            close_error = log.close()
+            if close_error and stats.exit == "completed":
+                stats.exit, stats.error = "error", close_error
             summary = summarize(stats, **context)
+            if interrupts.requested is not None:
+                summary["signal"] = signal_name(interrupts.requested)
+            link_stats = getattr(devices[-1], "stats", None) if devices else None
             if dataclasses.is_dataclass(link_stats):
                 summary["link"] = dataclasses.asdict(link_stats)
             summary["cpu_s"] = time.process_time() - cpu_start
             if watchers.errors:
                 summary["observer_errors"] = watchers.errors
-            log.write_summary(summary)
+            summary_error = log.write_summary(summary)
             watchers.on_end(summary)
+    if summary_error:
+        stats.error = f"{stats.error}; {summary_error}" if stats.error else summary_error
     if stats.exit == "interrupted":
-        raise Interrupted(stats.stopped or not stats.commanded)
-    if stats.exit != "completed":
-        raise RunFailed(f"run ended: {stats.exit}: {stats.error}{_unstopped(stats)} (log: {log.path})")
+        raise Interrupted(
+            stats.stopped or not stats.commanded,
+            commanded=stats.commanded,
+            signal_name=summary.get("signal"),
+        )
+    if stats.exit != "completed" or summary_error:
+        exit_ = "error" if stats.exit == "completed" else stats.exit
+        raise RunFailed(f"run ended: {exit_}: {stats.error}{_unstopped(stats)} (log: {log.path})")
     return summary
 
 
@@ -221,7 +280,9 @@ def _controller_params(controller: Any) -> dict[str, Any] | None:
 
 
 @contextlib.contextmanager
-def _default_device(prepared: Prepared) -> Iterator[tuple[Any, Any]]:
+def _default_device(
+    prepared: Prepared, opened: Callable[[Any], None] = lambda device: None
+) -> Iterator[tuple[Any, Any]]:
     options = prepared.options
     robot = prepared.config.robot
     if options.port is None and not options.mock:
@@ -241,6 +302,7 @@ def _default_device(prepared: Prepared) -> Iterator[tuple[Any, Any]]:
                 link.start_mock(options.robot, prepared.start_pose, log_path=mock_log, extra_args=options.mock_args)
             )
         device = link.open_device(port, robot.max_speed)
+        opened(device)
         stack.callback(device.close)
         # A robot left moving by an earlier run that died would move through the set-up and spoil the
         # encoder reset and the start pose: stop it first. Both retried for as long as the loop would

@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import fcntl
+import io
 import json
 import math
 import os
+import stat
 from dataclasses import asdict, dataclass, fields
 from datetime import datetime
 from pathlib import Path
@@ -46,6 +50,7 @@ STATUS_DOC = {
     "sense-fail": "the encoders could not be read within the step; the last command stays on the robot",
     "actuate-fail": "the wheel command could not be sent within the step",
     "invalid": "a non-finite pose or command appeared; the run stops",
+    "overrun": "the controller's computation ran past the command's slot; nothing was sent this step",
 }
 
 
@@ -62,46 +67,170 @@ def _format(value: Any) -> str:
     return str(value)
 
 
-class RunLog:
-    """Opened before the robot moves, so an unwritable location fails first."""
+class LogWriteError(Exception):
+    """A row could not be written (disk full, I/O error): the run stops, the robot is stopped."""
 
-    def __init__(self, path: Path):
+
+SUMMARY_RESERVE = 4096  # bytes kept allocated for the summary, so a full disk can still take it
+
+
+def summary_path_of(path: Path) -> Path:
+    return Path(path).with_suffix(".json")
+
+
+def check_log_target(path: Path, overwrite: bool) -> None:
+    """Refuse, before anything moves, a log that is not a regular file or that would replace files
+    without --overwrite (the CSV and its JSON summary)."""
+    for target in (Path(path), summary_path_of(path)):
+        if not os.path.lexists(target):
+            continue
+        if not target.is_file():
+            raise UsageError(f"--log {path}: {target} exists and is not a regular file; give a .csv file path")
+        if not overwrite:
+            raise UsageError(f"--log {path}: {target} exists; pass --overwrite to replace it, or choose another path")
+
+
+class RunLog:
+    """Opened before the robot moves, so an unwritable location fails first.
+
+    The CSV is created exclusively (or, with `overwrite`, truncated only once its lock is held) and
+    locked for the whole run: two runs can never write one log. Each row goes to the file in one write
+    as its step ends; a row that cannot be written is cut back off the file, so the log always ends
+    with a whole row, and no row is written after it. The summary goes to a file reserved at the start,
+    renamed over the placeholder at the end: atomic, and possible on a disk that has since filled up.
+    """
+
+    def __init__(self, path: Path, overwrite: bool = False):
         self.path = Path(path)
-        self.summary_path = self.path.with_suffix(".json")
+        self.summary_path = summary_path_of(self.path)
+        self._reserve = self.summary_path.with_name(self.summary_path.name + ".tmp")
+        self.rows = 0
+        self.failed: str | None = None  # why the log stopped taking rows
+        self._fd: int | None = None
+        self._size = 0
+        check_log_target(self.path, overwrite)
+        flags = os.O_WRONLY | os.O_CREAT | os.O_CLOEXEC | (0 if overwrite else os.O_EXCL)
+        created = False
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._file = open(self.path, "w", newline="", encoding="utf-8")
+            fd = os.open(self.path, flags, 0o644)
+            created = not overwrite
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                os.close(fd)
+                created = False
+                raise UsageError(f"--log {self.path} is being written by another run right now") from None
+            if not stat.S_ISREG(os.fstat(fd).st_mode):
+                os.close(fd)
+                raise UsageError(f"--log {self.path} is not a regular file; give a .csv file path")
+            self._fd = fd
+            os.ftruncate(fd, 0)
+            self._write_bytes(_csv_line(COLUMNS))
             # A valid placeholder until the run ends: a run killed outright still leaves parseable JSON.
-            self.summary_path.write_text(
-                json.dumps({"exit": "running", "log": str(self.path)}) + "\n", encoding="utf-8"
+            _write_atomically(
+                self._reserve, self.summary_path, json.dumps({"exit": "running", "log": str(self.path)}) + "\n"
             )
+            with open(self._reserve, "wb") as f:
+                f.write(b" " * SUMMARY_RESERVE)
+        except FileExistsError:
+            raise UsageError(
+                f"--log {self.path} exists; pass --overwrite to replace it, or choose another path"
+            ) from None
         except OSError as exc:
+            self._abandon(created)
             raise UsageError(f"cannot write the run log {self.path}: {exc.strerror or exc}") from None
-        self._writer = csv.writer(self._file)
-        self._writer.writerow(COLUMNS)
-        self._file.flush()
-        self.rows = 0
+
+    def _abandon(self, created: bool) -> None:
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
+        for leftover in (self._reserve, *([self.path] if created else [])):
+            with contextlib.suppress(OSError):
+                leftover.unlink()
+
+    def _write_bytes(self, data: bytes) -> None:
+        assert self._fd is not None
+        view = memoryview(data)
+        while view:
+            view = view[os.write(self._fd, view) :]
+        self._size += len(data)
 
     def write(self, row: StepRow) -> None:
+        """Raises LogWriteError if the row could not be written whole; the log then takes no more."""
+        if self.failed is not None or self._fd is None:
+            raise LogWriteError(self.failed or f"the run log {self.path} is closed")
         values = asdict(row)
-        self._writer.writerow([_format(values[c]) for c in COLUMNS])
-        self._file.flush()  # row by row: a crash or a pulled plug loses at most the step in progress
+        size = self._size
+        try:
+            self._write_bytes(_csv_line([_format(values[c]) for c in COLUMNS]))
+        except OSError as exc:
+            self._size = size
+            with contextlib.suppress(OSError):  # freeing blocks needs no space
+                os.ftruncate(self._fd, size)
+            self.failed = f"cannot write the run log {self.path}: {exc.strerror or exc}"
+            raise LogWriteError(self.failed) from None
         self.rows += 1
 
-    def write_summary(self, summary: dict[str, Any]) -> None:
-        tmp = self.summary_path.with_suffix(".json.tmp")
-        with open(tmp, "w", encoding="utf-8") as f:
-            json.dump(summary, f, indent=2, default=str)
-            f.write("\n")
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, self.summary_path)
+    def write_summary(self, summary: dict[str, Any]) -> str | None:
+        """Write the summary atomically; if it does not fit (disk full), a small one saying why.
+        Returns None, or why not even the small one could be written."""
+        text = json.dumps(summary, indent=2, default=str) + "\n"
+        try:
+            _write_atomically(self._reserve, self.summary_path, text)
+            return None
+        except OSError as exc:
+            reason = exc.strerror or str(exc)
+        small = {
+            key: summary.get(key) for key in ("trajectory", "controller", "steps", "exit", "error", "stopped", "log")
+        }
+        small["exit"] = "error"
+        small["error"] = summary.get("error") or f"the summary could not be written: {reason}"
+        small["summary_error"] = f"the full summary could not be written: {reason}"
+        try:
+            _write_atomically(self._reserve, self.summary_path, json.dumps(small, default=str) + "\n")
+            return None
+        except OSError as exc:
+            with contextlib.suppress(OSError):
+                self._reserve.unlink()
+            return f"the summary {self.summary_path} could not be written: {exc.strerror or exc}"
 
-    def close(self) -> None:
-        if not self._file.closed:
-            self._file.flush()
-            os.fsync(self._file.fileno())
-            self._file.close()
+    def close(self) -> str | None:
+        """Sync and close the CSV, releasing the lock; never raises. Returns why it failed, if it did."""
+        if self._fd is None:
+            return None
+        fd, self._fd = self._fd, None
+        problem = None
+        try:
+            os.fsync(fd)
+        except OSError as exc:
+            problem = f"cannot sync the run log {self.path}: {exc.strerror or exc}"
+        finally:
+            with contextlib.suppress(OSError):
+                os.close(fd)
+        return problem
+
+
+def _csv_line(values: list[str]) -> bytes:
+    buffer = io.StringIO()
+    csv.writer(buffer).writerow(values)
+    return buffer.getvalue().encode("utf-8")
+
+
+def _write_atomically(tmp: Path, target: Path, text: str) -> None:
+    """`text` into `tmp` (overwriting blocks it already holds, without truncating it first), synced,
+    then renamed over `target`."""
+    data = text.encode("utf-8")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_CLOEXEC, 0o644)
+    try:
+        view = memoryview(data)
+        while view:
+            view = view[os.write(fd, view) :]
+        os.ftruncate(fd, len(data))
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+    os.replace(tmp, target)
 
 
 def read_log(path: Path) -> list[dict[str, str]]:

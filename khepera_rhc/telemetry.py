@@ -21,6 +21,33 @@ def _bar(value: float, limit: float, width: int = 20) -> str:
     return "█" * filled + "·" * (width - filled)
 
 
+class _QuietStream:
+    """A terminal stream whose failures (EIO once the terminal is gone: a closed ssh session, a killed
+    tmux) end the display silently instead of raising, in the loop's thread or in rich's own."""
+
+    def __init__(self, stream: TextIO):
+        self._stream = stream
+        self.broken = False
+
+    def write(self, text: str) -> int:
+        if not self.broken:
+            try:
+                return self._stream.write(text)
+            except OSError:
+                self.broken = True
+        return len(text)
+
+    def flush(self) -> None:
+        if not self.broken:
+            try:
+                self._stream.flush()
+            except OSError:
+                self.broken = True
+
+    def __getattr__(self, name: str):  # isatty, fileno, encoding: rich asks the real stream
+        return getattr(self._stream, name)
+
+
 class LiveTelemetry:
     """Shares the latest row with a rich Live display; the loop never waits for the terminal."""
 
@@ -41,6 +68,7 @@ class LiveTelemetry:
             TimeRemainingColumn(),
         )
         self.task = self.progress.add_task(title, total=(total_steps - 1) * sample_time)
+        console = console or Console(file=_QuietStream(sys.stdout))  # type: ignore[arg-type]
         self.live = Live(self._render(), console=console, refresh_per_second=4, get_renderable=self._render)
 
     def __enter__(self) -> LiveTelemetry:
@@ -48,7 +76,10 @@ class LiveTelemetry:
         return self
 
     def __exit__(self, *exc: object) -> None:
-        self.live.__exit__(*exc)
+        try:
+            self.live.__exit__(*exc)
+        except OSError:  # the terminal is gone: nothing to restore on it
+            pass
 
     def __call__(self, row: StepRow, stats: LoopStats) -> None:
         with self._lock:

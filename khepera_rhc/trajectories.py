@@ -23,6 +23,7 @@ class Trajectory:
     duration: float
     start_pose: tuple[float, float, float] | None
     _sample: Callable[[Array], tuple[Array, Array, Array]]
+    knots: tuple[float, ...] = ()  # run times where the path has corners (a CSV file's rows)
 
     def sample(self, t: Array | float) -> tuple[Array, Array, Array]:
         """Position, velocity and acceleration at times t: arrays of shape (len(t), 2)."""
@@ -50,6 +51,33 @@ def _sinusoid(ax: float, wx: float, px: float, ay: float, wy: float, py: float):
     return sample
 
 
+DEFAULT_WORKSPACE = 10.0  # m: how far from the start the reference may go (track/simulate --workspace)
+
+
+def check_reachable(trajectory: Trajectory, start_pose, workspace: float, top_speed: float) -> None:
+    """Before anything moves: the whole reference within `workspace` m of the start position, and its
+    speed within `top_speed` m/s (both wheels at the motors' ceiling). UsageError with one line."""
+    times = np.union1d(np.linspace(0.0, trajectory.duration, 2001), np.asarray(trajectory.knots, dtype=float))
+    with np.errstate(all="ignore"):
+        pos, vel, _ = trajectory.sample(times)
+        distance = np.hypot(pos[:, 0] - start_pose[0], pos[:, 1] - start_pose[1])
+        speed = np.hypot(vel[:, 0], vel[:, 1])
+    far = np.nonzero(~(distance <= workspace))[0]
+    if far.size:
+        i = far[0]
+        raise UsageError(
+            f"trajectory {trajectory.name}: the reference at t = {times[i]:g} s is {distance[i]:.4g} m from the "
+            f"start, beyond the {workspace:g} m workspace (positions in m? widen with --workspace M)"
+        )
+    fast = np.nonzero(~(speed <= top_speed))[0]
+    if fast.size:
+        i = fast[0]
+        raise UsageError(
+            f"trajectory {trajectory.name}: the reference moves at {speed[i]:.4g} m/s at t = {times[i]:g} s, "
+            f"faster than the wheels can go ({top_speed:.3g} m/s at the motors' limit; times in s?)"
+        )
+
+
 # The paper's trajectories (section IV): r(t) = [0.6 sin(t/3.5), 0.6 sin(t/7)], and
 # r(t) = [0.3 sin(t/3.8), 0.3 cos(t/3.8)] (a cosine is a sine shifted by pi/2).
 EIGHT = Trajectory("eight", 44.0, (0.6, 0.0, math.pi), _sinusoid(0.6, 1 / 3.5, 0.0, 0.6, 1 / 7, 0.0))
@@ -75,7 +103,7 @@ def load_csv(path: Path) -> Trajectory:
     Optional columns theta... are not used; a comment line '# start: x,y,theta' sets the start pose.
     """
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8-sig")  # a BOM, as spreadsheets write it, is not part of the header
     except FileNotFoundError:
         raise UsageError(f"trajectory file {path} does not exist") from None
     except (OSError, UnicodeDecodeError) as exc:
@@ -133,7 +161,7 @@ def load_csv(path: Path) -> Trajectory:
         vel = np.where(((times < 0.0) | (times > t[-1] - t[0]))[:, None], 0.0, vel)
         return pos, vel, np.zeros_like(pos)
 
-    return Trajectory(path.stem, float(t[-1] - t[0]), start_pose, sample)
+    return Trajectory(path.stem, float(t[-1] - t[0]), start_pose, sample, tuple((t - t[0]).tolist()))
 
 
 def parse_pose(text: str, where: str = "--start") -> tuple[float, float, float]:
