@@ -32,20 +32,34 @@ class LoggedRun:
 
 
 def load_run(path: Path, needed: tuple[str, ...] = NEEDED) -> LoggedRun:
-    """Read and check a run log; UsageError with one line for whatever makes it unusable."""
+    """Read and check a run log; UsageError with one line for whatever makes it unusable.
+
+    Whatever the loop can leave is read: a run cut off mid-row (the partial last line is left out), a
+    run that ended before its first step (no rows), `invalid` rows with empty or non-finite fields
+    (left out of the indices). A log that cannot be one run (t or k going backwards: two logs joined)
+    is refused."""
     path = Path(path)
     try:
-        with open(path, newline="", encoding="utf-8") as f:
-            reader = csv.DictReader(f)
-            header = reader.fieldnames
-            rows = list(reader)
+        with open(path, newline="", encoding="utf-8-sig") as f:
+            text = f.read()
     except FileNotFoundError:
         raise UsageError(f"run log {path} does not exist") from None
     except IsADirectoryError:
         raise UsageError(f"run log {path} is a directory, not a CSV file") from None
     except OSError as exc:
         raise UsageError(f"cannot read the run log {path}: {exc.strerror or exc}") from None
-    except (UnicodeDecodeError, csv.Error) as exc:
+    except UnicodeDecodeError as exc:
+        raise UsageError(f"run log {path} is not a readable CSV file: {exc}") from None
+    notes = []
+    lines = text.splitlines(keepends=True)
+    if len(lines) > 1 and not lines[-1].endswith(("\n", "\r")):  # a run cut off mid-write
+        lines = lines[:-1]
+        notes.append("the last row was incomplete and is left out")
+    try:
+        reader = csv.DictReader(lines)
+        header = reader.fieldnames
+        rows = list(reader)
+    except csv.Error as exc:
         raise UsageError(f"run log {path} is not a readable CSV file: {exc}") from None
     if not header:
         raise UsageError(f"run log {path} is empty: no header line")
@@ -54,24 +68,38 @@ def load_run(path: Path, needed: tuple[str, ...] = NEEDED) -> LoggedRun:
         raise UsageError(
             f"run log {path} lacks the column(s) {', '.join(missing)} (header: {','.join(h or '' for h in header)})"
         )
-    if not rows:
-        raise UsageError(f"run log {path} has a header but no steps")
-    notes = []
-    if _ragged(rows[-1]) and len(rows) > 1:  # a run cut off mid-write: the last line may be partial
-        rows = rows[:-1]
-        notes.append("the last row was incomplete and is left out")
     ragged = next((i for i, r in enumerate(rows) if _ragged(r)), None)
     if ragged is not None:
         raise UsageError(f"run log {path}: row {ragged + 1} does not have as many fields as the header")
-    names = [c for c in (*needed, *PLOT_COLUMNS, *OPTIONAL) if c in header]
+    names = [c for c in (*needed, *PLOT_COLUMNS, *OPTIONAL, "k") if c in header]
     try:
         columns = to_columns(rows, dict.fromkeys(names))
     except ValueError as exc:
         raise UsageError(f"run log {path}: {exc}") from None
-    for c in NEEDED:
-        if not np.all(np.isfinite(columns[c])):
-            bad = int(np.argmin(np.isfinite(columns[c])))
+    invalid = np.array([r.get("status") == "invalid" for r in rows], dtype=bool)
+    for c in ("t", "k"):
+        if c not in columns:
+            continue
+        values = columns[c]
+        if not np.all(np.isfinite(values)):
+            bad = int(np.argmin(np.isfinite(values)))
             raise UsageError(f"run log {path}: row {bad + 1}: column {c} is empty or not finite")
+        back = np.nonzero(np.diff(values) <= 0)[0]
+        if back.size:
+            i = int(back[0]) + 1
+            raise UsageError(
+                f"run log {path}: row {i + 1}: {c} = {values[i]:g} after {values[i - 1]:g} does not increase "
+                "(several runs in one file?); a run log is one run"
+            )
+    error = columns["error"]
+    with np.errstate(invalid="ignore"):
+        bad_error = ~(np.isfinite(error) & (error >= 0))
+    unusable = np.nonzero(bad_error & ~invalid)[0]
+    if unusable.size:
+        i = int(unusable[0])
+        raise UsageError(f"run log {path}: row {i + 1}: column error is empty, negative or not finite")
+    if np.any(bad_error):
+        notes.append(f"{int(np.sum(bad_error))} invalid row(s) without a finite error are left out of the indices")
     statuses = Counter(r.get("status") or "?" for r in rows) if "status" in header else Counter()
     return LoggedRun(path, rows, columns, statuses, summary_beside(path), notes)
 
@@ -84,13 +112,14 @@ def describe(run: LoggedRun) -> dict[str, Any]:
     """Everything the report prints, as data (used by tests and scripts)."""
     cols = run.columns
     t = cols["t"]
+    usable = np.isfinite(cols["error"])  # invalid rows (a run that blew up) are left out
     limit = speed_limit(run.summary)
     out: dict[str, Any] = {
         "log": str(run.path),
         "steps": len(t),
-        "t_start": float(t[0]),
-        "t_end": float(t[-1]),
-        "metrics": tracking_indices(t, cols["error"]),
+        "t_start": float(t[0]) if len(t) else None,
+        "t_end": float(t[-1]) if len(t) else None,
+        "metrics": tracking_indices(t[usable], cols["error"][usable]),
         "limit": limit,
         "statuses": dict(run.statuses),
         "fallbacks": run.statuses.get("fallback", 0),
@@ -132,6 +161,10 @@ def format_report(info: dict[str, Any]) -> str:
         lines.append(f"run: {' · '.join(what)} · {exit_}")
     else:
         lines.append("run: no summary beside the log (limit assumed 250 speed units)")
+    if not info["steps"]:
+        lines.append("steps: 0 (the run ended before its first step)")
+        lines.extend(f"note: {n}" for n in info.get("notes", []))
+        return "\n".join(lines)
     lines.append(f"steps: {info['steps']} (t {info['t_start']:.2f} to {info['t_end']:.2f} s)")
     lines.append(f"IAE {m['IAE']:.3f}  ISE {m['ISE']:.3f}  ITAE {m['ITAE']:.3f}  ITSE {m['ITSE']:.3f}")
     wheels = []
@@ -162,6 +195,10 @@ def format_report(info: dict[str, Any]) -> str:
 
 
 def run_report(log: Path, plot: Path | None) -> dict[str, Any]:
+    if plot is not None:
+        for own in (Path(log), Path(log).with_suffix(".json")):
+            if Path(plot).resolve() == own.resolve():
+                raise UsageError(f"--plot {plot} would overwrite {own}; give a .png path of its own")
     run = load_run(Path(log), NEEDED + (PLOT_COLUMNS if plot is not None else ()))
     info = describe(run)
     print(format_report(info))

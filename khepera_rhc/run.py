@@ -193,7 +193,8 @@ def execute(
     }
     if options.mock_args:
         context["mock_args"] = list(options.mock_args)
-    watchers = Observers([*observers, *([_CallbackObserver(on_step)] if on_step else [])])
+    telemetry = _CallbackObserver(on_step) if on_step else None
+    watchers = Observers([*observers, *([telemetry] if telemetry else [])])
     watchers.on_start(
         RunInfo(
             name=options.name,
@@ -236,6 +237,8 @@ def execute(
             if dataclasses.is_dataclass(link_stats):
                 summary["link"] = dataclasses.asdict(link_stats)
             summary["cpu_s"] = time.process_time() - cpu_start
+            if telemetry is not None and telemetry.error:
+                summary["telemetry_error"] = telemetry.error
             if watchers.errors:
                 summary["observer_errors"] = watchers.errors
             summary_error = log.write_summary(summary)
@@ -258,7 +261,17 @@ class _CallbackObserver:
     """A plain on_step callable (the console telemetry) as an observer."""
 
     def __init__(self, on_step: Callable[[Any, Any], None]):
-        self.on_step = on_step
+        self._on_step: Callable[[Any, Any], None] | None = on_step
+        self.error: str | None = None  # why the display was switched off (a closed pipe, a gone terminal)
+
+    def on_step(self, row: Any, stats: Any) -> None:
+        if self._on_step is None:
+            return
+        try:
+            self._on_step(row, stats)
+        except Exception as exc:  # noqa: BLE001 - the display is switched off; the control goes on
+            self._on_step = None
+            self.error = f"{type(exc).__name__}: {exc}"
 
     def on_start(self, info: RunInfo) -> None:
         pass

@@ -214,7 +214,6 @@ def test_report_of_a_log_without_a_summary(subset, tmp_path):
     [
         (None, "does not exist"),
         ("a,b\n1,2\n", "lacks the column(s) t, error"),
-        ("t,error\n", "has a header but no steps"),
         ("t,error\n0,0.5\nzero,0.4\n0.3,0.3\n", "row 2: column t is not a number"),
         ("", "is empty"),
     ],
