@@ -15,7 +15,7 @@ import numpy as np
 
 from khepera_rhc.errors import UsageError
 from khepera_rhc.metrics import percentiles, tracking_indices
-from khepera_rhc.plots import PLOT_COLUMNS, speed_limit, summary_beside, to_columns
+from khepera_rhc.plots import DEFAULT_LIMIT, PLOT_COLUMNS, speed_limit, summary_beside, to_columns
 
 NEEDED = ("t", "error")  # what the indices need; the figure needs PLOT_COLUMNS
 OPTIONAL = ("cmd_left", "cmd_right", "demand_left", "demand_right", "clamped", "solve_ms", "period_ms")
@@ -160,7 +160,7 @@ def format_report(info: dict[str, Any]) -> str:
         exit_ = f"exit {run.get('exit')}" + (f" ({run['error']})" if run.get("error") else "")
         lines.append(f"run: {' · '.join(what)} · {exit_}")
     else:
-        lines.append("run: no summary beside the log (limit assumed 250 speed units)")
+        lines.append(f"run: no summary beside the log (limit assumed {DEFAULT_LIMIT} speed units)")
     if not info["steps"]:
         lines.append("steps: 0 (the run ended before its first step)")
         lines.extend(f"note: {n}" for n in info.get("notes", []))

@@ -18,6 +18,7 @@ from khepera_rhc.errors import Interrupted, RunFailed, UsageError
 from khepera_rhc.interrupts import interrupts, signal_name
 from khepera_rhc.observers import DEFAULT_NAME, Observers, RunInfo, RunObserver
 from khepera_rhc.params import FIRMWARE_MAX_SPEED, Config, load_config
+from khepera_rhc.results import RunExit, RunMode, RunSummary
 from khepera_rhc.runlog import RunLog, check_log_target, default_log_path, summary_path_of
 from khepera_rhc.trajectories import DEFAULT_WORKSPACE, Trajectory, check_reachable, load_trajectory, parse_pose
 
@@ -30,10 +31,11 @@ class RunOptions:
     config: Path | None = None
     start: str | None = None
     duration: float | None = None
-    max_speed: int | None = None  # None: the preset's or the config file's limit (250 by default)
+    max_speed: int | None = None  # None: the preset's or the config file's limit (RobotParams' by default)
     log: Path | None = None
     experiment: int = 1
-    port: str | None = None  # None: simulate with the ideal robot
+    mode: RunMode = RunMode.simulate  # simulate: the ideal robot; track: a robot over the serial stack
+    port: str | None = None  # with track: the serial device or URL (ignored with mock)
     mock: bool = False
     dead_time: float = 1.0
     mock_args: tuple[str, ...] = ()
@@ -54,12 +56,16 @@ class Prepared:
 
 def prepare(options: RunOptions) -> Prepared:
     """Validate every input before anything moves; raises UsageError with one clear line."""
-    if options.max_speed is not None and not 1 <= options.max_speed <= 1200:
-        raise UsageError(f"--max-speed must be from 1 to 1200 speed units, got {options.max_speed}")
+    if options.mode == RunMode.track and options.port is None and not options.mock:
+        raise UsageError("a track run needs --port or --mock")
+    if options.mode == RunMode.simulate and (options.port is not None or options.mock):
+        raise UsageError("a simulated run drives the ideal robot: --port and --mock belong to track")
     if options.experiment not in (1, 2):
         raise UsageError(f"--experiment must be 1 or 2, got {options.experiment}")
     trajectory = load_trajectory(options.trajectory)
-    config = load_config(options.robot, options.config, options.max_speed)
+    from khepera_rhc.controllers import REGISTRY  # the registry imports no controller module
+
+    config = load_config(options.robot, options.config, options.max_speed, known_controllers=REGISTRY)
     if options.start is not None:
         start_pose = parse_pose(options.start)
     elif trajectory.start_pose is not None:
@@ -154,7 +160,7 @@ def execute(
     on_step: Callable | None = None,
     observers: Sequence[RunObserver] = (),
     device_factory: Callable[[Prepared], contextlib.AbstractContextManager] | None = None,
-) -> dict[str, Any]:
+) -> RunSummary:
     """Run to the end; returns the summary (also written beside the log). Raises KeyboardInterrupt on
     Ctrl-C/SIGTERM after stopping the robot and writing the summary; RunFailed when the run failed."""
     from khepera_rhc.controllers import make_controller
@@ -187,14 +193,13 @@ def execute(
         "controller_params": _controller_params(controller),
         "start_pose": list(prepared.start_pose),
         "port": options.port if not options.mock else "mock",
-        "mode": "simulate" if options.port is None and not options.mock else "track",
+        "mode": options.mode,
         "log": str(log.path),
         "started_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     }
     if options.mock_args:
         context["mock_args"] = list(options.mock_args)
-    telemetry = _CallbackObserver(on_step) if on_step else None
-    watchers = Observers([*observers, *([telemetry] if telemetry else [])])
+    watchers = Observers([*observers, *([_CallbackObserver(on_step)] if on_step else [])])
     watchers.on_start(
         RunInfo(
             name=options.name,
@@ -207,7 +212,7 @@ def execute(
         )
     )
     cpu_start = time.process_time()
-    stats = LoopStats(total_steps=prepared.steps, exit="error")
+    stats = LoopStats(total_steps=prepared.steps, exit=RunExit.error)
     devices: list[Any] = []  # the device, once opened: its link counters even when connecting failed
     with interrupts.installed():
         interrupts.poll()
@@ -222,37 +227,30 @@ def execute(
                 finally:
                     interrupts.disarm()  # the robot has been stopped; nothing may cut the rest short
         except KeyboardInterrupt:  # while connecting or starting the mock: nothing moved yet
-            stats.exit = "interrupted"
+            stats.exit = RunExit.interrupted
         except link_errors() as exc:  # the link failed while connecting: nothing moved yet
-            stats.exit, stats.error = "link-lost", str(exc)
+            stats.exit, stats.error = RunExit.link_lost, str(exc)
         finally:
             interrupts.disarm()  # also when connecting failed
             close_error = log.close()
-            if close_error and stats.exit == "completed":
-                stats.exit, stats.error = "error", close_error
+            if close_error and stats.exit == RunExit.completed:
+                stats.exit, stats.error = RunExit.error, close_error
             summary = summarize(stats, **context)
             if interrupts.requested is not None:
-                summary["signal"] = signal_name(interrupts.requested)
+                summary.signal = signal_name(interrupts.requested)
             link_stats = getattr(devices[-1], "stats", None) if devices else None
-            if dataclasses.is_dataclass(link_stats):
-                summary["link"] = dataclasses.asdict(link_stats)
-            summary["cpu_s"] = time.process_time() - cpu_start
-            if telemetry is not None and telemetry.error:
-                summary["telemetry_error"] = telemetry.error
-            if watchers.errors:
-                summary["observer_errors"] = watchers.errors
+            if dataclasses.is_dataclass(link_stats) and not isinstance(link_stats, type):
+                summary.link = dataclasses.asdict(link_stats)
+            summary.cpu_s = time.process_time() - cpu_start
+            summary.observer_errors = list(watchers.errors) or None
             summary_error = log.write_summary(summary)
             watchers.on_end(summary)
     if summary_error:
         stats.error = f"{stats.error}; {summary_error}" if stats.error else summary_error
-    if stats.exit == "interrupted":
-        raise Interrupted(
-            stats.stopped or not stats.commanded,
-            commanded=stats.commanded,
-            signal_name=summary.get("signal"),
-        )
-    if stats.exit != "completed" or summary_error:
-        exit_ = "error" if stats.exit == "completed" else stats.exit
+    if stats.exit == RunExit.interrupted:
+        raise Interrupted(stats.stopped or not stats.commanded, commanded=stats.commanded, signal_name=summary.signal)
+    if stats.exit != RunExit.completed or summary_error:
+        exit_ = RunExit.error if stats.exit == RunExit.completed else stats.exit
         raise RunFailed(f"run ended: {exit_}: {stats.error}{_unstopped(stats)} (log: {log.path})")
     return summary
 
@@ -261,22 +259,12 @@ class _CallbackObserver:
     """A plain on_step callable (the console telemetry) as an observer."""
 
     def __init__(self, on_step: Callable[[Any, Any], None]):
-        self._on_step: Callable[[Any, Any], None] | None = on_step
-        self.error: str | None = None  # why the display was switched off (a closed pipe, a gone terminal)
-
-    def on_step(self, row: Any, stats: Any) -> None:
-        if self._on_step is None:
-            return
-        try:
-            self._on_step(row, stats)
-        except Exception as exc:  # noqa: BLE001 - the display is switched off; the control goes on
-            self._on_step = None
-            self.error = f"{type(exc).__name__}: {exc}"
+        self.on_step = on_step
 
     def on_start(self, info: RunInfo) -> None:
         pass
 
-    def on_end(self, summary: Any) -> None:
+    def on_end(self, summary: RunSummary) -> None:
         pass
 
 
@@ -298,7 +286,7 @@ def _default_device(
 ) -> Iterator[tuple[Any, Any]]:
     options = prepared.options
     robot = prepared.config.robot
-    if options.port is None and not options.mock:
+    if options.mode == RunMode.simulate:
         from khepera_rhc.sim import IdealRobot, SimClock
 
         clock = SimClock()

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from khepera_rhc.errors import UsageError
+from khepera_rhc.results import RunExit, RunSummary, StepStatus
 
 
 @dataclass
@@ -43,14 +44,15 @@ class StepRow:
 
 COLUMNS = [f.name for f in fields(StepRow)]
 
-# Row statuses beyond interface.md's `ok` and `fallback`.
-STATUS_DOC = {
-    "ok": "online solve optimal (or a controller without a solver)",
-    "fallback": "the online solve failed; the offline gain was used",
-    "sense-fail": "the encoders could not be read within the step; the last command stays on the robot",
-    "actuate-fail": "the wheel command could not be sent within the step",
-    "invalid": "a non-finite pose or command appeared; the run stops",
-    "overrun": "the controller's computation ran past the command's slot; nothing was sent this step",
+# Every row status (docs/interface.md).
+STATUS_DOC: dict[StepStatus, str] = {
+    StepStatus.ok: "online solve optimal (or a controller without a solver)",
+    StepStatus.fallback: "the online solve failed; the offline gain was used",
+    StepStatus.sense_fail: "the encoders could not be read within the step; the last command stays on the robot",
+    StepStatus.actuate_fail: "the wheel command could not be sent within the step",
+    StepStatus.invalid: "a non-finite pose or command appeared; the run stops",
+    StepStatus.no_reference: "no fresh streamed reference point: the robot is held stopped",
+    StepStatus.overrun: "the controller's computation ran past the command's slot; nothing was sent this step",
 }
 
 
@@ -129,7 +131,9 @@ class RunLog:
             self._write_bytes(_csv_line(COLUMNS))
             # A valid placeholder until the run ends: a run killed outright still leaves parseable JSON.
             _write_atomically(
-                self._reserve, self.summary_path, json.dumps({"exit": "running", "log": str(self.path)}) + "\n"
+                self._reserve,
+                self.summary_path,
+                json.dumps({"exit": RunExit.running, "log": str(self.path)}) + "\n",
             )
             with open(self._reserve, "wb") as f:
                 f.write(b" " * SUMMARY_RESERVE)
@@ -172,20 +176,18 @@ class RunLog:
             raise LogWriteError(self.failed) from None
         self.rows += 1
 
-    def write_summary(self, summary: dict[str, Any]) -> str | None:
+    def write_summary(self, summary: RunSummary) -> str | None:
         """Write the summary atomically; if it does not fit (disk full), a small one saying why.
         Returns None, or why not even the small one could be written."""
-        text = json.dumps(summary, indent=2, default=str) + "\n"
         try:
-            _write_atomically(self._reserve, self.summary_path, text)
+            _write_atomically(self._reserve, self.summary_path, summary.to_json() + "\n")
             return None
         except OSError as exc:
             reason = exc.strerror or str(exc)
-        small = {
-            key: summary.get(key) for key in ("trajectory", "controller", "steps", "exit", "error", "stopped", "log")
-        }
-        small["exit"] = "error"
-        small["error"] = summary.get("error") or f"the summary could not be written: {reason}"
+        full = summary.as_dict()
+        small = {key: full.get(key) for key in ("trajectory", "controller", "steps", "exit", "error", "stopped", "log")}
+        small["exit"] = str(RunExit.error)
+        small["error"] = full.get("error") or f"the summary could not be written: {reason}"
         small["summary_error"] = f"the full summary could not be written: {reason}"
         try:
             _write_atomically(self._reserve, self.summary_path, json.dumps(small, default=str) + "\n")

@@ -21,6 +21,7 @@ from pathlib import Path
 import pytest
 import serial
 
+from drivers.protocol import FIRMWARE_MAX_SPEED
 from khepera_rhc.link import mock_process
 from khepera_rhc.params import PRESETS
 from mock_robot.kh4server import c_atoi, request_text, split_args
@@ -85,7 +86,9 @@ def test_arguments_are_read_with_atoi(tmp_path: Path) -> None:
         assert ask(port, b"D,,-20\n") == b"d\r\n"  # strtok: an empty field vanishes
         assert ask(port, b"E\n") == b"e,-20,0\r\n"
         assert ask(port, b"D,5000,-9999\n") == b"d\r\n"
-        assert ask(port, b"E\n") == b"e,1200,-1200\r\n"  # the motor controller's ceiling
+        assert (
+            ask(port, b"E\n") == f"e,{FIRMWARE_MAX_SPEED},-{FIRMWARE_MAX_SPEED}\r\n".encode()
+        )  # the motor controller's ceiling
         long_line = b"D," + b"0" * 85 + b"5,7\n"  # past 82 characters the line is not read
         assert ask(port, long_line) == b"d\r\n"
         assert ask(port, b"E\n") == b"e,0,0\r\n"  # not 5,7
@@ -372,3 +375,15 @@ def test_request_text() -> None:
     assert request_text(b"D,1,2\r") == b"D,1,2"
     assert request_text(b"B\rR") == b"B"
     assert request_text(b"x" * 100) == b"x" * 82
+
+
+def test_the_mock_imports_nothing_of_the_application() -> None:
+    # Its physics is what the odometry is checked against: it must not be the odometry.
+    code = (
+        "import sys, pkgutil, importlib, mock_robot\n"
+        "for m in pkgutil.iter_modules(mock_robot.__path__):\n    if m.name != '__main__': importlib.import_module('mock_robot.' + m.name)\n"
+        "bad = sorted(n for n in sys.modules if n.split('.')[0] in ('khepera_rhc', 'cvxpy', 'scipy'))\n"
+        "print(','.join(bad))\n"
+    )
+    result = subprocess.run([sys.executable, "-P", "-c", code], capture_output=True, text=True, check=True)
+    assert result.stdout.strip() == ""
