@@ -258,13 +258,12 @@ class Khepera4:
         letter = chr(line[0])
         allowed = retries if retries is not None else (0 if deadline is None else math.inf)
         attempt = 0
-        previous: ReplyError | None = None  # the last real failure, reported if the deadline cuts the next short
+        previous: ReplyError | None = None  # the last full attempt's failure
         while True:
             until = self.clock.monotonic() + self.timeout
             if deadline is not None:
                 until = min(until, deadline)
-            if until <= self.clock.monotonic() and previous is not None:
-                raise previous  # not a timeout of its own: the deadline came between two attempts
+            cut_short = until - self.clock.monotonic() < self.timeout  # by the deadline
             try:
                 if until <= self.clock.monotonic():
                     raise ReplyTimeout(letter, "the deadline has passed")
@@ -279,6 +278,9 @@ class Khepera4:
                 self.stats.last_error = str(exc)
                 if attempt >= allowed or (deadline is not None and self.clock.monotonic() >= deadline):
                     log.info("%s: giving up on %s: %s", self.name, letter, exc)
+                    if cut_short and isinstance(exc, ReplyTimeout) and previous is not None:
+                        # The deadline, not the robot, ended the last attempt: the one before says why.
+                        raise previous from None
                     raise
                 log.info("%s: retrying %s after: %s", self.name, letter, exc)
                 previous = exc

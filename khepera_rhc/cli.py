@@ -7,6 +7,7 @@ Heavy modules (cvxpy, matplotlib, the controllers) are imported inside the comma
 
 from __future__ import annotations
 
+import logging
 import os
 import sys
 from enum import StrEnum
@@ -313,6 +314,9 @@ def bench(
 
 
 def main() -> None:
+    # The driver's warnings repeat what the one-line error already says; without a handler of ours,
+    # Python would print them bare on stderr. A configured root logger (-v) still receives them.
+    logging.getLogger("drivers").addHandler(logging.NullHandler())
     try:
         app()
     finally:
