@@ -277,7 +277,7 @@ def _unstopped(stats: Any) -> str:
 
 def _controller_params(controller: Any) -> dict[str, Any] | None:
     params = getattr(controller, "params", None)
-    return dataclasses.asdict(params) if dataclasses.is_dataclass(params) else None
+    return dataclasses.asdict(params) if dataclasses.is_dataclass(params) and not isinstance(params, type) else None
 
 
 @contextlib.contextmanager
@@ -301,9 +301,12 @@ def _default_device(
             port = stack.enter_context(
                 link.start_mock(options.robot, prepared.start_pose, log_path=mock_log, extra_args=options.mock_args)
             )
+        assert port is not None  # prepare: a track run has --port or --mock
         device = link.open_device(port, robot.max_speed)
         opened(device)
-        stack.callback(device.close)
+        # No D,0,0 of its own at close: the loop's way out (or the set-up's stop, retried for the dead
+        # time) has sent it already, and one more failure would only repeat the run's error line.
+        stack.callback(device.close, stop=False)
         # A robot left moving by an earlier run that died would move through the set-up and spoil the
         # encoder reset and the start pose: stop it first. Both retried for as long as the loop would
         # wait for a good reply: one glitch must not end a run.
