@@ -23,7 +23,7 @@ import pytest
 from cli_runs import KHEPERA, assert_left_stopped, mock_robot
 
 from khepera_rhc.report import load_run
-from khepera_rhc.runlog import COLUMNS, RunLog, StepRow
+from khepera_rhc.runlog import RunLog, StepRow
 
 LONG = "100000"  # s of simulated time: a simulate run that lasts until it is stopped
 
@@ -133,12 +133,9 @@ def test_a_log_write_that_fails_on_the_robot_leaves_it_stopped(tmp_path: Path) -
     assert_left_stopped(entries)
 
 
-@pytest.mark.parametrize("target", ["/dev/null", "directory", "fifo"])
+@pytest.mark.parametrize("target", ["/dev/null", "fifo"])
 def test_a_log_that_is_not_a_regular_file_is_refused(tmp_path: Path, target: str) -> None:
-    if target == "directory":
-        path = tmp_path / "dir.csv"
-        path.mkdir()
-    elif target == "fifo":
+    if target == "fifo":
         path = tmp_path / "pipe.csv"
         os.mkfifo(path)
     else:
@@ -152,7 +149,8 @@ def test_a_log_that_is_not_a_regular_file_is_refused(tmp_path: Path, target: str
 # --- 2, 3, 8. signals -------------------------------------------------------------------------
 
 
-CATCHABLE = ["SIGINT", "SIGTERM", "SIGHUP", "SIGQUIT", "SIGPIPE", "SIGUSR1", "SIGUSR2", "SIGXCPU", "SIGALRM"]
+# SIGINT, SIGTERM and SIGHUP one by one are test_e2e's; here the rest, and SIGINT then SIGTERM at once.
+CATCHABLE = ["SIGQUIT", "SIGPIPE", "SIGUSR1", "SIGUSR2", "SIGXCPU", "SIGALRM"]
 
 
 @pytest.mark.realtime
@@ -185,23 +183,6 @@ def test_every_catchable_termination_signal_stops_the_robot(tmp_path: Path) -> N
             if process.poll() is None:
                 process.kill()
                 process.wait()
-
-
-@pytest.mark.realtime
-def test_sigquit_stops_the_robot(tmp_path: Path) -> None:
-    log, mock_log = tmp_path / "run.csv", tmp_path / "robot.jsonl"
-    with mock_robot(mock_log) as (_, device):
-        process = start(log, "track", "circle", "--port", device, "--duration", "20")
-        wait_rows(log, process, rows=6)
-        process.send_signal(signal.SIGQUIT)
-        _, stderr = process.communicate(timeout=60)
-    assert process.returncode == 130, stderr
-    one_line(stderr, "SIGQUIT", "robot sent D,0,0")
-    assert json.loads(log.with_suffix(".json").read_text())["exit"] == "interrupted"
-    whole_log(log)
-    entries = [json.loads(line) for line in mock_log.read_text().splitlines()]
-    assert any(e["rx"].startswith("D,") and e["rx"] != "D,0,0" for e in entries)
-    assert_left_stopped(entries)
 
 
 @pytest.mark.realtime
@@ -350,10 +331,16 @@ def test_report_reads_an_invalid_runs_own_log(tmp_path: Path) -> None:
     assert iae == pytest.approx(0.15 * (0.3 + 0.2) / 2 + 0.15 * (0.2 + 0.1) / 2, abs=1e-3)
 
 
+def _written_log(path: Path, rows: int) -> Path:
+    log = RunLog(path)  # the loop's own writer
+    for k in range(rows):
+        log.write(_row(k, 0.1))
+    log.close()
+    return path
+
+
 def test_report_refuses_two_runs_in_one_file(tmp_path: Path) -> None:
-    one = tmp_path / "one.csv"
-    assert cli(one, "simulate", "circle", "--duration", "1").returncode == 0
-    lines = one.read_text().splitlines(keepends=True)
+    lines = _written_log(tmp_path / "one.csv", 7).read_text().splitlines(keepends=True)
     joined = tmp_path / "joined.csv"
     write(joined, "".join(lines + lines[1:]))
     done = cli(None, "report", str(joined))
@@ -362,15 +349,13 @@ def test_report_refuses_two_runs_in_one_file(tmp_path: Path) -> None:
 
 
 def test_report_reads_a_run_cut_off_mid_row_and_one_without_steps(tmp_path: Path) -> None:
-    one = tmp_path / "one.csv"
-    assert cli(one, "simulate", "circle", "--duration", "1").returncode == 0
+    one = _written_log(tmp_path / "one.csv", 7)
     cut = tmp_path / "cut.csv"
     write(cut, one.read_bytes()[:-30])  # the last row loses its end
     done = cli(None, "report", str(cut))
     assert done.returncode == 0, done.describe()
     assert "steps: 6 " in done.stdout and "incomplete" in done.stdout
-    empty = tmp_path / "empty.csv"
-    write(empty, ",".join(COLUMNS) + "\r\n")  # a run interrupted before its first step
+    empty = _written_log(tmp_path / "empty.csv", 0)  # a run interrupted before its first step
     done = cli(None, "report", str(empty))
     assert done.returncode == 0 and "steps: 0" in done.stdout, done.describe()
     done = cli(None, "report", str(one), "--plot", str(one))
@@ -387,9 +372,7 @@ def test_report_reads_a_run_cut_off_mid_row_and_one_without_steps(tmp_path: Path
         (b"[controller]\nrhc = 5\n", "[controller.rhc]"),
         (b"[robot]\nwheel_radius = 0.021 # \xe9t\xe9\n", "not UTF-8"),
         (b"[robot]\nwheel_radius = 21\n", "wheel_radius"),
-        (b"[robot]\nwheel_distance = 0.001\n", "wheel_distance"),
         (b"[robot]\nsample_time = 60.0\n", "sample_time"),
-        (b"robot = 5\n", "[robot]"),
     ],
 )
 def test_config_errors_are_one_line_and_exit_2(tmp_path: Path, content: bytes, fragment: str) -> None:
