@@ -115,7 +115,7 @@ def _interrupted_line(exc: BaseException) -> str:
     signum = interrupts.requested
     by = f" by {getattr(exc, 'signal_name', None) or signal_name(signum)}" if signum is not None else ""
     if not getattr(exc, "commanded", False):
-        return f"interrupted{by} before the robot was commanded; nothing was moving"
+        return f"interrupted{by} before any wheel command was sent"
     if getattr(exc, "stopped", False):
         return f"interrupted{by}; robot sent D,0,0"
     return f"interrupted{by}; D,0,0 was not acknowledged: the robot may still be moving"
@@ -191,7 +191,7 @@ def _run(options: RunOptions, live: bool | None) -> None:
 
     # For the rest of the process: a Ctrl-C or SIGTERM from here on ends the run cleanly (exit 130),
     # and once the run has ended more of them cannot cut the summary or the exit code short.
-    interrupts.install()
+    interrupts.install(raising=True)  # until the run connects: reading a FIFO trajectory may block
 
     prepared = prepare(options)
     title = f"{prepared.trajectory.name} · {options.controller}"

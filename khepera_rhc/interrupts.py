@@ -56,9 +56,9 @@ def _own_broken_pipe() -> bool:
 class Interrupts:
     """The stop signals of the process, in one of three states:
 
-    - raising (`install()`): before the run touches the robot (reading inputs, which may block on a
+    - raising (`install(raising=True)`): before the run touches the robot (reading inputs, which may block on a
       FIFO; the controller's offline stage), a stop signal raises KeyboardInterrupt at once;
-    - polled (`poll()`): from the connection on, the first stop signal is recorded in `requested` and
+    - polled (`install()`, `poll()`): from the connection on, the first stop signal is recorded in `requested` and
       the loop ends the run at the next step boundary, stopping the robot;
     - disarmed (`disarm()`): once the robot has been stopped, further signals are ignored.
 
@@ -90,18 +90,18 @@ class Interrupts:
     def stop_requested(self) -> bool:
         return self.requested is not None
 
-    def install(self) -> bool:
-        """Take over the stop signals, armed and raising; False if already done (then only re-armed,
-        raising) or not on the main thread."""
+    def install(self, raising: bool = False) -> bool:
+        """Take over the stop signals, armed (polled, or raising while nothing can move yet); False if
+        already done (then only re-armed) or not on the main thread."""
         if self._previous is not None:
-            self.arm(raising=True)
+            self.arm(raising)
             return False
         try:
             self._previous = {sig: signal.signal(sig, self._handle) for sig in STOP_SIGNALS}
         except ValueError:  # not the main thread (tests): leave signals alone
             return False
         self.requested = None
-        self.arm(raising=True)
+        self.arm(raising)
         return True
 
     def arm(self, raising: bool = False) -> None:

@@ -137,6 +137,8 @@ class RunLog:
             )
             with open(self._reserve, "wb") as f:
                 f.write(b" " * SUMMARY_RESERVE)
+                f.flush()
+                os.fsync(f.fileno())  # its blocks allocated now, while there is room
         except FileExistsError:
             raise UsageError(
                 f"--log {self.path} exists; pass --overwrite to replace it, or choose another path"

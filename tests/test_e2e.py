@@ -158,10 +158,6 @@ SCENARIOS: dict[str, Callable[[Path], Run]] = {
     "motor-lag": lambda w: run_in(w, "lag", "circle", "--duration", SHORT, mock_args="--motor-lag 0.1"),
     "slip": lambda w: run_in(w, "slip", "circle", "--duration", SHORT, mock_args="--slip 0.05"),
     "no-port": lambda w: run_in(w, "no-port", "circle", "--port", str(w / "no-such-tty")),
-    # from t = 1.5 s the reference leaves at 1e200 m/s: its speed squared overflows
-    "overflow": lambda w: run_in(
-        w, "overflow", write(w / "overflow.csv", "t,x,y\n0,0,0\n1.5,0,0\n2,1e200,0\n"), "--start", "0,0,0"
-    ),
 }
 
 
@@ -286,20 +282,6 @@ def test_a_port_that_does_not_exist_is_one_line_and_exit_1(run: Run) -> None:
     assert assert_log_complete(run) == [] and run.summary["exit"] == "link-lost"
 
 
-@runs("overflow")
-def test_an_overflow_upstream_stops_the_robot_and_is_logged(run: Run) -> None:
-    assert run.returncode == 1, run.describe()
-    assert_one_line_error(run, "invalid-command", "overflow")
-    rows = assert_log_complete(run)
-    assert run.summary["exit"] == "invalid-command" and run.summary["stopped"]
-    assert rows[-1]["status"] == "invalid" and all(r["status"] == "ok" for r in rows[:-1])
-    assert 1.5 - TS <= float(rows[-1]["t"]) <= 1.5  # where the horizon first reaches the fast segment
-    assert rows[-1]["solve_ms"] == ""  # no command was computed, so none was sent
-    entries = run.mock_entries
-    assert len(wheel_commands(entries)) == 1 + len(rows) - 1 + 2  # the stop at connect, one per good step, the stops
-    assert_left_stopped(entries)
-
-
 # --- bad replies, slow replies, an odd robot --------------------------------------------------
 
 
@@ -390,6 +372,11 @@ BAD_INPUTS: dict[str, tuple[Callable[[Path], list[str]], str]] = {
         "increase",
     ),
     "CSV without a start pose": (lambda d: [write(d / "e.csv", "t,x,y\n0,0,0\n1,1,0\n")], "--start"),
+    # Once caught only mid-run (exit 1): now the whole reference is checked against the workspace first.
+    "CSV leaving at 1e200 m/s late": (
+        lambda d: [write(d / "g.csv", "t,x,y\n0,0,0\n1.5,0,0\n2,1e200,0\n"), "--start", "0,0,0"],
+        "workspace",
+    ),
     "CSV whose speed overflows": (
         lambda d: [write(d / "f.csv", "t,x,y\n0,0,0\n1,1e308,0\n2,-1e308,0\n"), "--start", "0,0,0"],
         "overflows",

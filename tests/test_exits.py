@@ -230,7 +230,7 @@ def test_a_signal_ends_a_run_blocked_on_a_fifo_trajectory(tmp_path: Path, name: 
     process.send_signal(getattr(signal, name))
     _, stderr = process.communicate(timeout=30)
     assert process.returncode == 130, stderr
-    line = one_line(stderr, f"interrupted by {name}", "before the robot was commanded")
+    line = one_line(stderr, f"interrupted by {name}", "before any wheel command was sent")
     assert "D,0,0" not in line  # nothing was sent: it must not claim so
     assert not log.exists()
 
