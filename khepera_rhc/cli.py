@@ -1,7 +1,7 @@
 """`khepera-rhc`: track, simulate, compare, report, bench, ping.
 
 Heavy modules (cvxpy, matplotlib, the controllers) are imported inside the commands, so `--help`,
-`ping` and `report` start fast. Exit codes (interface.md): 0 done, 1 run failed, 2 bad usage or input,
+`ping` and `report` start fast. Exit codes (docs/interface.md): 0 done, 1 run failed, 2 bad usage or input,
 130 interrupted.
 """
 
@@ -145,7 +145,10 @@ def _guarded(action: Callable[[], Any]) -> Any:
         raise
 
 
-TRAJECTORY_HELP = "'eight', 'circle' (the paper's, with their start poses) or a CSV file with header t,x,y (s, m)"
+TRAJECTORY_HELP = (
+    "'eight', 'circle' (the paper's, with their start poses), a CSV file with header t,x,y (s, m), "
+    "or 'zenoh': points streamed on khepera/NAME/reference (needs --start)"
+)
 CONTROLLER_HELP = "rhc (the paper's online law), rhc-offline, fl-pd, blazic, kuhne-mpc, klancar-mpc"
 
 # The options track and simulate share, declared once.
@@ -163,7 +166,7 @@ MaxSpeedOpt = Annotated[
     int | None,
     typer.Option(
         help=f"wheel speed limit in speed units (1 to {FIRMWARE_MAX_SPEED}); "
-        f"default: the config's [robot] max_speed, else {DEFAULT_ROBOT.max_speed}"
+        f"default: the config's \\[robot] max_speed, else {DEFAULT_ROBOT.max_speed}"
     ),
 ]
 LogOpt = Annotated[
@@ -182,6 +185,61 @@ WorkspaceOpt = Annotated[
         help="metres from the start the reference may reach (default 10); a point beyond is refused as bad input"
     ),
 ]
+CompensateOpt = Annotated[
+    bool,
+    typer.Option(
+        "--compensate/--no-compensate",
+        help="delay-compensated control: the pose and the reference predicted to when the command takes effect "
+        "(estimated from the link's round trips), the command shaped for [robot] motor_lag; "
+        "a no-op without delay or lag",
+    ),
+]
+ZENOH_PANEL = "Zenoh"
+ZenohOpt = Annotated[
+    bool,
+    typer.Option(
+        "--zenoh",
+        rich_help_panel=ZENOH_PANEL,
+        help="open a Zenoh peer session: state on khepera/NAME/state, summary on khepera/NAME/summary, "
+        'a {"stop": true} on khepera/NAME/cmd stops the run (needs the zenoh extra)',
+    ),
+]
+ZenohConnectOpt = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--zenoh-connect",
+        metavar="ENDPOINT",
+        rich_help_panel=ZENOH_PANEL,
+        help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable; turns multicast scouting off)",
+    ),
+]
+ZenohListenOpt = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--zenoh-listen",
+        metavar="ENDPOINT",
+        rich_help_panel=ZENOH_PANEL,
+        help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable; turns multicast scouting off)",
+    ),
+]
+NameOpt = Annotated[str, typer.Option(rich_help_panel=ZENOH_PANEL, help="the robot's name in every Zenoh key")]
+ReferenceTimeoutOpt = Annotated[
+    float,
+    typer.Option(
+        rich_help_panel=ZENOH_PANEL,
+        help="with the trajectory zenoh: seconds without a fresh point before the robot is held stopped",
+    ),
+]
+
+
+def _zenoh_options(zenoh: bool, connect: list[str] | None, listen: list[str] | None, name: str, timeout: float):
+    return {
+        "zenoh": zenoh,
+        "zenoh_connect": tuple(connect or ()),
+        "zenoh_listen": tuple(listen or ()),
+        "name": name,
+        "reference_timeout": timeout,
+    }
 
 
 def _run(options: RunOptions, live: bool | None) -> None:
@@ -235,6 +293,7 @@ def track(
     experiment: ExperimentOpt = 1,
     overwrite: OverwriteOpt = False,
     workspace: WorkspaceOpt = None,
+    compensate: CompensateOpt = True,
     dead_time: float = typer.Option(1.0, help="seconds without a good reply before the link counts as lost"),
     mock_args: str | None = typer.Option(
         None,
@@ -244,6 +303,11 @@ def track(
         help="with --mock: mock-robot fault-injection options, quoted as one argument, "
         "e.g. --mock-args '--garble 0.01 --latency 5 --seed 3' (see mock-robot --help)",
     ),
+    zenoh: ZenohOpt = False,
+    zenoh_connect: ZenohConnectOpt = None,
+    zenoh_listen: ZenohListenOpt = None,
+    name: NameOpt = "khepera",
+    reference_timeout: ReferenceTimeoutOpt = 0.5,
 ) -> None:
     from khepera_rhc.results import RunMode
     from khepera_rhc.run import RunOptions, split_mock_args
@@ -266,6 +330,8 @@ def track(
             mock_args=split_mock_args(mock_args),
             overwrite=overwrite,
             **({} if workspace is None else {"workspace": workspace}),
+            compensate=compensate,
+            **_zenoh_options(zenoh, zenoh_connect, zenoh_listen, name, reference_timeout),
         )
         _run(options, live)
 
@@ -288,8 +354,28 @@ def simulate(
     experiment: ExperimentOpt = 1,
     overwrite: OverwriteOpt = False,
     workspace: WorkspaceOpt = None,
+    compensate: CompensateOpt = True,
+    latency: float = typer.Option(
+        0.0, "--latency", metavar="MS", help="simulated link: one-way delay each way, ms (as mock-robot --latency)"
+    ),
+    jitter: float = typer.Option(
+        0.0, "--jitter", metavar="MS", help="simulated link: U(0, MS) more delay, drawn for each direction"
+    ),
+    motor_lag: float = typer.Option(
+        0.0,
+        "--motor-lag",
+        metavar="S",
+        help="simulated motors' first-order lag, s (tell the controller with [robot] motor_lag in --config)",
+    ),
+    zenoh: ZenohOpt = False,
+    zenoh_connect: ZenohConnectOpt = None,
+    zenoh_listen: ZenohListenOpt = None,
+    name: NameOpt = "khepera",
+    reference_timeout: ReferenceTimeoutOpt = 0.5,
 ) -> None:
-    """Run the same loop against an ideal kinematic robot, as fast as the computer allows."""
+    """Run the same loop against an ideal kinematic robot (optionally behind a delayed link, with lagging
+    motors), as fast as the computer allows (in real time with the trajectory zenoh: it waits for the
+    streamed points)."""
     from khepera_rhc.results import RunMode
     from khepera_rhc.run import RunOptions
 
@@ -306,8 +392,74 @@ def simulate(
         experiment=experiment,
         overwrite=overwrite,
         **({} if workspace is None else {"workspace": workspace}),
+        compensate=compensate,
+        latency_ms=latency,
+        jitter_ms=jitter,
+        motor_lag=motor_lag,
+        **_zenoh_options(zenoh, zenoh_connect, zenoh_listen, name, reference_timeout),
     )
     _guarded(lambda: _run(options, live))
+
+
+@app.command()
+def fleet(
+    fleet_file: Path = typer.Argument(
+        ...,
+        metavar="FLEET.toml",
+        help="[[robot]] tables: name, port or mock = true, trajectory (built-in, CSV or zenoh), "
+        "optional start, controller, config",
+    ),
+    duration: float | None = typer.Option(None, help="seconds to run every robot; default: each trajectory's length"),
+    log_dir: Path | None = typer.Option(
+        None, help="one CSV log and JSON summary per robot, DIR/NAME.csv and DIR/NAME.json; default runs/<time>-fleet"
+    ),
+    live: bool | None = typer.Option(
+        None, "--live/--no-live", help="a live table, one line per robot; default: when stdout is a terminal"
+    ),
+    dead_time: float = typer.Option(1.0, help="seconds without a good reply before a robot's link counts as lost"),
+    zenoh: ZenohOpt = False,
+    zenoh_connect: ZenohConnectOpt = None,
+    zenoh_listen: ZenohListenOpt = None,
+    reference_timeout: ReferenceTimeoutOpt = 0.5,
+) -> None:
+    """Drive several robots from one process on one clock (every robot's step k at the same deadline).
+    A robot whose link fails is stopped and dropped while the others go on. Exit code: the worst of the
+    robots' (2 bad input, 1 a run failed, 130 interrupted, 0)."""
+    import sys
+
+    from khepera_rhc.fleet import FleetOptions, dashboard, run_fleet
+
+    def action() -> int:
+        from khepera_rhc.interrupts import interrupts
+
+        interrupts.install()
+        options = FleetOptions(
+            path=fleet_file,
+            duration=duration,
+            log_dir=log_dir,
+            zenoh=zenoh,
+            zenoh_connect=tuple(zenoh_connect or ()),
+            zenoh_listen=tuple(zenoh_listen or ()),
+            reference_timeout=reference_timeout,
+            dead_time=dead_time,
+        )
+        shown = sys.stdout.isatty() if live is None else live
+        code, robots = run_fleet(options, display=lambda robots: dashboard(robots, shown))
+        for robot in robots:
+            summary = robot.summary
+            if summary is None:
+                continue
+            m = summary.metrics
+            error = f" ({summary.error})" if summary.error else ""
+            typer.echo(
+                f"{robot.name}: {summary.exit}{error}: {summary.steps} steps, IAE {m['IAE']:.3f}, "
+                f"period p99 {summary.period_ms.get('p99') or 0:.1f} ms, log {summary.log}"
+            )
+        return code
+
+    code = _guarded(action)
+    if code:
+        raise typer.Exit(code)
 
 
 @app.command()

@@ -101,11 +101,13 @@ def draw_run(
     out_path: Path,
     summary: Mapping[str, Any] | None = None,
     title: str | None = None,
+    true_path: np.ndarray | None = None,
 ) -> Path:
     """Draw the four panels of one run to a PNG file and return its path.
 
     `log` is a list of rows as runlog.read_log returns them, or a mapping of column name to array with
-    at least PLOT_COLUMNS. `summary` (the JSON beside the log) gives the titles and the speed limit."""
+    at least PLOT_COLUMNS. `summary` (the JSON beside the log) gives the titles and the speed limit.
+    `true_path` ((N, 2) m, the mock's true positions) is drawn beside the odometry when given."""
     try:
         import matplotlib
 
@@ -118,9 +120,10 @@ def draw_run(
         missing = [c for c in PLOT_COLUMNS if c not in log]
         if missing:
             raise UsageError(f"the log lacks the column(s) the figure needs: {', '.join(missing)}")
-        cols = {c: np.asarray(log[c], dtype=float) for c in PLOT_COLUMNS}
+        cols = {c: np.asarray(log[c], dtype=float) for c in (*PLOT_COLUMNS, "t_sample") if c in log}
     else:
-        cols = to_columns(log, PLOT_COLUMNS)
+        log = list(log)
+        cols = to_columns(log, PLOT_COLUMNS + (("t_sample",) if log and "t_sample" in log[0] else ()))
     t = cols["t"]
     if len(t) == 0:
         raise UsageError("the log has no steps to draw")
@@ -130,13 +133,18 @@ def draw_run(
     fig, axes = plt.subplots(2, 2, figsize=(13, 9.5), constrained_layout=True)
     ax_xy, ax_w, ax_th, ax_e = axes[0, 0], axes[0, 1], axes[1, 0], axes[1, 1]
     fig.suptitle(
-        (title or _title(summary, out_path.stem)) + "\n" + _indices_line(t, cols["error"]),
+        (title or _title(summary, out_path.stem)) + "\n" + _indices_line(cols.get("t_sample", t), cols["error"]),
         fontsize=13,
     )
 
     # (a) trajectory against the reference
     ax_xy.plot(cols["x_ref"], cols["y_ref"], "--", color="tab:gray", lw=1.6, label="reference r(t)")
     ax_xy.plot(cols["x"], cols["y"], "-", color="tab:blue", lw=1.6, label="robot (odometry)")
+    if true_path is not None and len(true_path):
+        ax_xy.plot(
+            true_path[:, 0], true_path[:, 1], "-", color="tab:red", lw=3.5, alpha=0.45, label="robot (true pose, mock)"
+        )
+        ax_xy.plot(true_path[-1, 0], true_path[-1, 1], "x", color="tab:red", ms=8, mew=2, label="true end", zorder=4)
     ax_xy.plot(cols["x"][0], cols["y"][0], "o", color="tab:blue", ms=8, label="robot start")
     if np.isfinite(cols["theta"][0]):
         span = max(
