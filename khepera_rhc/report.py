@@ -16,8 +16,13 @@ import numpy as np
 from khepera_rhc.errors import UsageError
 from khepera_rhc.metrics import percentiles, tracking_indices
 from khepera_rhc.plots import DEFAULT_LIMIT, PLOT_COLUMNS, speed_limit, summary_beside, to_columns
+from khepera_rhc.results import StepStatus
 
-NEEDED = ("t", "error")  # what the indices need; the figure needs PLOT_COLUMNS
+NEEDED = ("t", "error")
+UNTRACKED = (
+    StepStatus.invalid,
+    StepStatus.no_reference,
+)  # rows whose error may be empty or not finite  # what the indices need; the figure needs PLOT_COLUMNS
 OPTIONAL = (
     "cmd_left",
     "cmd_right",
@@ -86,7 +91,8 @@ def load_run(path: Path, needed: tuple[str, ...] = NEEDED) -> LoggedRun:
         columns = to_columns(rows, dict.fromkeys(names))
     except ValueError as exc:
         raise UsageError(f"run log {path}: {exc}") from None
-    invalid = np.array([r.get("status") == "invalid" for r in rows], dtype=bool)
+    # Rows the loop writes without a usable error: a step that blew up, a robot held for want of a point.
+    invalid = np.array([r.get("status") in UNTRACKED for r in rows], dtype=bool)
     for c in ("t", "k"):
         if c not in columns:
             continue
@@ -109,7 +115,9 @@ def load_run(path: Path, needed: tuple[str, ...] = NEEDED) -> LoggedRun:
         i = int(unusable[0])
         raise UsageError(f"run log {path}: row {i + 1}: column error is empty, negative or not finite")
     if np.any(bad_error):
-        notes.append(f"{int(np.sum(bad_error))} invalid row(s) without a finite error are left out of the indices")
+        notes.append(
+            f"{int(np.sum(bad_error))} row(s) without a finite error (invalid, no-reference) are left out of the indices"
+        )
     statuses = Counter(r.get("status") or "?" for r in rows) if "status" in header else Counter()
     return LoggedRun(path, rows, columns, statuses, summary_beside(path), notes)
 
@@ -122,7 +130,8 @@ def describe(run: LoggedRun) -> dict[str, Any]:
     """Everything the report prints, as data (used by tests and scripts)."""
     cols = run.columns
     t = cols["t"]
-    usable = np.isfinite(cols["error"])  # invalid rows (a run that blew up) are left out
+    untracked = np.array([r.get("status") == StepStatus.no_reference for r in run.rows], dtype=bool)
+    usable = np.isfinite(cols["error"]) & ~untracked  # as the loop's own indices
     limit = speed_limit(run.summary)
     out: dict[str, Any] = {
         "log": str(run.path),
