@@ -438,9 +438,7 @@ def _default_device(
         assert port is not None  # prepare: a track run has --port or --mock
         device = link.open_device(port, robot.max_speed)
         opened(device)
-        # No D,0,0 of its own at close: the loop's way out (or the set-up's stop, retried for the dead
-        # time) has sent it already, and one more failure would only repeat the run's error line.
-        stack.callback(device.close, stop=False)
+        stack.callback(device.close)
         # A robot left moving by an earlier run that died would move through the set-up and spoil the
         # encoder reset and the start pose: stop it first. Both retried for as long as the loop would
         # wait for a good reply: one glitch must not end a run.
