@@ -21,6 +21,7 @@ from khepera_rhc.errors import RunFailed, UsageError
 from khepera_rhc.params import DEFAULT_ROBOT
 
 if TYPE_CHECKING:
+    from khepera_rhc.recording import RecordingOptions
     from khepera_rhc.run import RunOptions
 
 app = typer.Typer(
@@ -177,9 +178,30 @@ LogOpt = Annotated[
     ),
 ]
 ExperimentOpt = Annotated[int, typer.Option(help="1: the reference and its derivatives known ahead; 2: only r(k)")]
-OverwriteOpt = Annotated[
-    bool, typer.Option("--overwrite", help="replace an existing log and its summary (refused otherwise)")
+McapOpt = Annotated[
+    Path | None,
+    typer.Option(
+        rich_help_panel="Foxglove",
+        help="record the run's Foxglove channels (/NAME/state, pose, reference, scene, summary) to this MCAP file; "
+        "an existing file is refused unless --overwrite (needs the foxglove extra)",
+    ),
 ]
+FoxgloveOpt = Annotated[
+    str | None,
+    typer.Option(
+        metavar="[HOST:]PORT",
+        rich_help_panel="Foxglove",
+        help="serve the same channels live to the Foxglove app over WebSocket; HOST defaults to 127.0.0.1, "
+        "so --foxglove 8765 is the app's default ws://127.0.0.1:8765 (needs the foxglove extra)",
+    ),
+]
+OverwriteOpt = Annotated[
+    bool,
+    typer.Option(
+        "--overwrite", help="replace an existing log and its summary, and an existing --mcap file (refused otherwise)"
+    ),
+]
+McapOverwriteOpt = Annotated[bool, typer.Option("--overwrite", help="allow replacing an existing --mcap file")]
 WorkspaceOpt = Annotated[
     float | None,
     typer.Option(
@@ -243,7 +265,9 @@ def _zenoh_options(zenoh: bool, connect: list[str] | None, listen: list[str] | N
     }
 
 
-def _run(options: RunOptions, live: bool | None) -> None:
+def _run(options: RunOptions, live: bool | None, recording: RecordingOptions | None = None) -> None:
+    import contextlib
+
     from khepera_rhc.interrupts import interrupts
     from khepera_rhc.run import execute, prepare
     from khepera_rhc.telemetry import make_telemetry
@@ -257,8 +281,17 @@ def _run(options: RunOptions, live: bool | None) -> None:
     telemetry = make_telemetry(
         live, title, prepared.steps, prepared.config.robot.sample_time, prepared.config.robot.max_speed
     )
-    with telemetry:
-        summary = execute(prepared, on_step=telemetry)
+    with contextlib.ExitStack() as stack:
+        observers = []
+        if recording is not None and recording.wanted:
+            # Before anything moves: an existing --mcap file or a busy port is bad usage (exit 2).
+            sink, channels = recording.open([options.name])
+            stack.enter_context(sink)
+            observers.extend(channels)
+            if sink.url:
+                typer.echo(f"foxglove: serving {sink.url} (Foxglove app: Open connection, Foxglove WebSocket)")
+        stack.enter_context(telemetry)
+        summary = execute(prepared, observers=[*observers, telemetry])  # the display is an observer too
     m = summary.metrics
     _say(
         f"{summary.exit}: {summary.steps} steps, IAE {m['IAE']:.3f} ISE {m['ISE']:.3f} "
@@ -292,7 +325,6 @@ def track(
         None, "--live/--no-live", help="live console telemetry; default: when stdout is a terminal"
     ),
     experiment: ExperimentOpt = 1,
-    overwrite: OverwriteOpt = False,
     workspace: WorkspaceOpt = None,
     compensate: CompensateOpt = True,
     dead_time: float = typer.Option(1.0, help="seconds without a good reply before the link counts as lost"),
@@ -309,7 +341,11 @@ def track(
     zenoh_listen: ZenohListenOpt = None,
     name: NameOpt = "khepera",
     reference_timeout: ReferenceTimeoutOpt = 0.5,
+    mcap: McapOpt = None,
+    foxglove: FoxgloveOpt = None,
+    overwrite: OverwriteOpt = False,
 ) -> None:
+    from khepera_rhc.recording import RecordingOptions
     from khepera_rhc.results import RunMode
     from khepera_rhc.run import RunOptions, split_mock_args
 
@@ -334,7 +370,7 @@ def track(
             compensate=compensate,
             **_zenoh_options(zenoh, zenoh_connect, zenoh_listen, name, reference_timeout),
         )
-        _run(options, live)
+        _run(options, live, RecordingOptions(mcap, foxglove, overwrite))
 
     _guarded(action)
 
@@ -353,7 +389,6 @@ def simulate(
         False, "--live/--no-live", help="console telemetry (off by default: it runs faster than real time)"
     ),
     experiment: ExperimentOpt = 1,
-    overwrite: OverwriteOpt = False,
     workspace: WorkspaceOpt = None,
     compensate: CompensateOpt = True,
     latency: float = typer.Option(
@@ -373,10 +408,14 @@ def simulate(
     zenoh_listen: ZenohListenOpt = None,
     name: NameOpt = "khepera",
     reference_timeout: ReferenceTimeoutOpt = 0.5,
+    mcap: McapOpt = None,
+    foxglove: FoxgloveOpt = None,
+    overwrite: OverwriteOpt = False,
 ) -> None:
     """Run the same loop against an ideal kinematic robot (optionally behind a delayed link, with lagging
     motors), as fast as the computer allows (in real time with the trajectory zenoh: it waits for the
     streamed points)."""
+    from khepera_rhc.recording import RecordingOptions
     from khepera_rhc.results import RunMode
     from khepera_rhc.run import RunOptions
 
@@ -399,7 +438,7 @@ def simulate(
         motor_lag=motor_lag,
         **_zenoh_options(zenoh, zenoh_connect, zenoh_listen, name, reference_timeout),
     )
-    _guarded(lambda: _run(options, live))
+    _guarded(lambda: _run(options, live, RecordingOptions(mcap, foxglove, overwrite)))
 
 
 @app.command()
@@ -422,13 +461,18 @@ def fleet(
     zenoh_connect: ZenohConnectOpt = None,
     zenoh_listen: ZenohListenOpt = None,
     reference_timeout: ReferenceTimeoutOpt = 0.5,
+    mcap: McapOpt = None,
+    foxglove: FoxgloveOpt = None,
+    overwrite: McapOverwriteOpt = False,
 ) -> None:
     """Drive several robots from one process on one clock (every robot's step k at the same deadline).
     A robot whose link fails is stopped and dropped while the others go on. Exit code: the worst of the
     robots' (2 bad input, 1 a run failed, 130 interrupted, 0)."""
+    import contextlib
     import sys
 
-    from khepera_rhc.fleet import FleetOptions, dashboard, run_fleet
+    from khepera_rhc.fleet import FleetOptions, dashboard, robot_options, run_fleet
+    from khepera_rhc.recording import RecordingOptions
 
     def action() -> int:
         from khepera_rhc.interrupts import interrupts
@@ -445,7 +489,23 @@ def fleet(
             dead_time=dead_time,
         )
         shown = sys.stdout.isatty() if live is None else live
-        code, robots = run_fleet(options, display=lambda robots: dashboard(robots, shown))
+        recording = RecordingOptions(mcap, foxglove, overwrite)
+        with contextlib.ExitStack() as stack:
+            recorders = {}
+            if recording.wanted:
+                # One file and one server for the fleet, channels per robot name; refused (exit 2) before
+                # anything moves, like the run itself.
+                names = [o.name for o in robot_options(options, options.log_dir or Path("runs"))]
+                sink, channels = recording.open(names)
+                stack.enter_context(sink)
+                recorders = dict(zip(names, channels))
+                if sink.url:
+                    typer.echo(f"foxglove: serving {sink.url} (Foxglove app: Open connection, Foxglove WebSocket)")
+            code, robots = run_fleet(
+                options,
+                display=lambda robots: dashboard(robots, shown),
+                extra_observers=lambda p: [recorders[p.options.name]] if p.options.name in recorders else [],
+            )
         for robot in robots:
             summary = robot.summary
             if summary is None:
@@ -503,11 +563,17 @@ def report(
     plot: Path | None = typer.Option(
         None, help="draw trajectory vs reference, wheel speeds, orientation and error to this PNG"
     ),
+    mcap: Path | None = typer.Option(
+        None,
+        help="convert the run to an MCAP file with the live Foxglove channels (/NAME/state, pose, reference, "
+        "scene, summary); needs the foxglove extra",
+    ),
+    overwrite: bool = typer.Option(False, "--overwrite", help="allow replacing an existing --mcap file"),
 ) -> None:
-    """Tracking indices of a logged run, and optionally the four-panel figure."""
+    """Tracking indices of a logged run, and optionally the four-panel figure or an MCAP file for Foxglove."""
     from khepera_rhc.report import run_report
 
-    _guarded(lambda: run_report(log, plot))
+    _guarded(lambda: run_report(log, plot, mcap, overwrite))
 
 
 @app.command()
