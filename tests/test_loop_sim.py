@@ -285,6 +285,7 @@ def test_a_stop_signal_is_recorded_not_raised_and_later_ones_are_ignored():
 
     from khepera_rhc.interrupts import Interrupts
 
+    before = signal.getsignal(signal.SIGINT)  # the default, or an in-process CLI run's (installed for good)
     interrupts = Interrupts()
     assert interrupts.install()
     interrupts.poll()  # as from the connection on: the robot may be moving
@@ -295,4 +296,4 @@ def test_a_stop_signal_is_recorded_not_raised_and_later_ones_are_ignored():
         assert not interrupts.armed
     finally:
         interrupts.restore()
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert signal.getsignal(signal.SIGINT) == before
