@@ -22,9 +22,11 @@ from pathlib import Path
 import pytest
 from cli_runs import KHEPERA, assert_left_stopped, mock_robot
 
+from khepera_rhc.params import DEFAULT_ROBOT
 from khepera_rhc.report import load_run
 from khepera_rhc.runlog import RunLog, StepRow
 
+TS = DEFAULT_ROBOT.sample_time
 LONG = "100000"  # s of simulated time: a simulate run that lasts until it is stopped
 
 
@@ -127,7 +129,7 @@ def test_a_log_write_that_fails_on_the_robot_leaves_it_stopped(tmp_path: Path) -
     assert done.returncode == 1, done.describe()
     one_line(done.stderr, "cannot write the run log")
     rows = whole_log(log)
-    assert done.summary["exit"] == "error" and len(rows) < 20 / 0.15
+    assert done.summary["exit"] == "error" and len(rows) < 20 / TS
     entries = [json.loads(line) for line in mock_log.read_text().splitlines()]
     assert any(e["rx"].startswith("D,") and e["rx"] != "D,0,0" for e in entries), "the robot never moved"
     assert_left_stopped(entries)
@@ -300,7 +302,7 @@ def _row(k: int, error: float, status: str = "ok") -> StepRow:
     good = status != "invalid"
     return StepRow(
         k=k,
-        t=k * 0.15,
+        t=k * TS,
         x=0.1 * k if good else float("inf"),
         y=0.0,
         theta=0.0,
@@ -328,7 +330,7 @@ def test_report_reads_an_invalid_runs_own_log(tmp_path: Path) -> None:
     assert done.returncode == 0, done.describe()
     assert "invalid 1" in done.stdout and "left out of the indices" in done.stdout
     iae = float(done.stdout.split("IAE ")[1].split()[0])
-    assert iae == pytest.approx(0.15 * (0.3 + 0.2) / 2 + 0.15 * (0.2 + 0.1) / 2, abs=1e-3)
+    assert iae == pytest.approx(TS * (0.3 + 0.2) / 2 + TS * (0.2 + 0.1) / 2, abs=1e-3)
 
 
 def _written_log(path: Path, rows: int) -> Path:
