@@ -16,6 +16,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from drivers.errors import ReplyTimeout
 from drivers.protocol import clamp_speed
 from khepera_rhc.compensation import LinkTiming, WheelModel, shape
 from khepera_rhc.controllers.base import Command, Controller
@@ -66,6 +67,7 @@ def link_errors() -> tuple[type[BaseException], ...]:
 class LoopStats:
     total_steps: int
     steps: int = 0
+    index_origin: float = 0.0  # s, where the indices' time starts: the first step with a reference
     deadline_misses: int = 0
     fallbacks: int = 0
     clamps: int = 0
@@ -204,6 +206,7 @@ class ControlLoop:
         self.timing = LinkTiming()
         self.wheels = WheelModel(robot, robot.motor_lag)
         self.round_trip = 0.0  # s, measured at connect
+        self.last_sampled = 0.0  # when the encoders behind the odometry pose were sampled (loop clock)
         self.start = 0.0  # step 0's deadline: t = 0 of the log
 
     def run(self) -> LoopStats:
@@ -281,7 +284,7 @@ class ControlLoop:
             # Sensing and actuation each need good replies: encoders that answer while every wheel command
             # fails would otherwise leave the robot on its last command for the whole run.
             self.last_sensed = self.last_actuated = deadline
-            self.start = deadline
+            self.start = self.last_sampled = deadline
             self.wheels.advance(deadline)
         self.clock.sleep_until(deadline)
         self._check_stop_request()
@@ -371,11 +374,13 @@ class ControlLoop:
         try:
             enc = self.device.read_encoders(deadline=sense_by)
             self.last_sensed = replied = self.clock.monotonic()
-            sampled = self.timing.served_at(asked, replied)
+            sampled = self.last_sampled = self.timing.served_at(asked, replied)
         except self.link_errors:
             status = StepStatus.sense_fail  # the robot keeps its last command; odometry catches up next read
             replied = self.clock.monotonic()
-            sampled = asked + self.timing.one_way  # what the pose would have been: for the log only
+            # The row's pose is still the last reading's: its time too, so a missed reading is no error
+            # sample (a stale pose against a newer reference) and adds nothing to the indices.
+            sampled = self.last_sampled
         if self.config.after_sense is not None:
             self.config.after_sense(k)
         pose = self.odometry.update(enc) if enc is not None else self.odometry.pose
@@ -436,8 +441,12 @@ class ControlLoop:
                         effect = self.timing.served_at(written, acked)
                         self.wheels.commanded(effect, self.sent)
                         delay_ms = (effect - sampled) * 1000
-                    except self.link_errors:
+                    except self.link_errors as exc:
                         status = StepStatus.actuate_fail
+                        if isinstance(exc, ReplyTimeout):
+                            # On a delayed link a timeout is mostly a late acknowledgement of a command the
+                            # robot did carry out: predict with it (the log's cmd columns stay acknowledged-only).
+                            self.wheels.commanded(written + self.timing.one_way, target)
         stats.failed_steps += status in (StepStatus.sense_fail, StepStatus.actuate_fail)
         stats.max_abs_cmd = max(stats.max_abs_cmd, abs(self.sent[0]), abs(self.sent[1]))
         # A miss: this step's work ran into the next step's slot.
@@ -504,6 +513,8 @@ def stop_robot(device: Device, budget: float = STOP_BUDGET, clock: Clock | None 
 def _record(stats: LoopStats, row: StepRow) -> None:
     stats.steps += 1
     if row.status != StepStatus.no_reference:  # a robot held for want of a streamed point tracks nothing
+        if not stats.t:
+            stats.index_origin = row.t  # k Ts of the first step with a reference: 0 unless a stream began late
         stats.t.append(row.t if row.t_sample is None else row.t_sample)
         stats.errors.append(row.error)
     if row.delay_ms is not None:
@@ -523,7 +534,7 @@ def summarize(stats: LoopStats, **context: Any) -> RunSummary:
     with np.errstate(all="ignore"):  # the indices of a run that blew up are inf: say so, quietly
         # Timed from the first step with a reference (k = 0 unless a stream started late), so the
         # wait for a planner does not weight the initial error in ITAE and ITSE.
-        metrics = tracking_indices(np.asarray(stats.t) - (stats.t[0] if stats.t else 0.0), stats.errors)
+        metrics = tracking_indices(np.asarray(stats.t) - stats.index_origin, stats.errors)
     return RunSummary(
         **context,
         steps=stats.steps,

@@ -19,11 +19,7 @@ from khepera_rhc.metrics import percentiles, tracking_indices
 from khepera_rhc.plots import DEFAULT_LIMIT, PLOT_COLUMNS, speed_limit, summary_beside, to_columns
 from khepera_rhc.results import StepStatus
 
-NEEDED = ("t", "error")
-UNTRACKED = (
-    StepStatus.invalid,
-    StepStatus.no_reference,
-)  # rows whose error may be empty or not finite  # what the indices need; the figure needs PLOT_COLUMNS
+NEEDED = ("t", "error")  # what the indices need; the figure needs PLOT_COLUMNS
 OPTIONAL = (
     "cmd_left",
     "cmd_right",
@@ -92,8 +88,9 @@ def load_run(path: Path, needed: tuple[str, ...] = NEEDED) -> LoggedRun:
         columns = to_columns(rows, dict.fromkeys(names))
     except ValueError as exc:
         raise UsageError(f"run log {path}: {exc}") from None
-    # Rows the loop writes without a usable error: a step that blew up, a robot held for want of a point.
-    invalid = np.array([r.get("status") in UNTRACKED for r in rows], dtype=bool)
+    held = ~_tracked(rows)  # no-reference rows: a robot held for want of a streamed point
+    # Rows the loop writes without a usable error: a step that blew up, a robot held stopped.
+    invalid = np.array([r.get("status") == StepStatus.invalid for r in rows], dtype=bool) | held
     for c in ("t", "k"):
         if c not in columns:
             continue
@@ -115,12 +112,21 @@ def load_run(path: Path, needed: tuple[str, ...] = NEEDED) -> LoggedRun:
     if unusable.size:
         i = int(unusable[0])
         raise UsageError(f"run log {path}: row {i + 1}: column error is empty, negative or not finite")
-    if np.any(bad_error):
-        notes.append(
-            f"{int(np.sum(bad_error))} row(s) without a finite error (invalid, no-reference) are left out of the indices"
-        )
+    blown = int(np.sum(bad_error & ~held))
+    if blown:
+        notes.append(f"{blown} invalid row(s) without a finite error are left out of the indices")
+    if rows and held.all():
+        notes.append("no step had a streamed reference point: the indices are zero")
+    elif held.any():
+        notes.append(f"{int(np.sum(held))} steps held for want of a streamed reference are left out of the indices")
     statuses = Counter(r.get("status") or "?" for r in rows) if "status" in header else Counter()
     return LoggedRun(path, rows, columns, statuses, summary_beside(path), notes)
+
+
+def _tracked(rows: list[dict]) -> np.ndarray:
+    """Rows with a reference: a robot held for want of a streamed point (no-reference) tracks nothing,
+    and the indices leave it out, as the run's summary does."""
+    return np.array([r.get("status") != StepStatus.no_reference for r in rows], dtype=bool)
 
 
 def _ragged(row: dict) -> bool:
@@ -131,15 +137,13 @@ def describe(run: LoggedRun) -> dict[str, Any]:
     """Everything the report prints, as data (used by tests and scripts)."""
     cols = run.columns
     t = cols["t"]
-    untracked = np.array([r.get("status") == StepStatus.no_reference for r in run.rows], dtype=bool)
-    usable = np.isfinite(cols["error"]) & ~untracked  # as the loop's own indices
     limit = speed_limit(run.summary)
     out: dict[str, Any] = {
         "log": str(run.path),
         "steps": len(t),
         "t_start": float(t[0]) if len(t) else None,
         "t_end": float(t[-1]) if len(t) else None,
-        "metrics": tracking_indices(_index_time(cols)[usable], cols["error"][usable]),
+        "metrics": _indices(run),
         "limit": limit,
         "statuses": dict(run.statuses),
         "fallbacks": run.statuses.get("fallback", 0),
@@ -175,6 +179,16 @@ def describe(run: LoggedRun) -> dict[str, Any]:
         out["run"] = {k: s.get(k) for k in ("trajectory", "controller", "experiment", "mode", "exit", "error")}
         out["deadline_misses"] = s.get("deadline_misses")
     return out
+
+
+def _indices(run: LoggedRun) -> dict[str, float]:
+    """Over the steps with a reference, timed from the first of them (as the loop's summary)."""
+    with np.errstate(invalid="ignore"):  # invalid rows (a step that blew up) are left out too
+        tracked = _tracked(run.rows) & np.isfinite(run.columns["error"])
+    if not tracked.any():
+        return tracking_indices([], [])
+    t = _index_time(run.columns)[tracked] - run.columns["t"][int(np.argmax(tracked))]
+    return tracking_indices(t, run.columns["error"][tracked])
 
 
 def _index_time(cols: dict[str, np.ndarray]) -> np.ndarray:
