@@ -119,7 +119,7 @@ def test_an_overflow_upstream_stops_the_robot_and_is_logged(tmp_path: Path, monk
     # refuses such a reference before anything moves (test_exits); let it through to test the loop's
     # own guard behind it.
     monkeypatch.setattr("khepera_rhc.run.check_reachable", lambda *args: None)
-    csv = tmp_path / "overflow.csv"
+    csv = tmp_path / "fast.csv"  # not the log's name: a log never overwrites its input
     csv.write_text("t,x,y\n0,0,0\n1.5,0,0\n2,1e200,0\n")
     run = run_in_process(tmp_path, "overflow", str(csv), duration=None, start="0,0,0")
     assert run.returncode == 1 and "invalid-command" in run.stderr and "overflow" in run.stderr
