@@ -230,6 +230,10 @@ class Khepera4:
             if len(line) > MAX_REPLY:
                 raise MalformedReply(letter, "no end of line", bytes(line[:80]))
             if self.clock.monotonic() >= until:
+                if line:  # what has arrived meanwhile may complete the line (`$` then `\r\n`)
+                    line += self._io(lambda: self._port.read(self._port.in_waiting or 0))
+                if b"\n" in line:
+                    break
                 if line:
                     raise MalformedReply(letter, "truncated (no end of line before the timeout)", bytes(line))
                 raise ReplyTimeout(letter, f"within {max(0.0, until - started):.2f} s")
@@ -257,10 +261,12 @@ class Khepera4:
         letter = chr(line[0])
         allowed = retries if retries is not None else (0 if deadline is None else math.inf)
         attempt = 0
+        previous: ReplyError | None = None  # the last full attempt's failure
         while True:
             until = self.clock.monotonic() + self.timeout
             if deadline is not None:
                 until = min(until, deadline)
+            cut_short = until - self.clock.monotonic() < self.timeout  # by the deadline
             try:
                 if until <= self.clock.monotonic():
                     raise ReplyTimeout(letter, "the deadline has passed")
@@ -275,8 +281,16 @@ class Khepera4:
                 self.stats.last_error = str(exc)
                 if attempt >= allowed or (deadline is not None and self.clock.monotonic() >= deadline):
                     log.info("%s: giving up on %s: %s", self.name, letter, exc)
+                    if cut_short and isinstance(exc, ReplyTimeout) and previous is not None:
+                        # The deadline, not the robot, ended the last attempt: the one before says why.
+                        raise previous from None
                     raise
                 log.info("%s: retrying %s after: %s", self.name, letter, exc)
+                previous = exc
+            except LinkError as exc:  # counted too: a dropped link is the run's last error
+                self.stats.errors += 1
+                self.stats.last_error = str(exc)
+                raise
             attempt += 1
             self.stats.retries += 1
 

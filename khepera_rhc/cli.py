@@ -7,6 +7,7 @@ Heavy modules (cvxpy, matplotlib, the controllers) are imported inside the comma
 
 from __future__ import annotations
 
+import os
 import sys
 from collections.abc import Callable
 from enum import StrEnum
@@ -92,8 +93,38 @@ class Robot(StrEnum):
     paper = "paper"
 
 
+def _say(text: str, err: bool = False) -> None:
+    """Print; a terminal that is gone or a closed pipe (EIO, EPIPE) must not change how the run ends."""
+    try:
+        typer.echo(text, err=err)
+    except OSError:
+        _detach(2 if err else 1)
+
+
+def _detach(fd: int) -> None:
+    # Further writes (and the interpreter's flush at exit) go nowhere instead of failing again.
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, fd)
+        os.close(devnull)
+    except OSError:
+        pass
+
+
+def _interrupted_line(exc: BaseException) -> str:
+    from khepera_rhc.interrupts import interrupts, signal_name
+
+    signum = interrupts.requested
+    by = f" by {getattr(exc, 'signal_name', None) or signal_name(signum)}" if signum is not None else ""
+    if not getattr(exc, "commanded", False):
+        return f"interrupted{by} before any wheel command was sent"
+    if getattr(exc, "stopped", False):
+        return f"interrupted{by}; robot sent D,0,0"
+    return f"interrupted{by}; D,0,0 was not acknowledged: the robot may still be moving"
+
+
 def _fail(message: str, code: int) -> None:
-    typer.echo(f"khepera-rhc: {message}", err=True)
+    _say(f"khepera-rhc: {message}", err=True)
     raise typer.Exit(code)
 
 
@@ -106,10 +137,7 @@ def _guarded(action: Callable[[], Any]) -> Any:
     except RunFailed as exc:
         _fail(str(exc), EXIT_FAILED)
     except KeyboardInterrupt as exc:
-        if getattr(exc, "stopped", True):
-            typer.echo("khepera-rhc: interrupted; robot sent D,0,0", err=True)
-        else:
-            typer.echo("khepera-rhc: interrupted; D,0,0 was not acknowledged: the robot may still be moving", err=True)
+        _say(f"khepera-rhc: {_interrupted_line(exc)}", err=True)
         raise typer.Exit(EXIT_INTERRUPTED) from None
     except Exception as exc:  # the driver's typed errors: one line, no traceback
         from drivers.errors import KheperaError
@@ -167,7 +195,19 @@ FoxgloveOpt = Annotated[
         "so --foxglove 8765 is the app's default ws://127.0.0.1:8765 (needs the foxglove extra)",
     ),
 ]
-OverwriteOpt = Annotated[bool, typer.Option("--overwrite", help="allow replacing an existing --mcap file")]
+OverwriteOpt = Annotated[
+    bool,
+    typer.Option(
+        "--overwrite", help="replace an existing log and its summary, and an existing --mcap file (refused otherwise)"
+    ),
+]
+McapOverwriteOpt = Annotated[bool, typer.Option("--overwrite", help="allow replacing an existing --mcap file")]
+WorkspaceOpt = Annotated[
+    float | None,
+    typer.Option(
+        help="metres from the start the reference may reach (default 10); a point beyond is refused as bad input"
+    ),
+]
 CompensateOpt = Annotated[
     bool,
     typer.Option(
@@ -234,7 +274,7 @@ def _run(options: RunOptions, live: bool | None, recording: RecordingOptions | N
 
     # For the rest of the process: a Ctrl-C or SIGTERM from here on ends the run cleanly (exit 130),
     # and once the run has ended more of them cannot cut the summary or the exit code short.
-    interrupts.install()
+    interrupts.install(raising=True)  # until the run connects: reading a FIFO trajectory may block
 
     prepared = prepare(options)
     title = f"{prepared.trajectory.name} · {options.controller}"
@@ -253,7 +293,7 @@ def _run(options: RunOptions, live: bool | None, recording: RecordingOptions | N
         stack.enter_context(telemetry)
         summary = execute(prepared, observers=[*observers, telemetry])  # the display is an observer too
     m = summary.metrics
-    typer.echo(
+    _say(
         f"{summary.exit}: {summary.steps} steps, IAE {m['IAE']:.3f} ISE {m['ISE']:.3f} "
         f"ITAE {m['ITAE']:.3f} ITSE {m['ITSE']:.3f}, max |cmd| {summary.max_abs_cmd}, "
         f"misses {summary.deadline_misses}, fallbacks {summary.fallbacks}\n"
@@ -285,6 +325,7 @@ def track(
         None, "--live/--no-live", help="live console telemetry; default: when stdout is a terminal"
     ),
     experiment: ExperimentOpt = 1,
+    workspace: WorkspaceOpt = None,
     compensate: CompensateOpt = True,
     dead_time: float = typer.Option(1.0, help="seconds without a good reply before the link counts as lost"),
     mock_args: str | None = typer.Option(
@@ -324,6 +365,8 @@ def track(
             mock=mock,
             dead_time=dead_time,
             mock_args=split_mock_args(mock_args),
+            overwrite=overwrite,
+            **({} if workspace is None else {"workspace": workspace}),
             compensate=compensate,
             **_zenoh_options(zenoh, zenoh_connect, zenoh_listen, name, reference_timeout),
         )
@@ -346,6 +389,7 @@ def simulate(
         False, "--live/--no-live", help="console telemetry (off by default: it runs faster than real time)"
     ),
     experiment: ExperimentOpt = 1,
+    workspace: WorkspaceOpt = None,
     compensate: CompensateOpt = True,
     latency: float = typer.Option(
         0.0, "--latency", metavar="MS", help="simulated link: one-way delay each way, ms (as mock-robot --latency)"
@@ -386,6 +430,8 @@ def simulate(
         max_speed=max_speed,
         log=log,
         experiment=experiment,
+        overwrite=overwrite,
+        **({} if workspace is None else {"workspace": workspace}),
         compensate=compensate,
         latency_ms=latency,
         jitter_ms=jitter,
@@ -417,7 +463,7 @@ def fleet(
     reference_timeout: ReferenceTimeoutOpt = 0.5,
     mcap: McapOpt = None,
     foxglove: FoxgloveOpt = None,
-    overwrite: OverwriteOpt = False,
+    overwrite: McapOverwriteOpt = False,
 ) -> None:
     """Drive several robots from one process on one clock (every robot's step k at the same deadline).
     A robot whose link fails is stopped and dropped while the others go on. Exit code: the worst of the
@@ -543,7 +589,16 @@ def bench(
 
 
 def main() -> None:
-    app()
+    try:
+        app()
+    finally:
+        from khepera_rhc.interrupts import interrupts
+
+        interrupts.block()  # a late signal must not change the exit code the run chose
+        try:
+            sys.stdout.flush()
+        except OSError:  # stdout closed (`| head -1`) or the terminal gone: exit quietly all the same
+            _detach(1)
 
 
 if __name__ == "__main__":

@@ -25,7 +25,7 @@ from khepera_rhc.odometry import Odometry
 from khepera_rhc.params import RobotParams
 from khepera_rhc.reference import ReferenceSource, ReferenceWindow
 from khepera_rhc.results import RunExit, RunSummary, StepStatus
-from khepera_rhc.runlog import RunLog, StepRow
+from khepera_rhc.runlog import LogWriteError, RunLog, StepRow
 
 SENSE_SHARE = 0.45  # of Ts: the encoder read and its retries end by then (later on a slow link, see below)
 ACTUATE_SHARE = 0.97  # of Ts: the wheel command and its retries end by then; the rest logs the step
@@ -263,6 +263,8 @@ class ControlLoop:
             stats.exit, stats.error = RunExit.invalid_command, _invalid_reason(exc)
         except self.link_errors as exc:
             stats.exit, stats.error = RunExit.link_lost, str(exc)
+        except LogWriteError as exc:  # disk full, I/O error: the log has kept every whole row
+            stats.exit, stats.error = RunExit.error, str(exc)
         except LinkTooSlow as exc:
             stats.exit, stats.error = RunExit.link_too_slow, str(exc)
         except Exception as exc:  # noqa: BLE001 - a robot must stop whatever broke; the CLI shows one line
@@ -298,6 +300,16 @@ class ControlLoop:
         if row.status == StepStatus.invalid:
             raise InvalidCommand(self.stats.error or "non-finite value")
         now = self.clock.monotonic()
+        stale = max(now - self.last_sensed, now - self.last_actuated)
+        if row.status == StepStatus.overrun and stale > self.config.dead_time:
+            # The link answered; the time went into computing the command.
+            self.stats.exit = RunExit.overrun
+            self.stats.error = (
+                f"controller {self.controller.name} overran the step: {row.solve_ms or 0:.0f} ms for one "
+                f"command (Ts = {self.robot.sample_time * 1000:.0f} ms), none sent for {self.config.dead_time:g} s; "
+                "use a faster controller or a shorter horizon"
+            )
+            return False
         for what, last in (("encoder reading", self.last_sensed), ("wheel command", self.last_actuated)):
             if now - last > self.config.dead_time:
                 self.stats.exit = RunExit.link_lost
@@ -417,21 +429,24 @@ class ControlLoop:
                 stats.clamps += clamped
                 stats.violations += any(d is not None and math.isfinite(d) and abs(d) > limit + 0.5 for d in demand)
                 stats.fallbacks += status == StepStatus.fallback
-                stats.commanded = True  # from here the robot may have received it, acknowledged or not
                 written = self.clock.monotonic()
-                self.timing.observe_gap(written - replied)
-                try:
-                    self.sent = self.device.set_speeds(*target, deadline=actuate_by)
-                    self.last_actuated = acked = self.clock.monotonic()
-                    effect = self.timing.served_at(written, acked)
-                    self.wheels.commanded(effect, self.sent)
-                    delay_ms = (effect - sampled) * 1000
-                except self.link_errors as exc:
-                    status = StepStatus.actuate_fail
-                    if isinstance(exc, ReplyTimeout):
-                        # On a delayed link a timeout is mostly a late acknowledgement of a command the
-                        # robot did carry out: predict with it (the log's cmd columns stay acknowledged-only).
-                        self.wheels.commanded(written + self.timing.one_way, target)
+                if written >= actuate_by:
+                    status = StepStatus.overrun  # the computation used up the command's slot: not the link's fault
+                else:
+                    stats.commanded = True  # from here the robot may have received it, acknowledged or not
+                    self.timing.observe_gap(written - replied)
+                    try:
+                        self.sent = self.device.set_speeds(*target, deadline=actuate_by)
+                        self.last_actuated = acked = self.clock.monotonic()
+                        effect = self.timing.served_at(written, acked)
+                        self.wheels.commanded(effect, self.sent)
+                        delay_ms = (effect - sampled) * 1000
+                    except self.link_errors as exc:
+                        status = StepStatus.actuate_fail
+                        if isinstance(exc, ReplyTimeout):
+                            # On a delayed link a timeout is mostly a late acknowledgement of a command the
+                            # robot did carry out: predict with it (the log's cmd columns stay acknowledged-only).
+                            self.wheels.commanded(written + self.timing.one_way, target)
         stats.failed_steps += status in (StepStatus.sense_fail, StepStatus.actuate_fail)
         stats.max_abs_cmd = max(stats.max_abs_cmd, abs(self.sent[0]), abs(self.sent[1]))
         # A miss: this step's work ran into the next step's slot.

@@ -22,6 +22,7 @@ class StepStatus(StrEnum):
     actuate_fail = "actuate-fail"
     invalid = "invalid"
     no_reference = "no-reference"
+    overrun = "overrun"  # the controller's computation ran past the command's slot: nothing sent
 
 
 class RunExit(StrEnum):
@@ -57,6 +58,7 @@ _OPTIONAL = frozenset(
         "true_metrics",
         "true_metrics_error",
         "zenoh",
+        "signal",
     }
 )
 
@@ -102,6 +104,7 @@ class RunSummary:
     true_metrics: dict[str, float] | None = None  # after a --mock run: the mock's true pose (khepera_rhc/truth.py)
     true_metrics_error: str | None = None  # why a --mock run has no true_metrics
     zenoh: dict[str, Any] | None = None  # name, received/rejected points and commands (with --zenoh)
+    signal: str | None = None  # the stop signal that ended the run, e.g. "SIGTERM"
 
     def as_dict(self) -> dict[str, Any]:
         """The summary as plain JSON values (enums as their strings), optional keys only when set."""

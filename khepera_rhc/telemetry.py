@@ -43,6 +43,33 @@ def _bar(value: float, limit: float, width: int = 20) -> str:
     return "█" * filled + "·" * (width - filled)
 
 
+class _QuietStream:
+    """A terminal stream whose failures (EIO once the terminal is gone: a closed ssh session, a killed
+    tmux) end the display silently instead of raising, in the loop's thread or in rich's own."""
+
+    def __init__(self, stream: TextIO):
+        self._stream = stream
+        self.broken = False
+
+    def write(self, text: str) -> int:
+        if not self.broken:
+            try:
+                return self._stream.write(text)
+            except OSError:
+                self.broken = True
+        return len(text)
+
+    def flush(self) -> None:
+        if not self.broken:
+            try:
+                self._stream.flush()
+            except OSError:
+                self.broken = True
+
+    def __getattr__(self, name: str):  # isatty, fileno, encoding: rich asks the real stream
+        return getattr(self._stream, name)
+
+
 def sparkline(values: list[float], width: int = SPARK_WIDTH) -> str:
     """The last `width` values as block heights from 0 to the largest of them."""
     recent = [v for v in values[-width:] if math.isfinite(v)]
@@ -132,6 +159,7 @@ class LiveTelemetry:
             TimeRemainingColumn(),
         )
         self.task = self.progress.add_task(title, total=(total_steps - 1) * sample_time)
+        console = console or Console(file=_QuietStream(sys.stdout))  # type: ignore[arg-type]
         self.live = Live(self._render(), console=console, refresh_per_second=4, get_renderable=self._render)
 
     def __enter__(self) -> LiveTelemetry:
@@ -147,7 +175,10 @@ class LiveTelemetry:
         self._stepped.set()
         if self._mapper is not None:
             self._mapper.join(timeout=1.0)
-        self.live.__exit__(*exc)
+        try:
+            self.live.__exit__(*exc)
+        except OSError:  # the terminal is gone: nothing to restore on it
+            pass
         sys.setswitchinterval(self._switch_interval)
 
     # As an observer: the reference path at the start, every row, nothing at the end.

@@ -286,6 +286,11 @@ BAD_INPUTS: dict[str, tuple[Callable[[Path], list[str]], str]] = {
         "increase",
     ),
     "CSV without a start pose": (lambda d: [write(d / "e.csv", "t,x,y\n0,0,0\n1,1,0\n")], "--start"),
+    # Once caught only mid-run (exit 1): now the whole reference is checked against the workspace first.
+    "CSV leaving at 1e200 m/s late": (
+        lambda d: [write(d / "g.csv", "t,x,y\n0,0,0\n1.5,0,0\n2,1e200,0\n"), "--start", "0,0,0"],
+        "workspace",
+    ),
     "CSV whose speed overflows": (
         lambda d: [write(d / "f.csv", "t,x,y\n0,0,0\n1,1e308,0\n2,-1e308,0\n"), "--start", "0,0,0"],
         "overflows",

@@ -114,9 +114,12 @@ def test_a_dropped_link_ends_the_run_with_link_lost(tmp_path: Path, fault: dict[
     assert entries[-1]["t"] - entries[0]["t"] < 15
 
 
-def test_an_overflow_upstream_stops_the_robot_and_is_logged(tmp_path: Path) -> None:
-    # from t = 1.5 s the reference leaves at 1e200 m/s: its speed squared overflows
-    csv = tmp_path / "overflow.csv"
+def test_an_overflow_upstream_stops_the_robot_and_is_logged(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # from t = 1.5 s the reference leaves at 1e200 m/s: its speed squared overflows. The input check
+    # refuses such a reference before anything moves (test_exits); let it through to test the loop's
+    # own guard behind it.
+    monkeypatch.setattr("khepera_rhc.run.check_reachable", lambda *args: None)
+    csv = tmp_path / "fast.csv"  # not the log's name: a log never overwrites its input
     csv.write_text("t,x,y\n0,0,0\n1.5,0,0\n2,1e200,0\n")
     run = run_in_process(tmp_path, "overflow", str(csv), duration=None, start="0,0,0")
     assert run.returncode == 1 and "invalid-command" in run.stderr and "overflow" in run.stderr

@@ -41,7 +41,7 @@ def test_optional_keys_appear_only_when_set():
 
 def test_the_enums_carry_the_documented_words():
     assert [str(s) for s in StepStatus] == list(STATUS_DOC)
-    assert {"ok", "fallback", "sense-fail", "actuate-fail", "invalid", "no-reference"} == set(StepStatus)
+    assert {"ok", "fallback", "sense-fail", "actuate-fail", "invalid", "no-reference", "overrun"} == set(StepStatus)
     exits = {"running", "completed", "interrupted", "link-lost", "invalid-command", "remote-stop", "overrun", "error"}
     exits.add("link-too-slow")
     assert exits == set(RunExit)
