@@ -348,6 +348,7 @@ def track(
     from khepera_rhc.recording import RecordingOptions
     from khepera_rhc.results import RunMode
     from khepera_rhc.run import RunOptions, split_mock_args
+    from khepera_rhc.trajectories import DEFAULT_WORKSPACE
 
     def action() -> None:
         options = RunOptions(
@@ -366,7 +367,7 @@ def track(
             dead_time=dead_time,
             mock_args=split_mock_args(mock_args),
             overwrite=overwrite,
-            **({} if workspace is None else {"workspace": workspace}),
+            workspace=DEFAULT_WORKSPACE if workspace is None else workspace,
             compensate=compensate,
             **_zenoh_options(zenoh, zenoh_connect, zenoh_listen, name, reference_timeout),
         )
@@ -418,6 +419,7 @@ def simulate(
     from khepera_rhc.recording import RecordingOptions
     from khepera_rhc.results import RunMode
     from khepera_rhc.run import RunOptions
+    from khepera_rhc.trajectories import DEFAULT_WORKSPACE
 
     options = RunOptions(
         mode=RunMode.simulate,
@@ -431,7 +433,7 @@ def simulate(
         log=log,
         experiment=experiment,
         overwrite=overwrite,
-        **({} if workspace is None else {"workspace": workspace}),
+        workspace=DEFAULT_WORKSPACE if workspace is None else workspace,
         compensate=compensate,
         latency_ms=latency,
         jitter_ms=jitter,

@@ -145,7 +145,7 @@ def build_session(query: str) -> tuple[Session, Clock, IO[str] | None]:
     return session, clock, stream
 
 
-class Serial(SerialBase):  # type: ignore[misc]  # pyserial ships no types
+class Serial(SerialBase):
     """A Khepera IV running kh4server, in this process. `clock`: the port's time (see the module doc)."""
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
@@ -159,7 +159,7 @@ class Serial(SerialBase):  # type: ignore[misc]  # pyserial ships no types
     # --- pyserial's port interface ---------------------------------------------------------------
 
     def open(self) -> None:
-        if self.is_open:  # type: ignore[has-type]  # set by SerialBase, untyped
+        if self.is_open:
             raise SerialException("Port is already open.")
         if self.port is None:
             raise SerialException("Port must be configured before it can be used.")
