@@ -29,6 +29,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from khepera_rhc.controllers import lmi23
+from khepera_rhc.controllers.base import unicycle_matrix
 from khepera_rhc.controllers.fast_lmi import FastOnlineProblem
 from khepera_rhc.controllers.rhc import (
     SOLVERS,
@@ -204,3 +205,71 @@ def test_the_scaled_problem_has_the_gain_of_the_unscaled_one():
     ):
         assert (np.linalg.eigvalsh(scaled_block)[0] >= -1e-9) == (np.linalg.eigvalsh(block)[0] >= -1e-9 * s**2)
     np.testing.assert_allclose(original.gain, best.gain, rtol=1e-12, atol=1e-12)
+
+
+def fused_step(robot_name: str, theta: float, xi: np.ndarray):
+    """The controller's ipm path: instance, start, solve, certificate and gain in one compiled call."""
+    robot, _, offline, _ = setup(robot_name)
+    ipm_solver = solver("ipm", robot_name)
+    wheel_rows = np.linalg.inv(unicycle_matrix(robot)) / robot.max_wheel_rad_s
+    return ipm_solver.certified_step(theta, xi, wheel_rows, PARAMS.b, offline.Q)
+
+
+@pytest.mark.parametrize("robot_name", ["khepera4", "paper"])
+@settings(max_examples=30, deadline=None)
+@given(
+    theta=st.floats(-math.pi, math.pi),
+    angle=st.floats(0, 2 * math.pi),
+    log_fraction=st.floats(-4.0, math.log10(0.999)),
+)
+def test_the_fused_ipm_step_is_held_to_the_standard(robot_name, theta, angle, log_fraction):
+    """certified_step's solution passes the certificate's blocks as it is, its gamma matches the reference,
+    its gain is its own Y Q^-1, and its rows of H(theta) are the controller's."""
+    robot, problem_weights, offline, references = setup(robot_name)
+    xi = e0_point(offline, angle, 10.0**log_fraction)
+    solution, gain, candidate = fused_step(robot_name, theta, xi)
+    assert candidate and solution is not None and gain is not None
+    instance = lmi23.scaled_instance(xi, input_constraint_rows(robot, theta, PARAMS.b), offline.Q)
+    assert lmi23.blocks_pass(instance, problem_weights, solution)
+    for block in lmi23.lmi_blocks(instance, problem_weights, solution):
+        assert np.linalg.eigvalsh(block)[0] > 0
+    np.testing.assert_allclose(gain, solution.gain, rtol=1e-9, atol=1e-12)
+    assert np.max(np.abs(instance.rows @ gain @ instance.xi_unit)) <= 1 + 1e-12
+    interior = lmi23.strictly_feasible_point(instance, problem_weights)
+    best = reference_solution(references, instance, interior)
+    if best is not None:
+        assert solution.gamma == pytest.approx(best.gamma, rel=GAMMA_TOL)
+
+
+def test_the_fused_ipm_step_detects_outside_e0():
+    offline = setup("khepera4")[2]
+    for angle, fraction in [(0.3, 1.5), (2.9, 1.0001)]:
+        assert fused_step("khepera4", 0.7, e0_point(offline, angle, fraction)) == (None, None, False)
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    size=st.sampled_from([2, 3, 8]),
+    seed=st.integers(0, 2**32 - 1),
+    log_scale=st.floats(-3.0, 3.0),
+    shift=st.floats(-2.0, 2.0),
+)
+def test_step_lengths_smallest_eigenvalue_from_below(size, seed, log_scale, shift):
+    """ipm's step lengths rest on max(lambda_min, floor) found from below (a step never crosses the
+    boundary) to 1e-4 relative."""
+    from khepera_rhc.controllers import ipm
+
+    rng = np.random.default_rng(seed)
+    X = rng.standard_normal((size, size)) * 10.0**log_scale
+    A = X + X.T
+    A += shift * np.abs(np.linalg.eigvalsh(A)).max() * np.eye(size)
+    padded = np.zeros((8, 8))
+    padded[:size, :size] = A
+    found = ipm._min_eigenvalue(padded, size, np.zeros(8), np.zeros(8), -ipm.STEP_FLOOR)
+    smallest = np.linalg.eigvalsh(A)[0]
+    scale = np.abs(A).max()
+    if smallest < -ipm.STEP_FLOOR:
+        assert found <= smallest + 1e-12 * scale
+        assert found >= smallest * (1 + 2 * ipm.EIGEN_RELATIVE) - 1e-12 * scale
+    else:
+        assert -ipm.STEP_FLOOR <= found <= smallest + 1e-12 * scale

@@ -33,9 +33,12 @@ import numba
 import numpy as np
 
 from khepera_rhc.controllers.lmi23 import (
+    Array,
     Instance,
     Solution,
     Weights,
+    _certify,
+    _interior_point,
     cache_is_warm,
     certify,
     compiled_functions,
@@ -53,12 +56,18 @@ N_VAR = 8
 N_BLOCK = 5
 SIZES = (3, 8, 3, 3, 2)
 DEGREE = 19.0  # sum of the block sizes: mu = gap / DEGREE
-TOLERANCE = 1e-8
+# gamma - gamma* <= TOLERANCE max(1, gamma) at the stop: ten times inside the 1e-6 the solution is held to
+# (measured over 400 bench instances: 1e-7 gives 9.7 iterations, 4e-8 largest error; 1e-8, 10.8 and 3e-8).
+TOLERANCE = 1e-7
 # Near the optimum the Newton system gets ill-conditioned (the optimal face of (23) is not a point) and
 # progress can stall; the best iterate is then returned if its error bound is below this (relative).
 ACCEPTABLE = 1e-6
 MAX_ITERATIONS = 40
 STEP_FRACTION = 0.98
+# Step lengths: the boundary is found to this relative accuracy (from below, so a step never crosses it),
+# and only when it is nearer than 1 / STEP_FLOOR (beyond, the step is a full one anyway).
+EIGEN_RELATIVE = 1e-4
+STEP_FLOOR = 0.9
 # Z0 = mu0 S0^-1 with mu0 = MU0_FACTOR gamma0 (the start's gamma): measured over 400 random instances,
 # 0.1 takes 9.7 iterations on average against 10.3 for gamma0 / 19 and 10.0 for gamma0.
 MU0_FACTOR = 0.1
@@ -67,6 +76,8 @@ MU0_FACTOR = 0.1
 CONVERGED = 0
 NOT_POSITIVE = 1  # a block or the Schur matrix lost positive definiteness (numerical breakdown)
 NO_CONVERGENCE = 2
+OUTSIDE_E0 = 3  # certified_step: xi is not strictly inside E0, (23) is infeasible
+UNCERTIFIED = 4  # certified_step: the solver's point failed the certificate
 
 
 @_jit
@@ -105,9 +116,23 @@ def _lower_inverse(L: Any, m: int, W: Any) -> None:
 
 
 @_jit
-def _min_eigenvalue(A: Any, m: int, d: Any, e: Any) -> float:
-    """Smallest eigenvalue of the symmetric A[:m, :m] (overwritten): Householder to tridiagonal form, then
-    bisection on the Sturm count, to 1e-7 of its scale (a step length to 0.98 of the boundary needs no more)."""
+def _count_below(d: Any, e: Any, m: int, value: float) -> int:
+    """Eigenvalues of the tridiagonal (d, e) below value (Sturm count: negative pivots of T - value I)."""
+    below = 0
+    q = 1.0
+    for i in range(m):
+        q = d[i] - value - (e[i] * e[i] / q if i > 0 else 0.0)
+        if q == 0.0:
+            q = -1e-300
+        if q < 0.0:
+            below += 1
+    return below
+
+
+@_jit
+def _min_eigenvalue(A: Any, m: int, d: Any, e: Any, floor: float) -> float:
+    """max(smallest eigenvalue, floor) of the symmetric A[:m, :m] (overwritten), from below to EIGEN_RELATIVE:
+    Householder to tridiagonal form, then Newton and bisection on the Sturm count."""
     for k in range(m - 2):
         norm = 0.0
         for i in range(k + 1, m):
@@ -152,37 +177,76 @@ def _min_eigenvalue(A: Any, m: int, d: Any, e: Any) -> float:
     for i in range(1, m):
         e[i] = A[i, i - 1]
     lo = math.inf
-    hi = -math.inf
     for i in range(m):
         radius = abs(e[i]) + (abs(e[i + 1]) if i + 1 < m else 0.0)
         lo = min(lo, d[i] - radius)
-        hi = max(hi, d[i] + radius)
-    if lo >= 0.0:
-        return lo
-    span = max(abs(lo), abs(hi))
-    tiny = 1e-300 + 1e-30 * span
-    for _ in range(200):
-        mid = 0.5 * (lo + hi)
-        if hi - lo <= 1e-7 * span or mid == lo or mid == hi:
-            break
-        below = 0  # eigenvalues below mid (Sturm count)
-        q = 1.0
-        for i in range(m):
-            q = d[i] - mid - (e[i] * e[i] / q if i > 0 else 0.0)
-            if q == 0.0:
-                q = -tiny
-            if q < 0.0:
-                below += 1
-        if below > 0:
-            hi = mid
-        else:
-            lo = mid
-    return lo
+    if lo >= floor or _count_below(d, e, m, floor) == 0:
+        return max(lo, floor)
+    # lambda_min in [lo, floor): Laguerre's method on p = det(T - lambda I) from lo. For a polynomial with
+    # real roots it climbs monotonically from below the smallest root to it, at a cubic rate, and each step
+    # is at least Newton's, itself at least (lambda_min - point) / m: stopping when the step is below
+    # EIGEN_RELATIVE |point| / m leaves point within EIGEN_RELATIVE of lambda_min, from below (a step
+    # length to 0.98 of the boundary needs no more). A point found above the root by rounding (a pivot
+    # not positive) is taken as the upper end and bisected from the last point below it.
+    hi = floor
+    below = lo  # the last point with every pivot positive: below lambda_min
+    point = lo
+    n = float(m)
+    for _ in range(100):
+        # pivots q_i of T - point I and their first two derivatives in lambda: (log p)' and (log p)''
+        q = d[0] - point
+        positive = q > 0.0
+        if positive:
+            dq = -1.0
+            ddq = 0.0
+            first = dq / q
+            second = -first * first
+            for i in range(1, m):
+                r = e[i] * e[i] / q
+                ddq_next = r * (ddq - 2.0 * dq * dq / q) / q
+                dq_next = -1.0 + r * dq / q
+                q = d[i] - point - r
+                if not q > 0.0:
+                    positive = False
+                    break
+                dq = dq_next
+                ddq = ddq_next
+                first += dq / q
+                second += ddq / q - (dq / q) * (dq / q)
+        if not positive:
+            if not point > below:
+                return below
+            hi = point
+            if hi - below <= EIGEN_RELATIVE * abs(hi):
+                return below
+            point = 0.5 * (below + hi)
+            continue
+        below = point
+        if hi - point <= EIGEN_RELATIVE * abs(hi):
+            return point
+        # Laguerre: G = p'/p < 0 below the roots, H = G^2 - p''/p = -(log p)''
+        g = first
+        h = -second
+        root = math.sqrt(max(0.0, (n - 1.0) * (n * h - g * g)))
+        step = -n / (g - root)
+        if step <= EIGEN_RELATIVE / n * abs(point):
+            return point
+        trial = point + step
+        if not trial < hi:
+            trial = 0.5 * (point + hi)
+        point = trial
+    return below
 
 
 @_jit
-def _max_step(W: Any, D: Any, m: int, work: Any, e2: Any, d: Any, e: Any) -> float:
-    """The largest alpha with L L' + alpha D positive semidefinite, W = L^-1 (inf if D >= 0)."""
+def _max_step(S: Any, W: Any, D: Any, m: int, work: Any, e2: Any, d: Any, e: Any) -> float:
+    """The largest alpha with S + alpha D positive semidefinite, W = L^-1 with L L' = S (inf if D >= 0);
+    at least 1 / STEP_FLOOR is all a step needs, and one Cholesky factorization often shows it."""
+    for a in range(m):
+        for b in range(m):
+            work[a, b] = S[a, b] + D[a, b] / STEP_FLOOR
+    if _cholesky(work, m, e2):
+        return 1.0 / STEP_FLOOR
     # work = W D W' (W lower triangular): X = W D into the strict upper part's mirror is not needed,
     # two triangular products are
     for i in range(m):
@@ -198,7 +262,8 @@ def _max_step(W: Any, D: Any, m: int, work: Any, e2: Any, d: Any, e: Any) -> flo
                 t += e2[i, b] * W[j, b]
             work[i, j] = t
             work[j, i] = t
-    smallest = _min_eigenvalue(work, m, d, e)
+    # alpha >= 1 / STEP_FLOOR means a full step for both the predictor and the corrector
+    smallest = _min_eigenvalue(work, m, d, e, -STEP_FLOOR)
     if smallest >= 0.0:
         return math.inf
     return -1.0 / smallest
@@ -486,8 +551,8 @@ def _kernel(F: Any, x: Any, mu0: float, max_iterations: int, tolerance: float, r
                 for a in range(m):
                     for b in range(m):
                         dZ[j, a, b] = 0.5 * (work[a, b] + work[b, a]) - Z[j, a, b]
-                alpha_p = min(alpha_p, _max_step(WS[j], dS[j], m, work, T2, tri_d, tri_e))
-                alpha_d = min(alpha_d, _max_step(WZ[j], dZ[j], m, work, T2, tri_d, tri_e))
+                alpha_p = min(alpha_p, _max_step(S[j], WS[j], dS[j], m, work, T2, tri_d, tri_e))
+                alpha_d = min(alpha_d, _max_step(Z[j], WZ[j], dZ[j], m, work, T2, tri_d, tri_e))
             if corrector == 0:
                 step_p = min(1.0, alpha_p)
                 step_d = min(1.0, alpha_d)
@@ -511,6 +576,62 @@ def _kernel(F: Any, x: Any, mu0: float, max_iterations: int, tolerance: float, r
                     for a in range(m):
                         for b in range(m):
                             Z[j, a, b] += step_d * dZ[j, a, b]
+
+
+@_jit
+def _certified_step(
+    F: Any,
+    xi: Any,
+    theta: float,
+    b: float,
+    wheel_rows: Any,
+    q0: Any,
+    ts: float,
+    qx: Any,
+    qu: Any,
+    sx: Any,
+    su: Any,
+    result: Any,
+    out: Any,
+) -> int:
+    """One online step in a single compiled call: the |xi|-scaled instance (rows of H(theta) from
+    wheel_rows = T^-1 / W), the strictly feasible start, the solve, lmi23's certificate (the same function
+    and margin as `certify`) and the gain Y Q^-1. out = [the certified x (8), the gain row-major (4)]."""
+    scale = math.hypot(xi[0], xi[1])
+    xi_unit = np.empty(2)
+    rows = np.empty((2, 2))
+    q0_scaled = np.empty((2, 2))
+    c = math.cos(theta)
+    s = math.sin(theta)
+    for a in range(2):
+        xi_unit[a] = xi[a] / scale
+        # H(theta)[2:4] = T^-1 T_FL(theta) / W, times s
+        rows[a, 0] = (wheel_rows[a, 0] * c - wheel_rows[a, 1] * s / b) * scale
+        rows[a, 1] = (wheel_rows[a, 0] * s + wheel_rows[a, 1] * c / b) * scale
+        for k in range(2):
+            q0_scaled[a, k] = q0[a, k] / (scale * scale)
+    interior = np.empty(8)
+    if not _interior_point(xi_unit, rows, q0_scaled, ts, qx, qu, interior):
+        return OUTSIDE_E0
+    x = interior.copy()
+    _fill(F, xi_unit, rows, q0_scaled)
+    code: int = _kernel(F, x, MU0_FACTOR * interior[7], MAX_ITERATIONS, TOLERANCE, result)
+    if code != CONVERGED:
+        return code
+    point = np.empty(8)
+    if not _certify(xi_unit, rows, q0_scaled, ts, sx, su, x, interior, point, np.zeros((8, 8)), np.zeros((8, 8))):
+        return UNCERTIFIED
+    for i in range(8):
+        out[i] = point[i]
+    q11, q12, q22 = point[0], point[1], point[2]
+    det = q11 * q22 - q12 * q12
+    # K = Y Q^-1 (Q symmetric)
+    for a in range(2):
+        y1 = point[3 + 2 * a]
+        y2 = point[4 + 2 * a]
+        out[8 + 2 * a] = (y1 * q22 - y2 * q12) / det
+        out[9 + 2 * a] = (y2 * q11 - y1 * q12) / det
+    return CONVERGED
 
 
 def fixed_data(weights: Weights) -> np.ndarray:
@@ -554,7 +675,9 @@ class IpmOnlineProblem:
 
     def __init__(self, weights: Weights):
         self._F = fixed_data(weights)
+        self._weights = weights
         self._result = np.array([0.0, 0.0, 0.0, STEP_FRACTION])
+        self._out = np.zeros(12)
         self.last_status = ""
         self.last_iterations = 0
         self.last_solver_s = 0.0
@@ -571,11 +694,57 @@ class IpmOnlineProblem:
             return None
         return unpack(x)
 
+    def certified_step(
+        self, theta: float, xi: Array, wheel_rows: Array, b: float, q0: Array
+    ) -> tuple[Solution | None, Array | None, bool]:
+        """The whole online step for a nonzero finite xi in one compiled call: (the certified scaled solution,
+        its gain, whether the solver returned a candidate); None, None when the offline gain must be used."""
+        w = self._weights
+        tick = time.perf_counter()
+        code = _certified_step(
+            self._F,
+            xi,
+            theta,
+            b,
+            wheel_rows,
+            q0,
+            w.sample_time,
+            w.qx,
+            w.qu,
+            w.sqrt_qx,
+            w.sqrt_qu,
+            self._result,
+            self._out,
+        )
+        self.last_solver_s = time.perf_counter() - tick
+        self.last_iterations = int(self._result[0]) if code != OUTSIDE_E0 else 0
+        candidate = code in (CONVERGED, UNCERTIFIED)
+        self.last_status = (
+            "Solved"
+            if candidate
+            else {NOT_POSITIVE: "NumericalError", NO_CONVERGENCE: "MaxIterations", OUTSIDE_E0: "Infeasible"}[code]
+        )
+        if code != CONVERGED:
+            return None, None, candidate
+        out = self._out
+        return unpack(out[:8]), np.array([[out[8], out[9]], [out[10], out[11]]]), True
+
 
 def warm_up(weights: Weights) -> None:
     """Load the compiled kernels, or compile them (a one-line message first): the offline stage's job, so
     that the first step in the loop costs what every other does."""
-    kernels = (_cholesky, _lower_inverse, _min_eigenvalue, _max_step, _fill, _solve_newton, _breakdown, _kernel)
+    kernels = (
+        _cholesky,
+        _lower_inverse,
+        _count_below,
+        _min_eigenvalue,
+        _max_step,
+        _fill,
+        _solve_newton,
+        _breakdown,
+        _kernel,
+        _certified_step,
+    )
     if not cache_is_warm(*kernels, *compiled_functions()):
         log.warning("rhc: compiling the ipm solver for this machine (once; cached for later runs)")
     problem = IpmOnlineProblem(weights)
@@ -585,3 +754,4 @@ def warm_up(weights: Weights) -> None:
     solution = problem.solve(instance, start)
     if solution is not None:
         certify(instance, weights, solution, start)  # compiled too, when numba is installed
+    problem.certified_step(0.0, np.array([1.0, 0.0]), np.array([[1.0, 1.0], [1.0, -1.0]]), 1.0, 4.0 * np.eye(2))

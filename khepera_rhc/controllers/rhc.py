@@ -138,6 +138,8 @@ class RecedingHorizonController:
         self.last_solution: Solution | None = None
         self.last_scale = 0.0
         self.last_candidate = False  # the solver returned a candidate (certified or not)
+        # T^-1 / W: H(theta)[2:4] = wheel_rows T_FL(theta)
+        self._wheel_rows = np.linalg.inv(unicycle_matrix(robot)) / robot.max_wheel_rad_s
 
     def start(self, pose: Array, reference: ReferenceWindow) -> None:
         xi0 = reference.current - np.asarray(pose[:2], dtype=float)
@@ -168,6 +170,17 @@ class RecedingHorizonController:
             return self.offline.gain, "fallback"
         if scale == 0.0:
             return self.offline.gain, "ok"  # on the reference: u = -K xi = 0 for any gain
+        certified_step = getattr(self._problem, "certified_step", None)
+        if certified_step is not None:
+            # the ipm path: instance, start, solve, the same certificate and the gain in one compiled call
+            solution, gain, self.last_candidate = certified_step(
+                theta, xi, self._wheel_rows, self.params.b, self.offline.Q
+            )
+            if solution is None or gain is None or not np.all(np.isfinite(gain)):
+                return self.offline.gain, "fallback"
+            self.last_solution = solution
+            self.last_scale = scale
+            return gain, "ok"
         instance = scaled_instance(xi, input_constraint_rows(self.robot, theta, self.params.b), self.offline.Q)
         interior = strictly_feasible_point(instance, self.weights)
         if interior is None:
