@@ -10,8 +10,9 @@ The dual is: Z_j > 0 with sum_j <F_ji, Z_j> = c_i (c = e_gamma).
 - Direction: HKM (dZ = sym(S^-1 (R - dS Z)) - Z), whose Schur matrix M_ik = sum_j tr(F_ji S^-1 F_jk Z) is
   8x8, symmetric positive definite.
 - Mehrotra predictor-corrector: an affine step, sigma = (mu_aff / mu)^3, and the second-order term
-  dS_aff dZ_aff in the corrector; separate primal and dual step lengths to 0.98 of the boundary, found
-  from the smallest eigenvalue of L^-1 dS L^-T (Jacobi, the blocks are at most 8x8).
+  dS_aff dZ_aff in the corrector; separate primal and dual step lengths to 0.98 of the boundary: a
+  Cholesky test of a full step first, else the smallest eigenvalue of L^-1 dS L^-T, from below to 1e-4
+  relative (Householder to tridiagonal form, then Laguerre's method on its Sturm pivots).
 - Stop: gamma - gamma* <= gap + (x - x*)' r, with the gap sum_j <S_j, Z_j> and the dual residual r;
   the estimate gap + |r|_inf (1 + |x|_1) below TOLERANCE relative to max(1, gamma) stops, and when the
   Newton system breaks down or the iterations run out, the best iterate is returned if that estimate is
