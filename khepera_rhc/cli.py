@@ -191,8 +191,8 @@ FoxgloveOpt = Annotated[
     typer.Option(
         metavar="[HOST:]PORT",
         rich_help_panel="Foxglove",
-        help="serve the same channels live to the Foxglove app over WebSocket; HOST defaults to 127.0.0.1, "
-        "so --foxglove 8765 is the app's default ws://127.0.0.1:8765 (needs the foxglove extra)",
+        help="serve the same channels live to the Foxglove app over WebSocket; alone, --foxglove serves the "
+        "app's default ws://127.0.0.1:8765; HOST defaults to 127.0.0.1 (needs the foxglove extra)",
     ),
 ]
 OverwriteOpt = Annotated[
@@ -590,9 +590,28 @@ def bench(
     _guarded(lambda: run_bench(steps=steps, as_json=json_output, seed=seed))
 
 
+def with_default_foxglove_address(argv: list[str]) -> list[str]:
+    """A bare `--foxglove` (no [HOST:]PORT after it) means the Foxglove app's default address: typer has no
+    option with an optional value, so the default is filled in here."""
+    if "--foxglove" not in argv:
+        return argv
+    import re
+
+    from khepera_rhc.recording import DEFAULT_HOST, DEFAULT_PORT
+
+    address = re.compile(r"^(.*:)?\d+$")
+    out: list[str] = []
+    for i, token in enumerate(argv):
+        out.append(token)
+        following = argv[i + 1] if i + 1 < len(argv) else None
+        if token == "--foxglove" and (following is None or not address.match(following)):
+            out.append(f"{DEFAULT_HOST}:{DEFAULT_PORT}")
+    return out
+
+
 def main() -> None:
     try:
-        app()
+        app(args=with_default_foxglove_address(sys.argv[1:]))
     finally:
         from khepera_rhc.interrupts import interrupts
 

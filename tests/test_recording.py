@@ -490,3 +490,15 @@ def test_a_client_that_subscribes_mid_run_is_sent_the_reference_path() -> None:
         first, second = asyncio.run(client())
     assert b"reference-path" in first and b"travelled-0" in first
     assert b"reference-path" not in second  # once per subscription, not every step
+
+
+def test_a_bare_foxglove_flag_means_the_apps_default_address():
+    from khepera_rhc.cli import with_default_foxglove_address as fill
+
+    default = "127.0.0.1:8765"
+    assert fill(["track", "eight", "--mock", "--foxglove"]) == ["track", "eight", "--mock", "--foxglove", default]
+    assert fill(["track", "--foxglove", "eight", "--mock"]) == ["track", "--foxglove", default, "eight", "--mock"]
+    assert fill(["track", "--foxglove", "--mock", "eight"])[:3] == ["track", "--foxglove", default]
+    for given in ("9000", "0.0.0.0:9000", "[::1]:9000"):
+        assert fill(["simulate", "eight", "--foxglove", given]) == ["simulate", "eight", "--foxglove", given]
+    assert fill(["simulate", "eight", "--foxglove=9000"]) == ["simulate", "eight", "--foxglove=9000"]
