@@ -499,6 +499,6 @@ def test_a_bare_foxglove_flag_means_the_apps_default_address():
     assert fill(["track", "eight", "--mock", "--foxglove"]) == ["track", "eight", "--mock", "--foxglove", default]
     assert fill(["track", "--foxglove", "eight", "--mock"]) == ["track", "--foxglove", default, "eight", "--mock"]
     assert fill(["track", "--foxglove", "--mock", "eight"])[:3] == ["track", "--foxglove", default]
-    for given in ("9000", "0.0.0.0:9000", "[::1]:9000"):
-        assert fill(["simulate", "eight", "--foxglove", given]) == ["simulate", "eight", "--foxglove", given]
+    for address in ("9000", "0.0.0.0:9000", "[::1]:9000"):
+        assert fill(["simulate", "eight", "--foxglove", address]) == ["simulate", "eight", "--foxglove", address]
     assert fill(["simulate", "eight", "--foxglove=9000"]) == ["simulate", "eight", "--foxglove=9000"]
