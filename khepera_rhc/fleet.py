@@ -312,9 +312,10 @@ def run_fleet(
 def _drive(
     robots: list[FleetRobot], ts: float, stack: contextlib.ExitStack, display: Display | None, abort: threading.Event
 ) -> None:
-    from khepera_rhc.loop import ControlLoop, LoopConfig, RealClock, link_errors
+    from drivers.device import WallClock
+    from khepera_rhc.loop import ControlLoop, LoopConfig, link_errors
 
-    clock = RealClock()
+    clock = WallClock()
     gate = SenseGate([robot.name for robot in robots], GATE_SHARE * ts)
     for robot in robots:
         p = robot.prepared

@@ -16,6 +16,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from drivers.device import Clock, WallClock
 from drivers.errors import ReplyTimeout
 from drivers.protocol import clamp_speed
 from khepera_rhc.compensation import LinkTiming, WheelModel, shape
@@ -38,21 +39,6 @@ class Device(Protocol):
     def read_encoders(self, deadline: float | None = None) -> tuple[int, int]: ...
     def set_speeds(self, left: int, right: int, deadline: float | None = None) -> tuple[int, int]: ...
     def stop(self, deadline: float | None = None) -> None: ...
-
-
-class Clock(Protocol):
-    def monotonic(self) -> float: ...
-    def sleep_until(self, deadline: float) -> None: ...
-
-
-class RealClock:
-    def monotonic(self) -> float:
-        return time.monotonic()
-
-    def sleep_until(self, deadline: float) -> None:
-        remaining = deadline - time.monotonic()
-        if remaining > 0:
-            time.sleep(remaining)
 
 
 def link_errors() -> tuple[type[BaseException], ...]:
@@ -176,7 +162,7 @@ def run_loop(
     on_step: Callable[[StepRow, LoopStats], None] | None = None,
 ) -> LoopStats:
     """Run the steps; returns the stats with `exit` set ("interrupted" for Ctrl-C and SIGTERM)."""
-    return ControlLoop(device, controller, source, robot, config, log, clock or RealClock(), on_step).run()
+    return ControlLoop(device, controller, source, robot, config, log, clock or WallClock(), on_step).run()
 
 
 class ControlLoop:
@@ -496,7 +482,7 @@ def stop_robot(device: Device, budget: float = STOP_BUDGET, clock: Clock | None 
     Retries run on time, not on a count: `$` and garbled replies come back within a millisecond, and a
     few instant failures in a row must not give up on a robot that is still moving.
     """
-    now = (clock or RealClock()).monotonic  # the driver's deadlines are instants of the loop's clock
+    now = (clock or WallClock()).monotonic  # the driver's deadlines are instants of the loop's clock
     until = now() + budget
     while True:
         try:
