@@ -63,7 +63,6 @@ class LoopStats:
     exit: RunExit = RunExit.running
     stopped: bool = False  # the robot acknowledged the final D,0,0
     commanded: bool = False  # a wheel command was ever sent (so the robot may have moved)
-    telemetry_error: str | None = None  # telemetry that failed was switched off; control went on
     error: str | None = None
     traceback: str | None = None
     t: list[float] = field(default_factory=list)  # the steps' t_sample: the indices integrate over it
@@ -282,7 +281,8 @@ class ControlLoop:
         self.previous_start = step_start
         self.log.write(row)
         _record(self.stats, row)
-        self._telemetry(row)
+        if self.on_step is not None:  # an Observers fan-out (run, fleet): it drops a failing observer itself
+            self.on_step(row, self.stats)
         if row.status == StepStatus.invalid:
             raise InvalidCommand(self.stats.error or "non-finite value")
         now = self.clock.monotonic()
@@ -336,16 +336,6 @@ class ControlLoop:
         # link the fixed share would cut off reads that are merely delayed.
         ts = self.robot.sample_time
         return deadline + max(SENSE_SHARE * ts, ACTUATE_SHARE * ts - self.round_trip - COMPUTE_ALLOWANCE)
-
-    def _telemetry(self, row: StepRow) -> None:
-        """Telemetry must never stop the control: one that fails (a closed pipe) is switched off."""
-        if self.on_step is None:
-            return
-        try:
-            self.on_step(row, self.stats)
-        except Exception as exc:  # noqa: BLE001 - whatever the display did, the robot comes first
-            self.on_step = None
-            self.stats.telemetry_error = f"{type(exc).__name__}: {exc}"
 
     def _step(self, k: int, deadline: float, step_start: float, previous_start: float | None) -> StepRow:
         stats, robot, limit = self.stats, self.robot, self.robot.max_speed
@@ -540,5 +530,4 @@ def summarize(stats: LoopStats, **context: Any) -> RunSummary:
         stopped=stats.stopped,
         error=stats.error,
         traceback=stats.traceback,
-        telemetry_error=stats.telemetry_error,
     )

@@ -51,7 +51,6 @@ _OPTIONAL = frozenset(
     {
         "mock_args",
         "traceback",
-        "telemetry_error",
         "link",
         "observer_errors",
         "sim_link",
@@ -97,7 +96,6 @@ class RunSummary:
     stopped: bool = False
     error: str | None = None
     traceback: str | None = None
-    telemetry_error: str | None = None
     link: dict[str, Any] | None = None
     cpu_s: float = 0.0
     observer_errors: list[str] | None = None

@@ -32,7 +32,7 @@ def test_the_summary_on_disk_is_the_returned_one_with_the_same_keys(tmp_path):
 
 def test_optional_keys_appear_only_when_set():
     summary = RunSummary("eight", "rhc", 1, {}, None, [0.0, 0.0, 0.0], None, RunMode.track, "x.csv", "now")
-    assert not {"mock_args", "traceback", "telemetry_error", "link", "observer_errors"} & set(summary.as_dict())
+    assert not {"mock_args", "traceback", "link", "observer_errors"} & set(summary.as_dict())
     summary.traceback, summary.observer_errors, summary.exit = "Traceback ...", ["A: B: c"], RunExit.link_lost
     out = summary.as_dict()
     assert out["traceback"] == "Traceback ..." and out["observer_errors"] == ["A: B: c"]
