@@ -27,8 +27,17 @@ class Claim:
         return f"{self.verdict.upper()}: {self.text} — {self.detail} (paper's tables: {self.paper})"
 
 
+RHC_CASES: list[Case] = [("rhc", t, e) for t in TRAJECTORIES for e in EXPERIMENTS]
+
+
 def fmt(x: float) -> str:
     return f"{x:.3f}" if abs(x) < 1000 else f"{x:.0f}"
+
+
+def _unavailable(results: Mapping[Case, Any], cases: Iterable[Case]) -> tuple[str, str] | None:
+    """("not evaluated", why) when some of the cases have no completed run, else None."""
+    missing = _missing(results, cases)
+    return ("not evaluated", "no completed run for " + ", ".join(missing)) if missing else None
 
 
 def _missing(results: Mapping[Case, Any], cases: Iterable[Case]) -> list[str]:
@@ -51,9 +60,8 @@ def beats(
     """(verdict, detail): does `winner` have strictly smaller indices than each loser, case by case?"""
     losers = list(losers)
     cases = [(c, t, e) for c in [winner, *losers] for t in TRAJECTORIES for e in experiments]
-    missing = _missing(results, cases)
-    if missing:
-        return "not evaluated", "no completed run for " + ", ".join(missing)
+    if (unavailable := _unavailable(results, cases)) is not None:
+        return unavailable
     won, total, lost = 0, 0, []
     for loser in losers:
         for t in TRAJECTORIES:
@@ -73,12 +81,10 @@ def claim_limit(runs: Mapping[Case, RunResult] | None, limit: int | None = None)
     limit = robot_preset(PRESET).max_speed if limit is None else limit
     if runs is None:
         return "not evaluated", "no wheel data in the tables"
-    cases = [("rhc", t, e) for t in TRAJECTORIES for e in EXPERIMENTS]
-    missing = _missing(runs, cases)
-    if missing:
-        return "not evaluated", "no completed run for " + ", ".join(missing)
+    if (unavailable := _unavailable(runs, RHC_CASES)) is not None:
+        return unavailable
     parts, ok = [], True
-    for case in cases:
+    for case in RHC_CASES:
         r = runs[case]
         ok &= r.violations == 0 and r.max_abs_cmd is not None and r.max_abs_cmd <= limit
         parts.append(f"{case[1]} exp{case[2]}: violations {r.violations}, max |cmd| {r.max_abs_cmd}")
@@ -89,21 +95,17 @@ def claim_full_speed(runs: Mapping[Case, RunResult] | None, limit: int | None = 
     limit = robot_preset(PRESET).max_speed if limit is None else limit
     if runs is None:
         return "not evaluated", "no wheel data in the tables"
-    cases = [("rhc", t, e) for t in TRAJECTORIES for e in EXPERIMENTS]
-    missing = _missing(runs, cases)
-    if missing:
-        return "not evaluated", "no completed run for " + ", ".join(missing)
-    reached = {c: runs[c].max_abs_cmd for c in cases}
+    if (unavailable := _unavailable(runs, RHC_CASES)) is not None:
+        return unavailable
+    reached = {c: runs[c].max_abs_cmd for c in RHC_CASES}
     ok = all(v is not None and v >= limit - 1 for v in reached.values())
     detail = "; ".join(f"{c[1]} exp{c[2]}: max |cmd| {v}" for c, v in reached.items())
     return ("holds" if ok else "does not hold"), f"limit {limit}; {detail}"
 
 
 def claim_identical(results: Mapping[Case, Mapping[str, float]]) -> tuple[str, str]:
-    cases = [("rhc", t, e) for t in TRAJECTORIES for e in EXPERIMENTS]
-    missing = _missing(results, cases)
-    if missing:
-        return "not evaluated", "no completed run for " + ", ".join(missing)
+    if (unavailable := _unavailable(results, RHC_CASES)) is not None:
+        return unavailable
     worst = 0.0
     for t in TRAJECTORIES:
         for i in INDICES:
@@ -119,9 +121,8 @@ def claim_degrade(results: Mapping[Case, Mapping[str, float]], available: Iterab
         absent = [c for c in DEGRADING if c not in controllers]
         return "not evaluated", "not run: " + ", ".join(absent)
     cases = [(c, t, e) for c in controllers for t in TRAJECTORIES for e in EXPERIMENTS]
-    missing = _missing(results, cases)
-    if missing:
-        return "not evaluated", "no completed run for " + ", ".join(missing)
+    if (unavailable := _unavailable(results, cases)) is not None:
+        return unavailable
     parts, ok = [], True
     for c in controllers:
         ratios = [results[(c, t, 2)][i] / results[(c, t, 1)][i] for t in TRAJECTORIES for i in INDICES]
@@ -136,9 +137,8 @@ def claim_degrade(results: Mapping[Case, Mapping[str, float]], available: Iterab
 
 def claim_blazic(results: Mapping[Case, Mapping[str, float]]) -> tuple[str, str]:
     cases = [(c, t, 2) for c in ("rhc", "blazic") for t in TRAJECTORIES]
-    missing = _missing(results, cases)
-    if missing:
-        return "not evaluated", "no completed run for " + ", ".join(missing)
+    if (unavailable := _unavailable(results, cases)) is not None:
+        return unavailable
     better = [
         f"{t} {i} rhc {fmt(results[('rhc', t, 2)][i])} vs blazic {fmt(results[('blazic', t, 2)][i])}"
         for t in TRAJECTORIES
