@@ -76,7 +76,8 @@ class Instance:
 
 @dataclass(frozen=True)
 class Solution:
-    """(Q, Y, gamma) of the scaled problem; the gain Y Q^-1 is that of the original one."""
+    """(Q, Y, gamma): of the offline problem (20), or of the scaled (23), whose gain Y Q^-1 is that of the
+    original one."""
 
     Q: Array
     Y: Array

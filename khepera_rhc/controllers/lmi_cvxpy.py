@@ -54,19 +54,7 @@ def invariance_lmi(Q: Any, Y: Any, gamma: Any, weights: Weights) -> Any:
     )
 
 
-@dataclass(frozen=True)
-class OfflineSolution:
-    Q: Array
-    Y: Array
-    gamma: float
-
-    @property
-    def gain(self) -> Array:
-        """K0 = Y0 Q0^-1: u = -K0 xi."""
-        return np.asarray(np.linalg.solve(self.Q.T, self.Y.T).T, dtype=np.float64)
-
-
-def solve_offline(weights: Weights, ball_radius: float, vision_radius: float, xi0: Array) -> OfflineSolution:
+def solve_offline(weights: Weights, ball_radius: float, vision_radius: float, xi0: Array) -> Solution:
     """Problem (20) of Proposition 1 for the input ball of radius r_u and vision radius d_r."""
     Q = cp.Variable((2, 2), symmetric=True)
     Y = cp.Variable((2, 2))
@@ -89,7 +77,7 @@ def solve_offline(weights: Weights, ball_radius: float, vision_radius: float, xi
             f"the offline RHC problem (20) is {outcome} for |xi(0)| = {np.linalg.norm(xi):.3f} m, "
             f"d_r = {vision_radius} m: start closer to r(0) or change the weights"
         )
-    return OfflineSolution(
+    return Solution(
         np.array(Q.value, dtype=np.float64), np.array(Y.value, dtype=np.float64), float(np.asarray(gamma.value))
     )
 

@@ -29,7 +29,6 @@ from khepera_rhc.controllers.lmi23 import (
     scaled_instance,
     strictly_feasible_point,
 )
-from khepera_rhc.controllers.lmi_cvxpy import OfflineSolution
 from khepera_rhc.errors import UsageError
 from khepera_rhc.params import RobotParams, check_positive_definite, override
 from khepera_rhc.reference import ReferenceWindow
@@ -94,7 +93,7 @@ def weights(robot: RobotParams, params: RHCParams) -> Weights:
     return Weights.of(robot.sample_time, np.array(params.Qx, dtype=float), np.array(params.Qu, dtype=float))
 
 
-def solve_offline(robot: RobotParams, params: RHCParams, xi0: Array) -> OfflineSolution:
+def solve_offline(robot: RobotParams, params: RHCParams, xi0: Array) -> Solution:
     """Problem (20) of Proposition 1."""
     return lmi_cvxpy.solve_offline(
         weights(robot, params), input_ball_radius(robot, params.b), params.vision_radius, xi0
@@ -130,7 +129,7 @@ class RecedingHorizonController:
         self.online = online
         self.name = "rhc" if online else "rhc-offline"
         self.weights = weights(robot, params)
-        self.offline: OfflineSolution | None = None
+        self.offline: Solution | None = None
         self._problem: OnlineSolver | None = None
         # The solve path in use: params.solver, or "clarabel" when "ipm" is asked for without numba.
         self.solver = params.solver
