@@ -3,7 +3,10 @@
 
 - times `khepera-rhc --help` (the installed console script, as a user runs it) N times: median and max;
 - runs `python -X importtime -m khepera_rhc.cli ...` for `--help`, `report <log>` (a 1 s simulated run
-  made first) and `ping --mock`, and lists any of cvxpy, clarabel, scipy, matplotlib that got imported.
+  made first) and `ping --mock`, and lists any of cvxpy, clarabel, scipy, matplotlib that got imported;
+- times a one-step `simulate circle` with the default rhc (the offline problem (20) handed to Clarabel
+  directly, the ipm loaded from numba's cache) against the same with `solver = "cvxpy"` (both problems
+  through cvxpy), alternated, N times each: what a run costs before its first step, as a ratio.
 
 Target (issue 5): --help under 0.3 s; none of those imports for the three commands.
 
@@ -63,6 +66,15 @@ def main() -> int:
         times.append(time.perf_counter() - tick)
 
     with tempfile.TemporaryDirectory(prefix="khepera-startup-") as tmp:
+        config = Path(tmp) / "cvxpy.toml"
+        config.write_text('[controller.rhc]\nsolver = "cvxpy"\n')
+        starts: dict[str, list[float]] = {"default": [], "cvxpy": []}
+        for i in range(args.runs):
+            for name, extra in (("default", []), ("cvxpy", ["--config", str(config)])):
+                run = [*script, "simulate", "circle", "--duration", "0.15", "--no-live", *extra]
+                tick = time.perf_counter()
+                subprocess.run([*run, "--log", str(Path(tmp) / f"{name}-{i}.csv")], capture_output=True, check=True)
+                starts[name].append(time.perf_counter() - tick)
         log = Path(tmp) / "run.csv"
         subprocess.run(
             [*script, "simulate", "eight", "--duration", "1", "--no-live", "--log", str(log)],
@@ -79,6 +91,8 @@ def main() -> int:
         "help_median_s": statistics.median(times),
         "help_max_s": max(times),
         "runs": args.runs,
+        "run_start_median_s": statistics.median(starts["default"]),
+        "run_start_cvxpy_median_s": statistics.median(starts["cvxpy"]),
         "heavy_imports": {name: modules for name, (modules, _) in checks.items()},
         "exit_codes": {name: code for name, (_, code) in checks.items()},
         "targets": {
@@ -93,6 +107,11 @@ def main() -> int:
         f"$ {' '.join(Path(script[0]).name if i == 0 else a for i, a in enumerate(script))} --help  ({args.runs} runs)"
     )
     print(f"median {result['help_median_s'] * 1000:.0f} ms, max {result['help_max_s'] * 1000:.0f} ms")
+    default, plain = result["run_start_median_s"], result["run_start_cvxpy_median_s"]
+    print(
+        f"a one-step simulate: median {default * 1000:.0f} ms (default rhc), {plain * 1000:.0f} ms "
+        f"(solver = cvxpy): {plain / default:.2f}x"
+    )
     for name, (modules, code) in checks.items():
         print(f"{name}: exit {code}, heavy imports: {', '.join(modules) or 'none'}")
     for name, ok in result["targets"].items():

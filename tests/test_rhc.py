@@ -7,6 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from khepera_rhc.controllers import lmi20, lmi23, lmi_cvxpy
 from khepera_rhc.controllers.base import unicycle_matrix
 from khepera_rhc.controllers.rhc import (
     SOLVERS,
@@ -16,6 +17,7 @@ from khepera_rhc.controllers.rhc import (
     input_constraint_rows,
     linearizing_matrix,
     solve_offline,
+    weights,
 )
 from khepera_rhc.params import PRESETS
 from khepera_rhc.reference import ReferenceSource
@@ -67,6 +69,82 @@ def test_offline_solution_is_admissible():
     assert np.min(np.linalg.eigvalsh(OFFLINE.Q)) >= PARAMS.vision_radius**2 * (1 - TOL)
     # Closed loop xi+ = (I + Ts K0) xi contracts.
     assert np.max(np.abs(np.linalg.eigvals(np.eye(2) + ROBOT.sample_time * gain))) < 1
+
+
+def offline_problem(robot_name, xi0):
+    robot = PRESETS[robot_name]
+    return weights(robot, PARAMS), input_ball_radius(robot, PARAMS.b), PARAMS.vision_radius, np.array(xi0)
+
+
+def smallest_eigenvalue(problem, solution):
+    return min(np.linalg.eigvalsh(B)[0] for B in lmi20.offline_blocks(*problem, solution))
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    robot_name=st.sampled_from(sorted(PRESETS)),
+    xi0=st.tuples(st.floats(-0.9, 0.9), st.floats(-0.9, 0.9)),
+)
+def test_the_offline_problem_handed_to_clarabel_is_cvxpys(robot_name, xi0):
+    """lmi20 (the default path, without cvxpy) and lmi_cvxpy solve the same problem (20): the same optimal
+    gamma (to the certificate's shrink), and both points strictly inside the four blocks written out from
+    the paper (a positive smallest eigenvalue, and the Cholesky test)."""
+    problem = offline_problem(robot_name, xi0)
+    direct, reference = lmi20.solve_offline(*problem), lmi_cvxpy.solve_offline(*problem)
+    assert direct.gamma == pytest.approx(reference.gamma, rel=1e-4)
+    for solution in (direct, reference):
+        assert smallest_eigenvalue(problem, solution) > 0
+        assert lmi20.blocks_pass(lmi20.offline_blocks(*problem, solution))
+
+
+# Starts where Clarabel 0.11 stops at AlmostSolved (cvxpy: optimal_inaccurate), which a run once refused
+# with that word: from a grid of 13 x 13 starts within 0.9 m, 20 of the 338 (both presets).
+ALMOST_SOLVED = [
+    ("khepera4", (-0.75, 0.29999999999999993)),
+    ("khepera4", (-0.30000000000000004, -0.75)),
+    ("khepera4", (-0.15000000000000002, 0.6)),
+]
+
+
+@pytest.mark.parametrize(("robot_name", "xi0"), ALMOST_SOLVED)
+def test_an_inaccurate_offline_solution_is_certified_not_refused(robot_name, xi0):
+    problem = offline_problem(robot_name, xi0)
+    for path in (lmi20, lmi_cvxpy):
+        assert smallest_eigenvalue(problem, path.solve_offline(*problem)) > 0
+
+
+def test_a_point_outside_20_is_shrunk_inside_or_refused():
+    """The certificate on points pushed outside on purpose: gamma lowered (the invariance block loses
+    its margin) is brought back inside by a small shrink; a point far outside is refused."""
+    problem = offline_problem("paper", (-0.6, 0.0))
+    inside = lmi20.solve_offline(*problem)
+    for push, shrink_at_most in ((1e-7, 1e-5), (1e-5, 1e-4)):
+        outside = lmi23.Solution(inside.Q, inside.Y, inside.gamma * (1 - push))
+        assert smallest_eigenvalue(problem, outside) < 0
+        certified = lmi20.certify(*problem, outside)
+        assert certified is not None and 0 < certified[1] <= shrink_at_most
+        assert smallest_eigenvalue(problem, certified[0]) > 0
+    far = lmi23.Solution(inside.Q, inside.Y, 0.5 * inside.gamma)
+    assert lmi20.certify(*problem, far) is None
+
+
+def test_the_closed_form_point_is_strictly_inside_20():
+    for robot_name in PRESETS:
+        for xi0 in ((0.0, 0.0), (-0.6, 0.0), (3.0, -4.0)):
+            problem = offline_problem(robot_name, xi0)
+            assert smallest_eigenvalue(problem, lmi20.strictly_feasible_point(*problem)) > 0
+
+
+def test_the_conic_data_is_the_blocks_of_the_paper():
+    """s = b - A x packs the blocks at x (lmi20.svec: Clarabel's triangle, off-diagonals times sqrt 2)."""
+    problem = offline_problem("paper", (0.3, -0.2))
+    A, b, sizes = lmi20.conic_data(*problem)
+    x = np.random.default_rng(1).normal(size=lmi20.N_VARIABLES)
+    blocks = lmi20.offline_blocks(*problem, lmi23.unpack(x))
+    assert sizes == [block.shape[0] for block in blocks] == [3, 8, 4, 2]
+    assert np.allclose(b - A @ x, np.concatenate([lmi20.svec(block) for block in blocks]), atol=1e-12)
+    packed = lmi20.svec(blocks[1])
+    assert packed @ packed == pytest.approx(np.sum(blocks[1] ** 2))  # the packing keeps the inner product
 
 
 @settings(max_examples=60, deadline=None)

@@ -1,4 +1,5 @@
-"""Start-up (issues 5 and 13): --help, report and ping never import cvxpy (nor Clarabel, SciPy) nor numba."""
+"""Start-up (issues 5, 9 and 13): --help, report and ping never import cvxpy (nor Clarabel, SciPy) nor numba;
+a default run never imports cvxpy."""
 
 import subprocess
 import sys
@@ -51,6 +52,14 @@ def test_help_and_ping_do_not_import_the_solvers(args):
 def test_report_does_not_import_the_solvers(run_log):
     code, heavy = heavy_imports("report", str(run_log))
     assert code == 0 and heavy == []
+
+
+def test_a_default_run_solves_without_cvxpy(tmp_path):
+    """The offline problem (20) goes to Clarabel directly (lmi20): cvxpy's 1.2 s import is not paid."""
+    code, heavy = heavy_imports(
+        "simulate", "circle", "--duration", "0.3", "--no-live", "--log", str(tmp_path / "r.csv")
+    )
+    assert code == 0 and "cvxpy" not in heavy and "numba" in heavy and "clarabel" in heavy
 
 
 def test_the_check_sees_cvxpy_where_it_is_used():

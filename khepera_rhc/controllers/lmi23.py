@@ -108,15 +108,19 @@ def scaled_instance(xi: Array, rows: Array, q0: Array) -> Instance:
     return Instance(scale, xi / scale, np.asarray(rows, dtype=float) * scale, np.asarray(q0, dtype=float) / scale**2)
 
 
-def lmi_blocks(instance: Instance, weights: Weights, solution: Solution) -> list[Array]:
-    """The five matrices that (23) requires positive semidefinite, written out from the paper."""
-    Q, Y, gamma = solution.Q, solution.Y, solution.gamma
-    xi = instance.xi_unit
+def containment_block(xi: Array, Q: Array) -> Array:
+    """[[1, xi'], [xi, Q]] of (20a)/(23a): xi inside the ellipsoid of Q."""
     a = np.empty((3, 3))
     a[0, 0] = 1.0
     a[0, 1:] = xi
     a[1:, 0] = xi
     a[1:, 1:] = Q
+    return a
+
+
+def invariance_block(weights: Weights, solution: Solution) -> Array:
+    """The 8x8 matrix of (20c)/(23c) with A = I2, B = Ts I2."""
+    Q, Y, gamma = solution.Q, solution.Y, solution.gamma
     c = np.zeros((8, 8))
     closed = Q + weights.sample_time * Y  # A Q + B Y
     state = weights.sqrt_qx @ Q
@@ -131,7 +135,13 @@ def lmi_blocks(instance: Instance, weights: Weights, solution: Solution) -> list
     c[0:2, 6:8] = control.T
     c[4:6, 4:6] = gamma * np.eye(2)
     c[6:8, 6:8] = gamma * np.eye(2)
-    blocks = [a, c]
+    return c
+
+
+def lmi_blocks(instance: Instance, weights: Weights, solution: Solution) -> list[Array]:
+    """The five matrices that (23) requires positive semidefinite, written out from the paper."""
+    Q, Y = solution.Q, solution.Y
+    blocks = [containment_block(instance.xi_unit, Q), invariance_block(weights, solution)]
     for h in instance.rows:
         d = np.empty((3, 3))
         hy = h @ Y

@@ -3,6 +3,7 @@ problem that both cvxpy-based paths use (`solver = "cvxpy"` here, `"clarabel"` i
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from typing import Any
 
@@ -10,6 +11,7 @@ import cvxpy as cp
 import numpy as np
 from cvxpy.atoms.affine.bmat import bmat as untyped_bmat
 
+from khepera_rhc.controllers.lmi20 import certify as certify_offline
 from khepera_rhc.controllers.lmi23 import Array, Instance, Solution, Weights
 from khepera_rhc.errors import UsageError
 
@@ -68,18 +70,26 @@ def solve_offline(weights: Weights, ball_radius: float, vision_radius: float, xi
     ]
     problem = cp.Problem(cp.Minimize(gamma), constraints)
     try:
-        solve(problem)
+        with warnings.catch_warnings():  # "Solution may be inaccurate": the certificate below judges it
+            warnings.simplefilter("ignore", UserWarning)
+            solve(problem)
     except cp.SolverError:
         pass  # reported below with the problem's status
-    if problem.status != cp.OPTIMAL:
+    certified = None
+    if problem.status in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) and Q.value is not None and Y.value is not None:
+        candidate = Solution(
+            np.array(Q.value, dtype=np.float64), np.array(Y.value, dtype=np.float64), float(np.asarray(gamma.value))
+        )
+        certified = certify_offline(weights, ball_radius, vision_radius, xi0, candidate)  # as lmi20 does
+    if certified is None:
         outcome = problem.status or "not solved (the solver failed)"
+        if problem.status in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE):
+            outcome = "solved outside its constraints"
         raise UsageError(
             f"the offline RHC problem (20) is {outcome} for |xi(0)| = {np.linalg.norm(xi):.3f} m, "
             f"d_r = {vision_radius} m: start closer to r(0) or change the weights"
         )
-    return Solution(
-        np.array(Q.value, dtype=np.float64), np.array(Y.value, dtype=np.float64), float(np.asarray(gamma.value))
-    )
+    return certified[0]
 
 
 @dataclass(frozen=True)

@@ -18,7 +18,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from khepera_rhc.controllers import lmi_cvxpy
+from khepera_rhc.controllers import lmi20
 from khepera_rhc.controllers.base import Command, saturated_command, unicycle_matrix, wheels_from_unicycle
 from khepera_rhc.controllers.lmi23 import (
     Array,
@@ -94,10 +94,14 @@ def weights(robot: RobotParams, params: RHCParams) -> Weights:
 
 
 def solve_offline(robot: RobotParams, params: RHCParams, xi0: Array) -> Solution:
-    """Problem (20) of Proposition 1."""
-    return lmi_cvxpy.solve_offline(
-        weights(robot, params), input_ball_radius(robot, params.b), params.vision_radius, xi0
-    )
+    """Problem (20) of Proposition 1: in cvxpy on the plain reference path (`solver = "cvxpy"`), as conic
+    data handed to Clarabel otherwise (lmi20.py: the same problem, without cvxpy's 1.2 s import)."""
+    problem = (weights(robot, params), input_ball_radius(robot, params.b), params.vision_radius, xi0)
+    if params.solver == "cvxpy":
+        from khepera_rhc.controllers import lmi_cvxpy
+
+        return lmi_cvxpy.solve_offline(*problem)
+    return lmi20.solve_offline(*problem)
 
 
 def numba_available() -> bool:
@@ -115,6 +119,8 @@ def online_solver(solver: str, problem_weights: Weights) -> OnlineSolver:
         from khepera_rhc.controllers.fast_lmi import FastOnlineProblem
 
         return FastOnlineProblem(problem_weights)
+    from khepera_rhc.controllers import lmi_cvxpy
+
     return lmi_cvxpy.PlainOnlineProblem(problem_weights)
 
 
