@@ -28,6 +28,11 @@ from khepera_rhc.runlog import RunLog, StepRow
 
 TS = DEFAULT_ROBOT.sample_time
 LONG = "100000"  # s of simulated time: a simulate run that lasts until it is stopped
+# The way out, not the control, is under test here: fl-pd starts in 0.3 s where rhc takes 0.9 s (numba's
+# cache and the offline SDP), on each of the module's 40 runs. rhc's own ways out (an infeasible offline
+# problem, fallbacks) are tested in test_rhc.py and test_loop_sim.py; the real-time runs of test_e2e.py
+# and the soak keep rhc.
+LIGHT = ("--controller", "fl-pd")
 
 
 @dataclass
@@ -109,7 +114,7 @@ def _file_size_limit(limit: int):
 
 def test_a_log_write_that_fails_stops_the_run_cleanly(tmp_path: Path) -> None:
     log = tmp_path / "full.csv"
-    done = cli(log, "simulate", "eight", preexec_fn=_file_size_limit(6000))
+    done = cli(log, "simulate", *LIGHT, "eight", preexec_fn=_file_size_limit(6000))
     assert done.returncode == 1, done.describe()
     one_line(done.stderr, "run ended: error", "cannot write the run log")
     rows = whole_log(log)
@@ -124,7 +129,16 @@ def test_a_log_write_that_fails_on_the_robot_leaves_it_stopped(tmp_path: Path) -
     log, mock_log = tmp_path / "full.csv", tmp_path / "robot.jsonl"
     with mock_robot(mock_log) as (_, device):  # the mock writes its own log, without the limit
         done = cli(
-            log, "track", "circle", "--port", device, "--no-live", "--duration", "20", preexec_fn=_file_size_limit(5000)
+            log,
+            "track",
+            *LIGHT,
+            "circle",
+            "--port",
+            device,
+            "--no-live",
+            "--duration",
+            "20",
+            preexec_fn=_file_size_limit(5000),
         )
     assert done.returncode == 1, done.describe()
     one_line(done.stderr, "cannot write the run log")
@@ -142,7 +156,7 @@ def test_a_log_that_is_not_a_regular_file_is_refused(tmp_path: Path, target: str
         os.mkfifo(path)
     else:
         path = Path(target)
-    done = cli(path, "simulate", "circle", "--duration", "1", "--overwrite", timeout=30)
+    done = cli(path, "simulate", *LIGHT, "circle", "--duration", "1", "--overwrite", timeout=30)
     assert done.returncode == 2, done.describe()
     one_line(done.stderr, "not a regular file")
     assert not path.with_suffix(".json").exists()
@@ -163,7 +177,7 @@ def test_every_catchable_termination_signal_stops_the_robot(tmp_path: Path) -> N
     for names in cases:
         log = tmp_path / f"{'-'.join(names)}.csv"
         port = f"kh4mock://?start=0.3,0.3,3.14159&log={log.with_suffix('.mock.jsonl')}"  # in-process, real time
-        runs.append((names, log, start(log, "track", "circle", "--port", port, "--duration", "60")))
+        runs.append((names, log, start(log, "track", *LIGHT, "circle", "--port", port, "--duration", "60")))
     try:
         for names, log, process in runs:
             wait_rows(log, process)
@@ -193,7 +207,7 @@ def test_sighup_with_the_terminal_gone_and_the_live_display_on(tmp_path: Path) -
     with mock_robot(mock_log) as (_, device):
         master, slave = pty.openpty()
         process = subprocess.Popen(
-            [*KHEPERA, "track", "circle", "--port", device, "--duration", "20", "--live", "--log", str(log)],
+            [*KHEPERA, "track", *LIGHT, "circle", "--port", device, "--duration", "20", "--live", "--log", str(log)],
             stdin=slave,
             stdout=slave,
             stderr=subprocess.PIPE,
@@ -226,7 +240,7 @@ def test_a_signal_ends_a_run_blocked_on_a_fifo_trajectory(tmp_path: Path, name: 
     fifo = tmp_path / "traj.csv"
     os.mkfifo(fifo)  # nobody writes to it: opening it blocks
     log = tmp_path / "run.csv"
-    process = start(log, "track", str(fifo), "--mock", "--start", "0,0,0")
+    process = start(log, "track", *LIGHT, str(fifo), "--mock", "--start", "0,0,0")
     time.sleep(1.5)
     assert process.poll() is None
     process.send_signal(getattr(signal, name))
@@ -242,25 +256,25 @@ def test_a_signal_ends_a_run_blocked_on_a_fifo_trajectory(tmp_path: Path, name: 
 
 def test_an_existing_log_is_never_overwritten_unless_asked(tmp_path: Path) -> None:
     log = tmp_path / "run.csv"
-    assert cli(log, "simulate", "circle", "--duration", "1").returncode == 0
+    assert cli(log, "simulate", *LIGHT, "circle", "--duration", "1").returncode == 0
     before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
-    done = cli(log, "simulate", "circle", "--duration", "2")
+    done = cli(log, "simulate", *LIGHT, "circle", "--duration", "2")
     assert done.returncode == 2, done.describe()
     one_line(done.stderr, "exists", "--overwrite")
     assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before
     write(tmp_path / "lone.json", "{}")  # a summary of the user's, without its CSV
-    done = cli(tmp_path / "lone.csv", "simulate", "circle", "--duration", "1")
+    done = cli(tmp_path / "lone.csv", "simulate", *LIGHT, "circle", "--duration", "1")
     assert (
         done.returncode == 2 and (tmp_path / "lone.json").read_text() == "{}" and not (tmp_path / "lone.csv").exists()
     )
-    done = cli(log, "simulate", "circle", "--duration", "2", "--overwrite")
+    done = cli(log, "simulate", *LIGHT, "circle", "--duration", "2", "--overwrite")
     assert done.returncode == 0, done.describe()
     assert len(whole_log(log)) == 14
 
 
 def test_the_default_log_path_never_replaces_an_earlier_run(tmp_path: Path) -> None:
     for _ in range(2):  # within the same second: the same time stamp
-        assert cli(None, "simulate", "circle", "--duration", "0.3", cwd=tmp_path).returncode == 0
+        assert cli(None, "simulate", *LIGHT, "circle", "--duration", "0.3", cwd=tmp_path).returncode == 0
     logs = sorted((tmp_path / "runs").glob("*.csv"))
     assert len(logs) == 2 and all(len(whole_log(p)) == 3 for p in logs)
 
@@ -273,7 +287,7 @@ def test_the_log_can_never_be_an_input(tmp_path: Path, overwrite: bool) -> None:
     config = tmp_path / "tune.json"  # its summary path would be the config file
     write(config, "[robot]\n")
     for log, args in ((trajectory, [str(trajectory)]), (tmp_path / "tune.csv", ["circle", "--config", str(config)])):
-        done = cli(log, "simulate", *args, "--duration", "1", *(["--overwrite"] if overwrite else []))
+        done = cli(log, "simulate", *LIGHT, *args, "--duration", "1", *(["--overwrite"] if overwrite else []))
         assert done.returncode == 2, done.describe()
         one_line(done.stderr, "input")
     assert trajectory.read_text() == text and config.read_text() == "[robot]\n"
@@ -281,10 +295,10 @@ def test_the_log_can_never_be_an_input(tmp_path: Path, overwrite: bool) -> None:
 
 def test_two_runs_cannot_write_one_log(tmp_path: Path) -> None:
     log = tmp_path / "shared.csv"
-    first = start(log, "simulate", "circle", "--duration", LONG)
+    first = start(log, "simulate", *LIGHT, "circle", "--duration", LONG)
     try:
         wait_rows(log, first)
-        second = cli(log, "simulate", "circle", "--duration", "1", "--overwrite")
+        second = cli(log, "simulate", *LIGHT, "circle", "--duration", "1", "--overwrite")
         assert second.returncode == 2, second.describe()
         one_line(second.stderr, "being written by another run")
     finally:
@@ -379,7 +393,7 @@ def test_report_reads_a_run_cut_off_mid_row_and_one_without_steps(tmp_path: Path
 )
 def test_config_errors_are_one_line_and_exit_2(tmp_path: Path, content: bytes, fragment: str) -> None:
     config = write(tmp_path / "bad.toml", content)
-    done = cli(tmp_path / "run.csv", "simulate", "circle", "--config", config)
+    done = cli(tmp_path / "run.csv", "simulate", *LIGHT, "circle", "--config", config)
     assert done.returncode == 2, done.describe()
     one_line(done.stderr, fragment)
     assert not (tmp_path / "run.csv").exists()
@@ -390,7 +404,7 @@ def test_config_errors_are_one_line_and_exit_2(tmp_path: Path, content: bytes, f
 
 def test_a_closed_stdout_does_not_touch_the_control_or_the_exit_code(tmp_path: Path) -> None:
     log = tmp_path / "run.csv"
-    process = start(log, "simulate", "eight", stdout=subprocess.PIPE)  # `| head -1`
+    process = start(log, "simulate", *LIGHT, "eight", stdout=subprocess.PIPE)  # `| head -1`
     assert process.stdout is not None
     process.stdout.readline()
     process.stdout.close()
@@ -407,7 +421,9 @@ def test_a_closed_stdout_does_not_touch_the_control_or_the_exit_code(tmp_path: P
 @pytest.mark.realtime
 def test_a_robot_answering_only_errors_is_reported_as_error_replies(tmp_path: Path) -> None:
     log = tmp_path / "run.csv"
-    done = cli(log, "track", "circle", "--mock", "--no-live", "--duration", "1", "--mock-args", "--error-rate 1")
+    done = cli(
+        log, "track", *LIGHT, "circle", "--mock", "--no-live", "--duration", "1", "--mock-args", "--error-rate 1"
+    )
     assert done.returncode == 1, done.describe()
     line = one_line(done.stderr, "link-lost", "error reply ($)")
     assert "truncated" not in line
@@ -419,7 +435,16 @@ def test_a_robot_answering_only_errors_is_reported_as_error_replies(tmp_path: Pa
 def test_a_dropped_link_is_counted_in_the_summary(tmp_path: Path) -> None:
     log = tmp_path / "run.csv"
     done = cli(
-        log, "track", "circle", "--mock", "--no-live", "--duration", "20", "--mock-args", "--drop-after-requests 30"
+        log,
+        "track",
+        *LIGHT,
+        "circle",
+        "--mock",
+        "--no-live",
+        "--duration",
+        "20",
+        "--mock-args",
+        "--drop-after-requests 30",
     )
     assert done.returncode == 1, done.describe()
     one_line(done.stderr, "link-lost")
@@ -448,7 +473,7 @@ def test_a_controller_slower_than_the_step_is_an_overrun(tmp_path: Path) -> None
 
 def test_a_csv_with_a_byte_order_mark_is_accepted(tmp_path: Path) -> None:
     trajectory = write(tmp_path / "bom.csv", b"\xef\xbb\xbft,x,y\r\n0,0,0\r\n1,0.1,0\r\n")
-    done = cli(tmp_path / "run.csv", "simulate", trajectory, "--start", "0,0,0")
+    done = cli(tmp_path / "run.csv", "simulate", *LIGHT, trajectory, "--start", "0,0,0")
     assert done.returncode == 0, done.describe()
     assert len(whole_log(tmp_path / "run.csv")) == 7
 
@@ -465,7 +490,7 @@ def test_a_reference_out_of_physical_bounds_is_refused_before_anything_moves(
     tmp_path: Path, rows: str, fragment: str
 ) -> None:
     trajectory = write(tmp_path / "far.csv", "t,x,y\n" + rows)
-    done = cli(tmp_path / "run.csv", "simulate", trajectory, "--start", "0,0,0")
+    done = cli(tmp_path / "run.csv", "simulate", *LIGHT, trajectory, "--start", "0,0,0")
     assert done.returncode == 2, done.describe()
     one_line(done.stderr, fragment)
     assert not (tmp_path / "run.csv").exists()
@@ -473,7 +498,9 @@ def test_a_reference_out_of_physical_bounds_is_refused_before_anything_moves(
 
 def test_the_workspace_can_be_widened(tmp_path: Path) -> None:
     trajectory = write(tmp_path / "long.csv", "t,x,y\n0,0,0\n60,12,0\n")  # 0.2 m/s, 12 m away
-    refused = cli(tmp_path / "a.csv", "simulate", trajectory, "--start", "0,0,0", "--duration", "1")
+    refused = cli(tmp_path / "a.csv", "simulate", *LIGHT, trajectory, "--start", "0,0,0", "--duration", "1")
     assert refused.returncode == 2 and "--workspace" in refused.stderr
-    done = cli(tmp_path / "b.csv", "simulate", trajectory, "--start", "0,0,0", "--duration", "1", "--workspace", "15")
+    done = cli(
+        tmp_path / "b.csv", "simulate", *LIGHT, trajectory, "--start", "0,0,0", "--duration", "1", "--workspace", "15"
+    )
     assert done.returncode == 0, done.describe()
