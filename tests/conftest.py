@@ -6,6 +6,7 @@
   and faults) on a virtual clock: driver, fault and loop tests without a subprocess or real-time waits.
 - `KHEPERA_PORT=/dev/rfcomm0` runs the hardware-safe tests (`hardware` marker) against a real robot;
   without it they are skipped.
+- `-n 0` runs the suite in this one process (pytest-xdist off), for a debugger or `-s`.
 """
 
 from __future__ import annotations
@@ -49,11 +50,28 @@ def stop_signals_given_back() -> Iterator[None]:
         signal.signal(sig, handler)
 
 
+# The suite runs on 4 pytest-xdist workers (pyproject.toml: -n 4 --dist loadscope), two per core: most of
+# the time goes to real-time runs that sleep between steps. Each module is one unit of work, handed out
+# in collection order, so the modules that take longest (`pytest -n 0 --durations=0`: 10-40 s each) are
+# collected first; the rest keep their order after them.
+LONGEST_FIRST = (
+    "test_e2e.py",
+    "test_exits.py",
+    "test_recording.py",
+    "test_zenoh.py",
+    "test_mock_robot.py",
+    "test_fleet.py",
+    "test_compare_report.py",
+)
+
+
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     # A robot test also runs in real time: selecting by `realtime` must never leave the robot out silently.
     for item in items:
         if item.get_closest_marker("hardware"):
             item.add_marker(pytest.mark.realtime)
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: the order within a module stays
 
 
 # --- the mock robot in-process: kh4mock:// on a virtual clock --------------------------------

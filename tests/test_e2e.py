@@ -10,9 +10,10 @@ whether the robot was left stopped (the mock's last executed command is D,0,0, o
 and whether the log is complete (every row whole and parseable, the summary written).
 
 The real-time runs are independent, so they are started together when this module starts (a few at a
-time) and each test waits for its own; the 24 s soak starts alone once they have ended.
-The full eight runs on the in-process mock (`kh4mock://`) on a virtual clock, in test_kh4mock_runs.py:
-it computes flat out, so it must not share the CPU with these real-time runs.
+time) and each test waits for its own; the 24 s soak starts once they have ended. The module must run
+on one pytest-xdist worker (`--dist loadscope`, the suite's default): each worker that ran one of its
+tests would start every run. The other modules run on the other workers meanwhile.
+The full eight runs on the in-process mock (`kh4mock://`) on a virtual clock, in test_kh4mock_runs.py.
 """
 
 from __future__ import annotations

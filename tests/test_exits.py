@@ -29,9 +29,9 @@ from khepera_rhc.runlog import RunLog, StepRow
 TS = DEFAULT_ROBOT.sample_time
 LONG = "100000"  # s of simulated time: a simulate run that lasts until it is stopped
 # The way out, not the control, is under test here: fl-pd starts in 0.3 s where rhc takes 0.9 s (numba's
-# cache and the offline SDP), on each of the module's 40 runs. rhc's own ways out (an infeasible offline
-# problem, fallbacks) are tested in test_rhc.py and test_loop_sim.py; the real-time runs of test_e2e.py
-# and the soak keep rhc.
+# cache and the offline SDP), on each of the module's runs. rhc's own ways out (an offline problem it
+# refuses, fallbacks) are tested in test_rhc.py and test_loop_sim.py; the real-time runs of test_e2e.py,
+# the soak among them, keep rhc.
 LIGHT = ("--controller", "fl-pd")
 
 
