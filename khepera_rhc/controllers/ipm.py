@@ -324,9 +324,11 @@ def _breakdown(x: Any, x_last: Any, acceptable: bool) -> int:
 
 
 @_jit
-def _kernel(F: Any, x: Any, mu0: float, max_iterations: int, tolerance: float, result: Any) -> int:
+def _kernel(F: Any, x: Any, mu0: float, result: Any) -> int:
     """Solve from the strictly feasible x (overwritten with the solution).
-    result = [iterations, gap, dual residual, step fraction]."""
+    result = [iterations, gap, dual residual, step fraction].
+    TOLERANCE and MAX_ITERATIONS are read here, not passed: numba types a constant argument given inside
+    compiled code as a literal, so `_certified_step` and a call from Python would compile it twice."""
     m_of = SIZES
     # F's nonzeros per block and variable: the coefficient matrices have a handful each.
     count = np.zeros((N_BLOCK, N_VAR + 1), dtype=np.int64)
@@ -432,14 +434,14 @@ def _kernel(F: Any, x: Any, mu0: float, max_iterations: int, tolerance: float, r
         # gamma - gamma* <= gap + (x - x*)' r: the gap and the residual weighted by the size of x
         error = gap + residual * (1.0 + size)
         scale = max(1.0, abs(x[N_VAR - 1]))
-        if error <= tolerance * scale:
+        if error <= TOLERANCE * scale:
             return CONVERGED
         if error < best_error:
             best_error = error
             acceptable = error <= ACCEPTABLE * scale
             for i in range(N_VAR):
                 x_last[i] = x[i]
-        if iterations >= max_iterations:
+        if iterations >= MAX_ITERATIONS:
             if acceptable:
                 return _breakdown(x, x_last, acceptable)
             return NO_CONVERGENCE
@@ -485,7 +487,7 @@ def _kernel(F: Any, x: Any, mu0: float, max_iterations: int, tolerance: float, r
         for i in range(N_VAR):
             for k in range(i):
                 M[i, k] = M[k, i]
-        if not _cholesky(M, N_VAR, LM):
+        if not _cholesky(M, M.shape[0], LM):  # not the constant N_VAR: see _kernel
             # Near the optimum of a problem whose optimal face is not a point M gets ill-conditioned
             # (cond ~ 1 / mu^2); a tiny diagonal shift keeps the factor usable, and the refinement in
             # _solve_newton works against M itself. Primal feasibility does not depend on it: S is
@@ -495,7 +497,7 @@ def _kernel(F: Any, x: Any, mu0: float, max_iterations: int, tolerance: float, r
                 largest = max(largest, M[i, i])
             for i in range(N_VAR):
                 M[i, i] += 1e-13 * largest
-            ok = _cholesky(M, N_VAR, LM)
+            ok = _cholesky(M, M.shape[0], LM)
             for i in range(N_VAR):
                 M[i, i] -= 1e-13 * largest
             if not ok:
@@ -616,7 +618,7 @@ def _certified_step(
         return OUTSIDE_E0
     x = interior.copy()
     _fill(F, xi_unit, rows, q0_scaled)
-    code: int = _kernel(F, x, MU0_FACTOR * interior[7], MAX_ITERATIONS, TOLERANCE, result)
+    code: int = _kernel(F, x, MU0_FACTOR * interior[7], result)
     if code != CONVERGED:
         return code
     point = np.empty(8)
@@ -687,7 +689,7 @@ class IpmOnlineProblem:
         x = pack(start)
         tick = time.perf_counter()
         _fill(self._F, instance.xi_unit, instance.rows, instance.q0)
-        code = _kernel(self._F, x, MU0_FACTOR * start.gamma, MAX_ITERATIONS, TOLERANCE, self._result)
+        code = _kernel(self._F, x, MU0_FACTOR * start.gamma, self._result)
         self.last_solver_s = time.perf_counter() - tick
         self.last_iterations = int(self._result[0])
         self.last_status = {CONVERGED: "Solved", NOT_POSITIVE: "NumericalError", NO_CONVERGENCE: "MaxIterations"}[code]
@@ -731,22 +733,29 @@ class IpmOnlineProblem:
         return unpack(out[:8]), np.array([[out[8], out[9]], [out[10], out[11]]]), True
 
 
+KERNELS = (
+    _cholesky,
+    _lower_inverse,
+    _count_below,
+    _min_eigenvalue,
+    _max_step,
+    _fill,
+    _solve_newton,
+    _breakdown,
+    _kernel,
+    _certified_step,
+)
+
+
+def cache_is_ready() -> bool:
+    """Whether numba's cache holds every kernel of this path and lmi23's certificate for their source."""
+    return cache_is_warm(*KERNELS, *compiled_functions())
+
+
 def warm_up(weights: Weights) -> None:
     """Load the compiled kernels, or compile them (a one-line message first): the offline stage's job, so
     that the first step in the loop costs what every other does."""
-    kernels = (
-        _cholesky,
-        _lower_inverse,
-        _count_below,
-        _min_eigenvalue,
-        _max_step,
-        _fill,
-        _solve_newton,
-        _breakdown,
-        _kernel,
-        _certified_step,
-    )
-    if not cache_is_warm(*kernels, *compiled_functions()):
+    if not cache_is_ready():
         log.warning("rhc: compiling the ipm solver for this machine (once; cached for later runs)")
     problem = IpmOnlineProblem(weights)
     instance = Instance(1.0, np.array([1.0, 0.0]), np.array([[1.0, 1.0], [1.0, -1.0]]), 4.0 * np.eye(2))
