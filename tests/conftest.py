@@ -14,6 +14,8 @@ from __future__ import annotations
 import json
 import os
 import signal
+import subprocess
+import sys
 import urllib.parse
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -63,6 +65,25 @@ LONGEST_FIRST = (
     "test_fleet.py",
     "test_compare_report.py",
 )
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    if not hasattr(config, "workerinput"):  # this process, not a pytest-xdist worker, before they start
+        prepare_solver_cache()
+
+
+def prepare_solver_cache() -> None:
+    """Compile the ipm solver into numba's cache once, first (`python -m khepera_rhc.solver_cache`, as the
+    quick start does): on a fresh clone every worker and every `khepera-rhc` it starts would otherwise
+    find the cache cold and compile it at the same time, 10 s of CPU each."""
+    from khepera_rhc.controllers.rhc import numba_available
+
+    if not numba_available():
+        return
+    from khepera_rhc.controllers import ipm
+
+    if not ipm.cache_is_ready():
+        subprocess.run([sys.executable, "-m", "khepera_rhc.solver_cache"], check=True, stdout=subprocess.DEVNULL)
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
