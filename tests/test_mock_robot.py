@@ -345,7 +345,9 @@ def test_drop_hangs_up(tmp_path: Path, fault: tuple[str, str]) -> None:
     with raw_mock(tmp_path, *fault) as (port, _):
         assert ask(port, b"B\n") == b"b,C,2\r\n"
         time.sleep(0.5)
-        with pytest.raises(serial.SerialException):
+        # SerialException from a read, or EIO from the ioctl behind in_waiting (the driver takes both):
+        # which one depends on when the hang-up lands
+        with pytest.raises(OSError):  # SerialException is an OSError
             ask(port, b"B\n")
 
 
