@@ -40,6 +40,7 @@ from cli_runs import (
     assert_one_line_error,
     check_soak,
     executed,
+    lower_the_other_workers,
     mock_robot,
     soak_run,
     speeds,
@@ -171,6 +172,7 @@ def scheduled(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathF
 
         def after_the_others(name: str) -> Run:
             futures_wait(others)  # the soak checks the schedule to the millisecond: no start-ups beside it
+            lower_the_other_workers()  # ... and the rest of the suite as background load only
             return SCENARIOS[name](workdir)
 
         futures |= {name: alone.submit(after_the_others, name) for name in ALONE & wanted}
