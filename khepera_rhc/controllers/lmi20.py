@@ -8,11 +8,12 @@ lmi23.pack) and four blocks affine in x, each in one of Clarabel's PSD triangle 
 uses it, and the tests compare the two by gamma and by the blocks' eigenvalues, never by (Q, Y)
 (minimizing gamma alone leaves them not unique).
 
-Certificate. Minimizing gamma alone leaves a wide optimal face, and on about 6 % of starts within 0.9 m
-Clarabel stops at `AlmostSolved` (cvxpy's optimal_inaccurate) with blocks up to 2e-7 outside; a `Solved`
-point is outside by up to 1e-8. Either is accepted only once, shrunk as little as the ladder allows toward
-a strictly feasible point in closed form, every block passes a Cholesky factorization with lmi23's
-margin: (Q0, Y0) is then inside (20) as a checked fact, so it is feasible for every (23) (Proposition 2).
+Certificate. Minimizing gamma alone leaves a wide optimal face: on 20 of 338 starts (a 13 x 13 grid of
+xi(0) over +-0.9 m, both presets) Clarabel stops at `AlmostSolved` (cvxpy's optimal_inaccurate, which
+used to refuse the run) with blocks up to 2e-7 (relative) outside; a `Solved` point is outside by up to
+1e-8. Either is accepted only if, shrunk as little as the ladder allows toward a strictly feasible point
+in closed form, every block passes a Cholesky factorization with lmi23's margin: (Q0, Y0) is then inside
+(20) as a checked fact, and so feasible for (23) at every step whose xi lies in E0 (Proposition 2).
 """
 
 from __future__ import annotations
@@ -39,6 +40,7 @@ SQRT2 = math.sqrt(2.0)
 # Clarabel's names for the outcomes, in the words cvxpy uses (the error message stays the same).
 STATUS_WORDS = {"PrimalInfeasible": "infeasible", "DualInfeasible": "unbounded"}
 ACCEPTED = ("Solved", "AlmostSolved")  # then certified
+UNCERTIFIED = "solved outside its constraints"  # a point the certificate refused
 # Shrinks toward the strictly feasible point tried in turn (as lmi23.CERTIFICATE_SHRINKS, longer: an
 # AlmostSolved point may be further out). Each moves gamma by the fraction times (its gap to the point's).
 SHRINKS = (0.0, 1e-10, 1e-9, 1e-8, 1e-7, 1e-6, 1e-5, 1e-4)
@@ -130,7 +132,7 @@ def conic_data(
 def solve_offline(weights: Weights, ball_radius: float, vision_radius: float, xi0: Array) -> Solution:
     """Problem (20) of Proposition 1 for the input ball of radius r_u and vision radius d_r: Clarabel with
     its default settings (those cvxpy passes), quiet; its point, certified."""
-    import clarabel  # here, not at import: the online paths that do not need it load faster
+    import clarabel  # when (20) is solved, not when this module is imported: with SciPy, 0.2 s
     import scipy.sparse as sp
 
     A, b, sizes = conic_data(weights, ball_radius, vision_radius, xi0)
@@ -146,9 +148,13 @@ def solve_offline(weights: Weights, ball_radius: float, vision_radius: float, xi
     if status in ACCEPTED:
         certified = certify(weights, ball_radius, vision_radius, xi0, unpack(np.asarray(result.x, dtype=float)))
     if certified is None:
-        outcome = STATUS_WORDS.get(status, status) if status not in ACCEPTED else "solved outside its constraints"
-        raise UsageError(
-            f"the offline RHC problem (20) is {outcome} for |xi(0)| = {np.linalg.norm(xi0):.3f} m, "
-            f"d_r = {vision_radius} m: start closer to r(0) or change the weights"
-        )
+        raise refused(STATUS_WORDS.get(status, status) if status not in ACCEPTED else UNCERTIFIED, xi0, vision_radius)
     return certified[0]
+
+
+def refused(outcome: str, xi0: Array, vision_radius: float) -> UsageError:
+    """The one error of the offline stage, on either path: the run does not start."""
+    return UsageError(
+        f"the offline RHC problem (20) is {outcome} for |xi(0)| = {np.linalg.norm(xi0):.3f} m, "
+        f"d_r = {vision_radius} m: start closer to r(0) or change the weights"
+    )

@@ -11,9 +11,9 @@ import cvxpy as cp
 import numpy as np
 from cvxpy.atoms.affine.bmat import bmat as untyped_bmat
 
+from khepera_rhc.controllers.lmi20 import UNCERTIFIED, refused
 from khepera_rhc.controllers.lmi20 import certify as certify_offline
 from khepera_rhc.controllers.lmi23 import Array, Instance, Solution, Weights
-from khepera_rhc.errors import UsageError
 
 bmat: Any = untyped_bmat  # cvxpy's bmat is untyped
 
@@ -84,11 +84,8 @@ def solve_offline(weights: Weights, ball_radius: float, vision_radius: float, xi
     if certified is None:
         outcome = problem.status or "not solved (the solver failed)"
         if problem.status in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE):
-            outcome = "solved outside its constraints"
-        raise UsageError(
-            f"the offline RHC problem (20) is {outcome} for |xi(0)| = {np.linalg.norm(xi):.3f} m, "
-            f"d_r = {vision_radius} m: start closer to r(0) or change the weights"
-        )
+            outcome = UNCERTIFIED
+        raise refused(outcome, xi, vision_radius)
     return certified[0]
 
 
