@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from khepera_rhc.metrics import tracking_indices
+from khepera_rhc.results import StepStatus
 
 
 def mock_log_beside(log_path: Path) -> Path:
@@ -83,9 +84,14 @@ def true_metrics(log_path: Path, mock_log: Path) -> dict[str, Any]:
     if not matched:
         raise ValueError(f"no encoder reading of {log_path} is found in the mock's log {mock_log}")
     t, errors = [], []
+    origin = None
     for row, pose in matched:
+        if row.get("status") == StepStatus.no_reference:
+            continue  # held for want of a streamed point: nothing tracked (as the loop's own indices)
+        if origin is None:
+            origin = _cell(row, "t")  # k Ts of the first step with a reference, as the loop times from
         when = _cell(row, "t_sample")
-        t.append(when if math.isfinite(when) else _cell(row, "t"))
+        t.append((when if math.isfinite(when) else _cell(row, "t")) - origin)
         errors.append(math.hypot(pose[0] - _cell(row, "x_ref"), pose[1] - _cell(row, "y_ref")))
     last_row, last_pose = matched[-1]
     drift = math.hypot(_cell(last_row, "x") - last_pose[0], _cell(last_row, "y") - last_pose[1])

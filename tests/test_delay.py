@@ -284,6 +284,24 @@ def test_true_metrics_of_a_robot_whose_true_path_is_off(tmp_path):
     assert metrics["final_odometry_error_m"] == pytest.approx(0.01) and metrics["matched_steps"] == 11
 
 
+def test_true_metrics_of_a_streamed_run_start_with_its_first_point(tmp_path):
+    """Steps held for want of a streamed point track nothing (no reference, NaN in the CSV): the true
+    indices leave them out and are timed from the first point, as the loop's own are."""
+    log = tmp_path / "run.csv"
+    held = "".join(f"{k},{k * TS},0,0,,,{k},{k},{k * TS},no-reference\n" for k in range(3))
+    tracked = "".join(f"{k},{k * TS},0,0,0.01,0,{k},{k},{k * TS},ok\n" for k in range(3, 14))
+    log.write_text("k,t,x,y,x_ref,y_ref,enc_left,enc_right,t_sample,status\n" + held + tracked)
+    mock_log = tmp_path / "run.mock.jsonl"
+    mock_log.write_text(
+        "".join(json.dumps({"t": k, "rx": "R", "tx": f"r,{k},{k}", "pose": [0, 0, 0]}) + "\n" for k in range(14))
+    )
+    metrics = true_metrics(log, mock_log)
+    assert metrics["IAE"] == pytest.approx(0.01 * 10 * TS) and metrics["ITAE"] == pytest.approx(
+        0.01 * (10 * TS) ** 2 / 2
+    )
+    assert metrics["matched_steps"] == 14
+
+
 def test_a_mock_run_holds_the_true_metrics(tmp_path):
     run = track(tmp_path, "truth", "circle", "--duration", "1.5")
     assert run.returncode == 0, run.describe()
