@@ -278,9 +278,8 @@ def _run(options: RunOptions, live: bool | None, recording: RecordingOptions | N
 
     prepared = prepare(options)
     title = f"{prepared.trajectory.name} · {options.controller}"
-    telemetry = make_telemetry(
-        live, title, prepared.steps, prepared.config.robot.sample_time, prepared.config.robot.max_speed
-    )
+    robot = prepared.config.robot
+    telemetry = make_telemetry(live, title, prepared.steps, robot.sample_time, robot.max_speed, prepared.streamed)
     with contextlib.ExitStack() as stack:
         observers = []
         if recording is not None and recording.wanted:

@@ -133,7 +133,13 @@ class LiveTelemetry:
     """Shares the latest row with a rich Live display; the loop never waits for the terminal."""
 
     def __init__(
-        self, title: str, total_steps: int, sample_time: float, max_speed: int, console: Console | None = None
+        self,
+        title: str,
+        total_steps: int,
+        sample_time: float,
+        max_speed: int,
+        console: Console | None = None,
+        streamed: bool = False,
     ):
         self.title = title
         self.max_speed = max_speed
@@ -151,14 +157,19 @@ class LiveTelemetry:
         self._closing = threading.Event()
         self._mapper: threading.Thread | None = None
         self._switch_interval = sys.getswitchinterval()
-        self.progress = Progress(
-            TextColumn("[bold]{task.description}"),
-            BarColumn(),
-            TextColumn("{task.completed:.1f}/{task.total:.1f} s"),
-            TimeElapsedColumn(),
-            TimeRemainingColumn(),
-        )
-        self.task = self.progress.add_task(title, total=(total_steps - 1) * sample_time)
+        if streamed:  # the planner ends it: an open-ended bar and the time so far, not the 1 h ceiling
+            columns = (TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.completed:.1f} s"))
+            self.progress = Progress(*columns, TimeElapsedColumn())
+            self.task = self.progress.add_task(title, total=None)
+        else:
+            self.progress = Progress(
+                TextColumn("[bold]{task.description}"),
+                BarColumn(),
+                TextColumn("{task.completed:.1f}/{task.total:.1f} s"),
+                TimeElapsedColumn(),
+                TimeRemainingColumn(),
+            )
+            self.task = self.progress.add_task(title, total=(total_steps - 1) * sample_time)
         console = console or Console(file=_QuietStream(sys.stdout))  # type: ignore[arg-type]
         self.live = Live(self._render(), console=console, refresh_per_second=4, get_renderable=self._render)
 
@@ -289,12 +300,19 @@ class PlainTelemetry:
         max_speed: int,
         stream: TextIO | None = None,
         every_s: float = 1.0,
+        streamed: bool = False,
     ):
         self.stream = stream or sys.stdout
         self.every = max(1, int(round(every_s / sample_time)))
         self.total = total_steps
         # Printed with the first step, so a run refused before it starts shows only its error.
         self.header: str | None = f"{title}: {total_steps} steps of {sample_time * 1000:.0f} ms"
+        if streamed:
+            ceiling = (total_steps - 1) * sample_time
+            self.header = (
+                f"{title}: a step every {sample_time * 1000:.0f} ms until the planner ends the stream "
+                f"(at most {ceiling:.0f} s)"
+            )
 
     def __enter__(self) -> PlainTelemetry:
         return self
@@ -327,8 +345,13 @@ class PlainTelemetry:
     on_step = __call__
 
 
-def make_telemetry(live: bool | None, title: str, total_steps: int, sample_time: float, max_speed: int):
+def make_telemetry(
+    live: bool | None, title: str, total_steps: int, sample_time: float, max_speed: int, streamed: bool = False
+):
+    """The live dashboard on a terminal, else a line a second; `streamed`: the run's length is the
+    planner's, `total_steps` only its ceiling."""
     if live is None:
         live = sys.stdout.isatty()
-    cls = LiveTelemetry if live else PlainTelemetry
-    return cls(title, total_steps, sample_time, max_speed)
+    if live:
+        return LiveTelemetry(title, total_steps, sample_time, max_speed, streamed=streamed)
+    return PlainTelemetry(title, total_steps, sample_time, max_speed, streamed=streamed)

@@ -5,6 +5,7 @@ smaller terminal; and the map and the sparkline as functions.
 
 from __future__ import annotations
 
+import io
 import math
 import re
 import shutil
@@ -15,7 +16,7 @@ from pathlib import Path
 import pytest
 from cli_runs import KHEPERA
 
-from khepera_rhc.telemetry import _square_limits, draw_map, sparkline
+from khepera_rhc.telemetry import LiveTelemetry, _square_limits, draw_map, sparkline
 from khepera_rhc.trajectories import load_trajectory
 
 BRAILLE = range(0x2801, 0x2900)  # braille patterns with at least one dot
@@ -143,3 +144,17 @@ def test_a_small_terminal_shows_the_numbers_alone(tmp_path: Path) -> None:
     screen = "\n".join(lines)
     assert "error" in screen and "cmd left" in screen, screen
     assert canvas(lines) is None and not any(is_dot(c) for c in screen), screen
+
+
+def test_a_streamed_run_shows_an_open_ended_bar_and_the_time_so_far() -> None:
+    """The planner ends a streamed run: no total (rich's pulsing bar), no time remaining to the 1 h ceiling."""
+    from rich.console import Console
+
+    console = Console(file=io.StringIO(), width=100, force_terminal=False)
+    live = LiveTelemetry("zenoh · rhc", 24001, 0.15, 250, console=console, streamed=True)
+    assert live.progress.tasks[0].total is None
+    console.print(live.progress)
+    text = console.file.getvalue()
+    assert "zenoh · rhc" in text and "3600" not in text and "/" not in text, text
+    bounded = LiveTelemetry("eight · rhc", 294, 0.15, 250, console=Console(file=io.StringIO()))
+    assert bounded.progress.tasks[0].total == pytest.approx(293 * 0.15)
