@@ -16,6 +16,7 @@ from pathlib import Path
 import pytest
 from cli_runs import KHEPERA
 
+from khepera_rhc.params import DEFAULT_ROBOT
 from khepera_rhc.telemetry import LiveTelemetry, _square_limits, draw_map, sparkline
 from khepera_rhc.trajectories import load_trajectory
 
@@ -150,11 +151,12 @@ def test_a_streamed_run_shows_an_open_ended_bar_and_the_time_so_far() -> None:
     """The planner ends a streamed run: no total (rich's pulsing bar), no time remaining to the 1 h ceiling."""
     from rich.console import Console
 
+    ts, limit = DEFAULT_ROBOT.sample_time, DEFAULT_ROBOT.max_speed
     console = Console(file=io.StringIO(), width=100, force_terminal=False)
-    live = LiveTelemetry("zenoh · rhc", 24001, 0.15, 250, console=console, streamed=True)
+    live = LiveTelemetry("zenoh · rhc", round(3600 / ts) + 1, ts, limit, console=console, streamed=True)
     assert live.progress.tasks[0].total is None
     console.print(live.progress)
     text = console.file.getvalue()
     assert "zenoh · rhc" in text and "3600" not in text and "/" not in text, text
-    bounded = LiveTelemetry("eight · rhc", 294, 0.15, 250, console=Console(file=io.StringIO()))
-    assert bounded.progress.tasks[0].total == pytest.approx(293 * 0.15)
+    bounded = LiveTelemetry("eight · rhc", 294, ts, limit, console=Console(file=io.StringIO()))
+    assert bounded.progress.tasks[0].total == pytest.approx(293 * ts)
