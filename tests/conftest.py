@@ -83,7 +83,8 @@ def prepare_solver_cache() -> None:
     from khepera_rhc.controllers import ipm
 
     if not ipm.cache_is_ready():
-        subprocess.run([sys.executable, "-m", "khepera_rhc.solver_cache"], check=True, stdout=subprocess.DEVNULL)
+        # not check=True: if it fails, the tests that use the solver say how, one by one
+        subprocess.run([sys.executable, "-m", "khepera_rhc.solver_cache"], check=False, stdout=subprocess.DEVNULL)
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
