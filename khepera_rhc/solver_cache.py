@@ -11,7 +11,9 @@ import time
 
 
 def main() -> int:
-    from khepera_rhc.controllers.rhc import RHCParams, numba_available, weights
+    import numpy as np
+
+    from khepera_rhc.controllers.rhc import RHCParams, numba_available, solve_offline, weights
     from khepera_rhc.params import robot_preset
 
     if not numba_available():
@@ -20,7 +22,9 @@ def main() -> int:
     from khepera_rhc.controllers import ipm
 
     tick = time.perf_counter()
-    ipm.warm_up(weights(robot_preset("khepera4"), RHCParams()))
+    robot, params = robot_preset("khepera4"), RHCParams()
+    ipm.warm_up(weights(robot, params))
+    solve_offline(robot, params, np.array([-0.6, 0.0]))  # its certificate calls lmi23's compiled block test
     print(f"ipm solver ready in numba's cache ({time.perf_counter() - tick:.1f} s)")
     return 0
 

@@ -24,12 +24,12 @@ from typing import Any
 import numpy as np
 
 from khepera_rhc.controllers.lmi23 import (
-    CERTIFICATE_MARGIN,
     Array,
     Solution,
     Weights,
     containment_block,
     invariance_block,
+    positive_with_margin,
     unpack,
 )
 from khepera_rhc.errors import UsageError
@@ -81,16 +81,9 @@ def strictly_feasible_point(weights: Weights, ball_radius: float, vision_radius:
 
 
 def blocks_pass(blocks: list[Array]) -> bool:
-    """Each block B passes a Cholesky factorization of B - margin max|diag B| I (lmi23's margin)."""
-    for block in blocks:
-        if not np.all(np.isfinite(block)):
-            return False
-        shift = CERTIFICATE_MARGIN * float(np.max(np.abs(np.diag(block))))
-        try:
-            np.linalg.cholesky(block - shift * np.eye(block.shape[0]))
-        except np.linalg.LinAlgError:
-            return False
-    return True
+    """Each block passes the certificate's test of (23): a Cholesky factorization of
+    B - margin max|diag B| I (lmi23.positive_with_margin)."""
+    return all(positive_with_margin(block) for block in blocks)
 
 
 def certify(

@@ -353,6 +353,12 @@ def strictly_feasible_point(instance: Instance, weights: Weights) -> Solution | 
     return unpack(x)
 
 
+def positive_with_margin(block: Array) -> bool:
+    """The certificate's test of one block on its own (lmi20 applies it to the blocks of (20))."""
+    B = np.ascontiguousarray(block, dtype=np.float64)
+    return bool(_positive_with_margin(B, B.shape[0], CERTIFICATE_MARGIN, np.zeros_like(B)))
+
+
 def blocks_pass(instance: Instance, weights: Weights, solution: Solution) -> bool:
     """Whether the five blocks of (23) at `solution` pass the Cholesky test with the margin, unshrunk."""
     return bool(
