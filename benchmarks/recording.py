@@ -29,7 +29,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from khepera_rhc.recording import RecordingOptions
+from khepera_rhc.observers.recording import RecordingOptions
 from khepera_rhc.run import RunOptions, execute, prepare
 
 
@@ -44,9 +44,9 @@ class TimedObserver:
     def on_start(self, info) -> None:
         self.inner.on_start(info)
 
-    def on_step(self, row, stats) -> None:
+    def on_step(self, event) -> None:
         tick, cpu = time.perf_counter(), time.thread_time()
-        self.inner.on_step(row, stats)
+        self.inner.on_step(event)
         self.step_s.append(time.perf_counter() - tick)
         self.cpu_s.append(time.thread_time() - cpu)
 

@@ -19,9 +19,10 @@ import typer
 from drivers.protocol import FIRMWARE_MAX_SPEED
 from khepera_rhc.errors import RunFailed, UsageError
 from khepera_rhc.params import DEFAULT_ROBOT
+from khepera_rhc.results import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_USAGE
 
 if TYPE_CHECKING:
-    from khepera_rhc.recording import RecordingOptions
+    from khepera_rhc.observers.recording import RecordingOptions
     from khepera_rhc.run import RunOptions
 
 app = typer.Typer(
@@ -31,7 +32,6 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 
-EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 1, 2, 130
 LOGGERS = ("drivers", "khepera_rhc")  # the link's events are logged under `drivers`
 
 
@@ -201,7 +201,6 @@ OverwriteOpt = Annotated[
         "--overwrite", help="replace an existing log and its summary, and an existing --mcap file (refused otherwise)"
     ),
 ]
-McapOverwriteOpt = Annotated[bool, typer.Option("--overwrite", help="allow replacing an existing --mcap file")]
 WorkspaceOpt = Annotated[
     float | None,
     typer.Option(
@@ -269,8 +268,8 @@ def _run(options: RunOptions, live: bool | None, recording: RecordingOptions | N
     import contextlib
 
     from khepera_rhc.interrupts import interrupts
+    from khepera_rhc.observers.telemetry import make_telemetry
     from khepera_rhc.run import execute, prepare
-    from khepera_rhc.telemetry import make_telemetry
 
     # For the rest of the process: a Ctrl-C or SIGTERM from here on ends the run cleanly (exit 130),
     # and once the run has ended more of them cannot cut the summary or the exit code short.
@@ -344,7 +343,7 @@ def track(
     foxglove: FoxgloveOpt = None,
     overwrite: OverwriteOpt = False,
 ) -> None:
-    from khepera_rhc.recording import RecordingOptions
+    from khepera_rhc.observers.recording import RecordingOptions
     from khepera_rhc.results import RunMode
     from khepera_rhc.run import RunOptions, split_mock_args
     from khepera_rhc.trajectories import DEFAULT_WORKSPACE
@@ -415,7 +414,7 @@ def simulate(
     """Run the same loop against an ideal kinematic robot (optionally behind a delayed link, with lagging
     motors), as fast as the computer allows (in real time with the trajectory zenoh: it waits for the
     streamed points)."""
-    from khepera_rhc.recording import RecordingOptions
+    from khepera_rhc.observers.recording import RecordingOptions
     from khepera_rhc.results import RunMode
     from khepera_rhc.run import RunOptions
     from khepera_rhc.trajectories import DEFAULT_WORKSPACE
@@ -464,21 +463,24 @@ def fleet(
     reference_timeout: ReferenceTimeoutOpt = 0.5,
     mcap: McapOpt = None,
     foxglove: FoxgloveOpt = None,
-    overwrite: McapOverwriteOpt = False,
+    overwrite: OverwriteOpt = False,
 ) -> None:
     """Drive several robots from one process on one clock (every robot's step k at the same deadline).
     A robot whose link fails is stopped and dropped while the others go on. Exit code: the worst of the
-    robots' (2 bad input, 1 a run failed, 130 interrupted, 0)."""
+    robots' (2 bad input or a link too slow, 1 a run failed, 130 interrupted, 0); one line on stderr
+    for each robot whose run did not end well."""
     import contextlib
     import sys
 
     from khepera_rhc.fleet import FleetOptions, dashboard, robot_options, run_fleet
-    from khepera_rhc.recording import RecordingOptions
+    from khepera_rhc.observers.recording import RecordingOptions
 
     def action() -> int:
         from khepera_rhc.interrupts import interrupts
 
-        interrupts.install()
+        # As track: until the robots connect, reading the fleet file's trajectories may block (a FIFO),
+        # and a stop signal ends it at once (exit 130).
+        interrupts.install(raising=True)
         options = FleetOptions(
             path=fleet_file,
             duration=duration,
@@ -488,6 +490,7 @@ def fleet(
             zenoh_listen=tuple(zenoh_listen or ()),
             reference_timeout=reference_timeout,
             dead_time=dead_time,
+            overwrite=overwrite,
         )
         shown = sys.stdout.isatty() if live is None else live
         recording = RecordingOptions(mcap, foxglove, overwrite)
@@ -517,6 +520,11 @@ def fleet(
                 f"{robot.name}: {summary.exit}{error}: {summary.steps} steps, IAE {m['IAE']:.3f}, "
                 f"period p99 {summary.period_ms.get('p99') or 0:.1f} ms, log {summary.log}"
             )
+        for robot in robots:  # one line per robot whose run did not end well, as track's one line
+            failure = robot.session.failure()
+            if failure is not None:
+                line = _interrupted_line(failure) if isinstance(failure, KeyboardInterrupt) else str(failure)
+                _say(f"khepera-rhc: {robot.name}: {line}", err=True)
         return code
 
     code = _guarded(action)
@@ -596,7 +604,7 @@ def with_default_foxglove_address(argv: list[str]) -> list[str]:
         return argv
     import re
 
-    from khepera_rhc.recording import DEFAULT_HOST, DEFAULT_PORT
+    from khepera_rhc.observers.recording import DEFAULT_HOST, DEFAULT_PORT
 
     address = re.compile(r"^(.*:)?\d+$")
     out: list[str] = []

@@ -15,16 +15,19 @@ FLEET.toml holds one `[[robot]]` table per robot:
     controller = "rhc"          # optional
     config = "k1.toml"          # optional, relative to FLEET.toml
 
-Exit code: the worst of the robots' outcomes, 2 (bad input, before anything moves) over 1 (a robot's
-run failed) over 130 (interrupted) over 0.
+Each robot's run is a `run.RunSession`, as `track`'s is: the same log, summary, observers and way
+out. The fleet only schedules their steps.
+
+Exit code: the worst of the robots' outcomes (results.worst_exit_code), 2 (bad input, before anything
+moves; a link too slow for Ts) over 1 (a robot's run failed) over 130 (interrupted) over 0.
 """
 
 from __future__ import annotations
 
 import contextlib
-import dataclasses
-import functools
 import math
+import os
+import re
 import sys
 import threading
 import time
@@ -36,21 +39,11 @@ from typing import Any
 
 from khepera_rhc.errors import UsageError
 from khepera_rhc.interrupts import interrupts
-from khepera_rhc.observers import Observers, RunObserver
-from khepera_rhc.results import RunExit, RunMode, RunSummary
-from khepera_rhc.run import (
-    Prepared,
-    RunOptions,
-    default_device,
-    make_source,
-    prepare,
-    run_context,
-    run_info,
-    start_source,
-)
-from khepera_rhc.runlog import RunLog, StepRow
+from khepera_rhc.observers import RunObserver, StepEvent
+from khepera_rhc.results import RunMode, RunSummary, worst_code
+from khepera_rhc.run import STREAMED, Prepared, RunOptions, RunSession, prepare
+from khepera_rhc.runlog import StepRow
 
-EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 ROBOT_KEYS = ("name", "port", "mock", "trajectory", "start", "controller", "config")
 START_MARGIN = 0.05  # s between the last robot's first read and the fleet's step 0
 SWITCH_INTERVAL = 0.0005  # s, the interpreter's thread switch interval while the fleet runs
@@ -66,9 +59,10 @@ class FleetOptions:
     zenoh_listen: tuple[str, ...] = ()
     reference_timeout: float = 0.5
     dead_time: float = 1.0
+    overwrite: bool = False  # replace existing logs and summaries (and the --mcap file)
 
 
-def _start_text(value: Any, where: str) -> str:
+def _start_text(value: Any, where: str) -> str:  # Any: a TOML value, checked here
     if isinstance(value, str):
         return value
     if isinstance(value, list) and len(value) == 3 and all(isinstance(v, int | float) for v in value):
@@ -100,7 +94,10 @@ def robot_options(fleet: FleetOptions, log_dir: Path) -> list[RunOptions]:
     if not isinstance(tables, list) or not tables or not all(isinstance(t, dict) for t in tables):
         raise UsageError(f"fleet file {fleet.path}: needs at least one [[robot]] table")
     base = fleet.path.parent
+    # A zenoh trajectory needs the session: asking for it in the fleet file is asking for --zenoh.
+    streamed = any(isinstance(t.get("trajectory"), str) and t["trajectory"] == STREAMED for t in tables)
     options, names = [], set()
+    ports: dict[str, str] = {}
     for number, table in enumerate(tables, start=1):
         where = f"{fleet.path}, robot {number}"
         extra = sorted(set(table) - set(ROBOT_KEYS))
@@ -109,9 +106,10 @@ def robot_options(fleet: FleetOptions, log_dir: Path) -> list[RunOptions]:
         name = table.get("name")
         if not isinstance(name, str):
             raise UsageError(f'{where}: needs name = "..."')
-        from khepera_rhc.zenoh_io import check_name
+        from khepera_rhc.observers.zenoh_io import check_name
 
-        check_name(name)
+        with _in_fleet_file(where):
+            check_name(name)
         if name in names:
             raise UsageError(f"{where}: the name {name!r} is taken by another robot")
         names.add(name)
@@ -122,6 +120,11 @@ def robot_options(fleet: FleetOptions, log_dir: Path) -> list[RunOptions]:
             raise UsageError(f'{where}: mock is true or false, port a string ("/dev/rfcomm0")')
         if mock == (port is not None):
             raise UsageError(f'{where}: give either port = "..." or mock = true')
+        if port is not None:
+            same = _port_identity(port)
+            if same in ports:
+                raise UsageError(f"{where}: port {port!r} is robot {ports[same]}'s too; a robot has a port of its own")
+            ports[same] = name
         trajectory = table.get("trajectory")
         if not isinstance(trajectory, str):
             raise UsageError(f'{where}: needs trajectory = "eight", "circle", a CSV file or "zenoh"')
@@ -145,69 +148,80 @@ def robot_options(fleet: FleetOptions, log_dir: Path) -> list[RunOptions]:
                 mock=mock,
                 dead_time=fleet.dead_time,
                 name=name,
-                zenoh=fleet.zenoh,
+                zenoh=fleet.zenoh or streamed,
                 zenoh_connect=fleet.zenoh_connect,
                 zenoh_listen=fleet.zenoh_listen,
                 reference_timeout=fleet.reference_timeout,
+                overwrite=fleet.overwrite,
             )
         )
     return options
 
 
-class LastRow:
+def _port_identity(port: str) -> str:
+    """What two robots must not share: the device a path resolves to (symlinks followed), or the URL."""
+    if "://" in port:
+        return port
+    return os.path.realpath(os.path.expanduser(port))
+
+
+# track's flags in a message about one robot of the fleet file: that robot's keys, or the fleet's flags
+_KEYS = {"--start": "start", "--name": "name", "--controller": "controller", "--config": "config", "--log": "log"}
+_FLAG = re.compile(r"--(start|name|controller|config|log)(?![\w-])")
+
+
+@contextlib.contextmanager
+def _in_fleet_file(where: str) -> Iterator[None]:
+    """A UsageError about one robot names the fleet file, the robot and the key, not track's flags."""
+    try:
+        yield
+    except UsageError as exc:
+        message = _FLAG.sub(lambda m: _KEYS[m.group(0)], str(exc))
+        raise UsageError(f"{where}: {message}") from None
+
+
+class LastRow(RunObserver):
     """An observer that keeps the latest row, for the dashboard."""
 
     def __init__(self) -> None:
         self.row: StepRow | None = None
 
-    def on_start(self, info: Any) -> None:
-        pass
-
-    def on_step(self, row: StepRow, stats: Any) -> None:
-        self.row = row
-
-    def on_end(self, summary: Any) -> None:
-        pass
+    def on_step(self, event: StepEvent) -> None:
+        self.row = event.row
 
 
 @dataclass
 class FleetRobot:
-    """One robot of the fleet: what it runs, and its observers (a recorder is added per robot)."""
+    """One robot of the fleet: its run session, the dashboard's view of it and the thread stepping it."""
 
-    prepared: Prepared
-    controller: Any
-    source: Any
-    log: RunLog
-    observers: list[RunObserver]
+    session: RunSession
     last: LastRow = field(default_factory=LastRow)
-    endpoints: Any = None  # zenoh_io.RobotEndpoints with a session
-    loop: Any = None  # loop.ControlLoop, its device set once connected
-    watchers: Observers | None = None
-    context: dict[str, Any] = field(default_factory=dict)
-    link_stats: Any = None
-    summary: RunSummary | None = None
     thread: threading.Thread | None = None
     gate: SenseGate | None = None
-    closed: bool = False
+
+    @property
+    def prepared(self) -> Prepared:
+        return self.session.prepared
 
     @property
     def name(self) -> str:
-        return self.prepared.options.name
+        return self.session.name
+
+    @property
+    def summary(self) -> RunSummary | None:
+        return self.session.summary
 
     @property
     def exit(self) -> str:
-        if self.summary is not None:
-            return str(self.summary.exit)
-        return str(self.loop.stats.exit) if self.loop is not None else "connecting"
+        if self.session.summary is None and self.session.loop is None and self.session.log is not None:
+            return "connecting"
+        return str(self.session.exit)
 
-
-def exit_code(exits: Sequence[str]) -> int:
-    """The worst outcome: a failed run (1) over an interrupted one (130) over success (0)."""
-    if any(e not in (RunExit.completed, RunExit.remote_stop, RunExit.interrupted) for e in exits):
-        return EXIT_FAILED
-    if any(e == RunExit.interrupted for e in exits):
-        return EXIT_INTERRUPTED
-    return EXIT_OK
+    def close(self) -> RunSummary:
+        """Stopped and dropped from the fleet: nobody waits for its reads any more."""
+        if self.gate is not None:
+            self.gate.drop(self.name)
+        return self.session.close()
 
 
 def default_log_dir(root: Path = Path("runs")) -> Path:
@@ -250,105 +264,77 @@ def run_fleet(
 ) -> tuple[int, list[FleetRobot]]:
     """Drive the fleet to the end; (exit code, robots). Bad input raises UsageError before anything
     moves. `extra_observers(prepared)` adds observers per robot (recorders)."""
-    from khepera_rhc.controllers import make_controller
-    from khepera_rhc.loop import start_controller
-
     if fleet.duration is not None and not (math.isfinite(fleet.duration) and fleet.duration > 0):
         raise UsageError(f"--duration must be a positive number of seconds, got {fleet.duration}")
     log_dir = fleet.log_dir or default_log_dir()
-    prepared = [prepare(options) for options in robot_options(fleet, log_dir)]
+    prepared = []
+    for options in robot_options(fleet, log_dir):
+        with _in_fleet_file(f"{fleet.path}, robot {options.name}"):
+            prepared.append(prepare(options))
     sample_times = {p.config.robot.sample_time for p in prepared}
     if len(sample_times) != 1:
         raise UsageError(f"the robots of a fleet share one clock: one sample time for all, got {sorted(sample_times)}")
     ts = sample_times.pop()
-    for p in prepared:
-        if p.log_path.exists() or p.log_path.with_suffix(".json").exists():
-            raise UsageError(f"{p.log_path} exists: give another --log-dir (a fleet never overwrites a log)")
-    controllers = []
-    for p in prepared:  # every offline stage before anything connects: a failure is bad input
-        options = p.options
-        params = p.config.controllers.get(options.controller, {})
-        controller = make_controller(options.controller, p.config.robot, params)
-        start_controller(controller, start_source(p), p.start_pose)
-        controllers.append(controller)
+    abort = threading.Event()  # the fleet itself failed: every robot ends at its next step
+    gate = SenseGate([p.options.name for p in prepared], GATE_SHARE * ts)
     robots: list[FleetRobot] = []
+    for p in prepared:  # every offline stage before anything connects: a failure is bad input
+        with _in_fleet_file(f"{fleet.path}, robot {p.options.name}"):
+            session = RunSession(
+                p,
+                [*extra_observers(p)],
+                stop_requested=lambda: interrupts.stop_requested() or abort.is_set(),
+                after_sense=_gate_for(gate, p.options.name),
+                cpu_of_thread=True,
+            )
+        robots.append(FleetRobot(session, gate=gate))
     with contextlib.ExitStack() as stack:
-        session = None
-        if fleet.zenoh or any(p.streamed for p in prepared):
-            from khepera_rhc import zenoh_io
+        zenoh_session = None
+        if any(p.uses_zenoh for p in prepared):
+            from khepera_rhc.observers import zenoh_io
 
-            session = zenoh_io.open_session(zenoh_io.ZenohSettings(fleet.zenoh_connect, fleet.zenoh_listen))
-            stack.callback(session.close)
-        for p, controller in zip(prepared, controllers):
-            source = make_source(p)
-            robot = FleetRobot(p, controller, source, RunLog(p.log_path), [*extra_observers(p)])
-            robot.observers.append(robot.last)
-            if session is not None:
-                from khepera_rhc import zenoh_io
-
-                robot.endpoints = zenoh_io.RobotEndpoints(session, robot.name, source if p.streamed else None)
-                robot.observers.append(robot.endpoints.publisher)
-            robots.append(robot)
-        abort = threading.Event()  # the fleet itself failed: every robot ends at its next step
+            zenoh_session = zenoh_io.open_session(zenoh_io.ZenohSettings(fleet.zenoh_connect, fleet.zenoh_listen))
+            stack.callback(zenoh_session.close)  # after every robot's summary went out on it
         switch_interval = sys.getswitchinterval()
         # A robot's thread that wakes at its deadline while another computes waits for the GIL up to
         # the switch interval (5 ms by default): that much jitter on its period. 0.5 ms bounds it.
         sys.setswitchinterval(SWITCH_INTERVAL)
         stack.callback(sys.setswitchinterval, switch_interval)
-        with interrupts.installed():
-            try:
-                _drive(robots, ts, stack, display, abort)
-            finally:
-                abort.set()
-                interrupts.disarm()
-                for robot in robots:
-                    if robot.thread is not None:
-                        robot.thread.join(timeout=robot.prepared.options.dead_time + 2 * ts + 2.0)
-                for robot in robots:  # every way out: any robot not yet stopped is stopped now
-                    _close(robot)
-    return exit_code([robot.exit for robot in robots]), robots
+        opened: list[FleetRobot] = []
+        try:
+            for robot in robots:  # every log before anything connects: a log that cannot open is bad input
+                robot.session.observers.append(robot.last)
+                robot.session.open(zenoh_session)
+                opened.append(robot)
+            with interrupts.installed():
+                interrupts.poll()
+                try:
+                    _drive(robots, ts, display)
+                finally:
+                    abort.set()
+                    interrupts.disarm()
+                    for robot in robots:
+                        if robot.thread is not None:
+                            robot.thread.join(timeout=robot.prepared.options.dead_time + 2 * ts + 2.0)
+        finally:
+            for robot in opened:  # every way out: any robot not yet stopped is stopped now
+                robot.close()
+    return worst_code(robot.session.exit_code for robot in robots), robots
 
 
-def _drive(
-    robots: list[FleetRobot], ts: float, stack: contextlib.ExitStack, display: Display | None, abort: threading.Event
-) -> None:
+def _gate_for(gate: SenseGate, name: str) -> Callable[[int], None]:
+    return lambda k: gate.sensed(name, k)
+
+
+def _drive(robots: list[FleetRobot], ts: float, display: Display | None) -> None:
     from drivers.device import WallClock
-    from khepera_rhc.loop import ControlLoop, LoopConfig, link_errors
 
     clock = WallClock()
-    gate = SenseGate([robot.name for robot in robots], GATE_SHARE * ts)
-    for robot in robots:
-        p = robot.prepared
-        robot.watchers = Observers(robot.observers)
-        robot.context = run_context(p, robot.controller, robot.log)
-        loop_config = LoopConfig(
-            steps=p.steps,
-            start_pose=p.start_pose,
-            dead_time=p.options.dead_time,
-            stop_requested=lambda: interrupts.stop_requested() or abort.is_set(),
-            remote_stop=robot.endpoints.commands.stop_requested if robot.endpoints else (lambda: False),
-            after_sense=functools.partial(gate.sensed, robot.name),
-        )
-        robot.gate = gate
-        robot.loop = ControlLoop(
-            None, robot.controller, robot.source, p.config.robot, loop_config, robot.log, clock, robot.watchers
-        )
-        robot.watchers.on_start(run_info(p))
-    for robot in robots:  # connect each: one whose link fails is dropped, the others go on
-        if interrupts.stop_requested():
-            robot.loop.stats.exit = RunExit.interrupted
-            continue
-        try:
-            device, _ = stack.enter_context(default_device(robot.prepared))
-        except link_errors() as exc:
-            robot.loop.stats.exit, robot.loop.stats.error = RunExit.link_lost, str(exc)
-            continue
-        robot.loop.device = device
-        robot.link_stats = getattr(device, "stats", None)
-    ready = [r for r in robots if r.loop.device is not None and r.loop.begin()]
+    connected = [robot for robot in robots if robot.session.connect()]  # one whose link fails is dropped
+    ready = [robot for robot in connected if robot.session.begin()]
     for robot in robots:
         if robot not in ready:
-            _close(robot)
+            robot.close()
     with display(robots) if display else contextlib.nullcontext(lambda: None) as refresh:
         start = clock.monotonic() + START_MARGIN  # one clock: every robot's step k at start + k Ts
         for robot in ready:
@@ -361,46 +347,12 @@ def _drive(
 
 
 def _steps(robot: FleetRobot, start: float, ts: float) -> None:
-    loop = robot.loop
     try:
         k = 0
-        while loop.step(k, start + k * ts):
+        while robot.session.step(k, start + k * ts):
             k += 1
     finally:
-        _close(robot)  # dropped from the fleet: stopped now, not when the others end
-
-
-_close_lock = threading.Lock()
-
-
-def _close(robot: FleetRobot) -> None:
-    """Stop the robot (once), close its log, write its summary and tell its observers."""
-    from khepera_rhc.loop import summarize
-
-    with _close_lock:  # its own thread and the fleet's way out may both get here
-        if robot.closed:
-            return
-        robot.closed = True
-    if robot.gate is not None:
-        robot.gate.drop(robot.name)  # the others no longer wait for its reads
-    loop = robot.loop
-    if loop is None:  # the fleet failed before this robot was set up
-        robot.log.close()
-        return
-    if loop.device is not None:
-        loop.finish()
-    robot.log.close()
-    summary = summarize(loop.stats, **(robot.context or run_context(robot.prepared, robot.controller, robot.log)))
-    if dataclasses.is_dataclass(robot.link_stats) and not isinstance(robot.link_stats, type):
-        summary.link = dataclasses.asdict(robot.link_stats)
-    if robot.watchers is not None:
-        summary.observer_errors = list(robot.watchers.errors) or None
-    if robot.endpoints is not None:
-        summary.zenoh = robot.endpoints.summary_fields()
-    robot.log.write_summary(summary)
-    if robot.watchers is not None:
-        robot.watchers.on_end(summary)
-    robot.summary = summary
+        robot.close()  # dropped from the fleet: stopped now, not when the others end
 
 
 @contextlib.contextmanager

@@ -10,23 +10,44 @@ from __future__ import annotations
 import math
 import time
 import traceback
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from drivers.device import Clock, WallClock
+from drivers.device import Clock, LinkStats, WallClock
 from drivers.errors import ReplyTimeout
-from drivers.protocol import clamp_speed
-from khepera_rhc.compensation import LinkTiming, WheelModel, shape
+from drivers.protocol import Version
+from khepera_rhc.compensation import LinkTiming, WheelModel
 from khepera_rhc.controllers.base import Command, Controller
-from khepera_rhc.metrics import percentiles, tracking_indices
+from khepera_rhc.decision import (
+    Decision,
+    InvalidCommand,
+    Prediction,
+    checked,
+    checked_point,
+    clamp_units,
+    decide,
+    float_errors_raise,
+    invalid_reason,
+    to_wheel_units,
+)
+from khepera_rhc.metrics import percentiles, run_indices
+from khepera_rhc.observers import StepCounts, StepEvent
 from khepera_rhc.odometry import Odometry
 from khepera_rhc.params import RobotParams
-from khepera_rhc.reference import ReferenceSource, ReferenceWindow
+from khepera_rhc.reference import Reference, ReferenceWindow
 from khepera_rhc.results import RunExit, RunSummary, StepStatus
 from khepera_rhc.runlog import LogWriteError, RunLog, StepRow
+
+__all__ = [  # the decision's helpers, long imported from here
+    "InvalidCommand",
+    "checked",
+    "checked_point",
+    "clamp_units",
+    "to_wheel_units",
+]
 
 SENSE_SHARE = 0.45  # of Ts: the encoder read and its retries end by then (later on a slow link, see below)
 ACTUATE_SHARE = 0.97  # of Ts: the wheel command and its retries end by then; the rest logs the step
@@ -35,10 +56,21 @@ COMPUTE_ALLOWANCE = 0.005  # s of computation per step assumed by the round-trip
 STOP_BUDGET = 1.0  # s of retries for the final D,0,0: a stalled robot costs ~3 timeouts, a flaky one many tries
 
 
-class Device(Protocol):
+@runtime_checkable
+class RobotDevice(Protocol):
+    """What a run drives: `drivers.device.Khepera4` over a serial link, or `sim.IdealRobot`. Deadlines
+    are instants of `clock`; every request may be retried as a fresh one until its deadline."""
+
+    @property
+    def clock(self) -> Clock: ...
+    @property
+    def stats(self) -> LinkStats: ...
     def read_encoders(self, deadline: float | None = None) -> tuple[int, int]: ...
     def set_speeds(self, left: int, right: int, deadline: float | None = None) -> tuple[int, int]: ...
     def stop(self, deadline: float | None = None) -> None: ...
+    def version(self, deadline: float | None = None) -> Version: ...
+    def reset_encoders(self, deadline: float | None = None) -> None: ...
+    def close(self) -> bool: ...
 
 
 def link_errors() -> tuple[type[BaseException], ...]:
@@ -53,7 +85,6 @@ def link_errors() -> tuple[type[BaseException], ...]:
 class LoopStats:
     total_steps: int
     steps: int = 0
-    index_origin: float = 0.0  # s, where the indices' time starts: the first step with a reference
     deadline_misses: int = 0
     fallbacks: int = 0
     clamps: int = 0
@@ -66,21 +97,22 @@ class LoopStats:
     error: str | None = None
     traceback: str | None = None
     t: list[float] = field(default_factory=list)  # the steps' t_sample: the indices integrate over it
+    step_t: list[float] = field(default_factory=list)  # the same steps' k Ts
     delay_ms: list[float] = field(default_factory=list)
     round_trip_ms: float | None = None  # measured at connect
     errors: list[float] = field(default_factory=list)
     solve_ms: list[float] = field(default_factory=list)
     period_ms: list[float] = field(default_factory=list)
     last_row: StepRow | None = None
-    last_command: Command | None = None  # the controller's output this step (None if it did not run): for observers
+
+    @property
+    def index_origin(self) -> float:
+        """s, where the indices' time starts: the first step with a reference (0 unless a stream began late)."""
+        return self.step_t[0] if self.step_t else 0.0
 
 
 class RemoteStop(Exception):
     """A stop asked for over the network (Zenoh `khepera/NAME/cmd`): the run ends as `remote-stop`."""
-
-
-class InvalidCommand(Exception):
-    """A non-finite pose, reference or command: nothing unchecked is ever sent."""
 
 
 class LinkTooSlow(Exception):
@@ -92,51 +124,19 @@ def smallest_workable_ts(round_trip: float) -> float:
     return (2 * round_trip + COMPUTE_ALLOWANCE) / ACTUATE_SHARE
 
 
-# Inside a step, a numeric overflow or an invalid operation (inf - inf, 0 * inf) anywhere upstream of
-# the command raises instead of warning, and stops the run like a NaN would; underflow is harmless.
-FLOAT_ERRORS: dict[str, Any] = {"over": "raise", "invalid": "raise", "divide": "raise", "under": "ignore"}
-
-
-def checked(window: ReferenceWindow) -> ReferenceWindow:
-    for name in ("position", "velocity", "acceleration", "heading", "speed", "turn_rate"):
-        if not np.all(np.isfinite(getattr(window, name))):
-            raise InvalidCommand(f"non-finite reference {name} at t = {window.t[0]:g} s")
-    return window
-
-
-def checked_point(point: np.ndarray, t: float) -> np.ndarray:
-    if not np.all(np.isfinite(point)):
-        raise InvalidCommand(f"non-finite reference position at t = {t:g} s")
-    return point
-
-
-def _invalid_reason(exc: Exception) -> str:
-    if isinstance(exc, InvalidCommand):
-        return str(exc)
-    return f"numeric overflow or invalid value upstream of the command ({exc})"
-
-
-def start_controller(controller: Controller, source: ReferenceSource, start_pose) -> None:
+def start_controller(controller: Controller, source: Reference, start_pose: Sequence[float]) -> None:
     """The controller's offline stage at the start pose and r(0); a failure here is bad input."""
     from khepera_rhc.errors import UsageError
 
     try:
-        with np.errstate(**FLOAT_ERRORS):
-            window = checked(source.window(0, controller.horizon))
+        with float_errors_raise():
+            first = source.window(0, controller.horizon)
+            if first is None:
+                raise InvalidCommand("the reference has no point at step 0")
+            window = checked(first)
             controller.start(np.array(start_pose, dtype=float), window)
     except (InvalidCommand, FloatingPointError, OverflowError) as exc:
-        raise UsageError(f"cannot start controller {controller.name}: {_invalid_reason(exc)}") from None
-
-
-def to_wheel_units(robot: RobotParams, wheels_rad_s: np.ndarray) -> tuple[float, float]:
-    """[w_R, w_L] rad/s -> (left, right) speed units, the firmware's order."""
-    return robot.to_units(float(wheels_rad_s[1])), robot.to_units(float(wheels_rad_s[0]))
-
-
-def clamp_units(value: float, limit: int) -> int:
-    if not math.isfinite(value):
-        raise InvalidCommand(f"non-finite wheel command {value}")
-    return clamp_speed(int(round(value)), limit)
+        raise UsageError(f"cannot start controller {controller.name}: {invalid_reason(exc)}") from None
 
 
 @dataclass
@@ -150,15 +150,18 @@ class LoopConfig:
     after_sense: Callable[[int], None] | None = None  # told step k has read its encoders (a fleet's gate)
 
 
+StepCallback = Callable[[StepEvent], None]  # an observer's on_step (the run's Observers fan-out)
+
+
 def run_loop(
-    device: Device,
+    device: RobotDevice,
     controller: Controller,
-    source: ReferenceSource,
+    source: Reference,
     robot: RobotParams,
     config: LoopConfig,
     log: RunLog,
     clock: Clock | None = None,
-    on_step: Callable[[StepRow, LoopStats], None] | None = None,
+    on_step: StepCallback | None = None,
 ) -> LoopStats:
     """Run the steps; returns the stats with `exit` set ("interrupted" for Ctrl-C and SIGTERM)."""
     return ControlLoop(device, controller, source, robot, config, log, clock or WallClock(), on_step).run()
@@ -173,14 +176,24 @@ class ControlLoop:
     False, so one robot's failure cannot stop the others' steps.
     """
 
-    def __init__(self, device, controller, source, robot, config, log, clock, on_step):
-        self.device: Device = device
-        self.controller: Controller = controller
-        self.source: ReferenceSource = source
-        self.robot: RobotParams = robot
-        self.config: LoopConfig = config
-        self.log: RunLog = log
-        self.clock: Clock = clock
+    def __init__(
+        self,
+        device: RobotDevice,
+        controller: Controller,
+        source: Reference,
+        robot: RobotParams,
+        config: LoopConfig,
+        log: RunLog,
+        clock: Clock,
+        on_step: StepCallback | None,
+    ) -> None:
+        self.device = device
+        self.controller = controller
+        self.source = source
+        self.robot = robot
+        self.config = config
+        self.log = log
+        self.clock = clock
         self.on_step = on_step
         self.link_errors = link_errors()
         self.stats = LoopStats(total_steps=config.steps)
@@ -193,6 +206,8 @@ class ControlLoop:
         self.round_trip = 0.0  # s, measured at connect
         self.last_sampled = 0.0  # when the encoders behind the odometry pose were sampled (loop clock)
         self.start = 0.0  # step 0's deadline: t = 0 of the log
+        self.last_sensed = self.last_actuated = 0.0  # when the robot last acknowledged a read, a command
+        self.start_window: ReferenceWindow | None = None  # r(0), checked at begin
 
     def run(self) -> LoopStats:
         """Steps at start + k Ts until the last step or whatever ends the run; the robot is stopped."""
@@ -215,7 +230,7 @@ class ControlLoop:
             # Retried for up to the dead time, as a read in the loop would be: one glitch must not end a run.
             counts = self.device.read_encoders(deadline=self.clock.monotonic() + self.config.dead_time)
             self.odometry = Odometry(self.robot, self.config.start_pose, counts)
-            with np.errstate(**FLOAT_ERRORS):
+            with float_errors_raise():
                 window = self.source.window(0, self.controller.horizon)  # None: a stream with no point yet
                 self.start_window = None if window is None else checked(window)
             return True
@@ -245,7 +260,7 @@ class ControlLoop:
         except RemoteStop:
             stats.exit = RunExit.remote_stop
         except (InvalidCommand, FloatingPointError, OverflowError) as exc:  # also at the start, before step 0
-            stats.exit, stats.error = RunExit.invalid_command, _invalid_reason(exc)
+            stats.exit, stats.error = RunExit.invalid_command, invalid_reason(exc)
         except self.link_errors as exc:
             stats.exit, stats.error = RunExit.link_lost, str(exc)
         except LogWriteError as exc:  # disk full, I/O error: the log has kept every whole row
@@ -273,16 +288,16 @@ class ControlLoop:
             self.wheels.advance(deadline)
         self.clock.sleep_until(deadline)
         self._check_stop_request()
-        if getattr(self.source, "ended", False):  # a streamed reference said {"end": true}
+        if self.source.ended:  # a streamed reference said {"end": true}
             self.stats.exit = RunExit.completed
             return False
         step_start = self.clock.monotonic()
-        row = self._step(k, deadline, step_start, self.previous_start)
+        row, command = self._step(k, deadline, step_start, self.previous_start)
         self.previous_start = step_start
         self.log.write(row)
         _record(self.stats, row)
         if self.on_step is not None:  # an Observers fan-out (run, fleet): it drops a failing observer itself
-            self.on_step(row, self.stats)
+            self.on_step(StepEvent(row, command, _counts(self.stats)))
         if row.status == StepStatus.invalid:
             raise InvalidCommand(self.stats.error or "non-finite value")
         now = self.clock.monotonic()
@@ -310,15 +325,11 @@ class ControlLoop:
         """A few B requests: when a read, the computation and a command cannot fit in Ts, stop now.
 
         Strict request/reply costs two round trips per step; on a slower link every step would fail.
-        Devices without `version` (test doubles) are not probed.
         """
-        probe = getattr(self.device, "version", None)
-        if probe is None:
-            return
         trips = []
         for _ in range(ROUND_TRIP_PROBES):
             sent = self.clock.monotonic()
-            probe(deadline=sent + self.config.dead_time)
+            self.device.version(deadline=sent + self.config.dead_time)
             trips.append(self.clock.monotonic() - sent)
         self.round_trip = float(np.median(trips))
         self.stats.round_trip_ms = self.round_trip * 1000
@@ -337,99 +348,65 @@ class ControlLoop:
         ts = self.robot.sample_time
         return deadline + max(SENSE_SHARE * ts, ACTUATE_SHARE * ts - self.round_trip - COMPUTE_ALLOWANCE)
 
-    def _step(self, k: int, deadline: float, step_start: float, previous_start: float | None) -> StepRow:
-        stats, robot, limit = self.stats, self.robot, self.robot.max_speed
-        delay_ms: float | None = None
+    def _step(
+        self, k: int, deadline: float, step_start: float, previous_start: float | None
+    ) -> tuple[StepRow, Command | None]:
+        """Sense, decide, actuate; the step's row and the controller's command (None if it did not run)."""
+        stats, robot = self.stats, self.robot
         # Retries of a request end within its share of the step, so a stalled read still leaves time
         # to send the command, and the step ends before the next one is due.
-        sense_by = self._sense_by(deadline)
         actuate_by = deadline + ACTUATE_SHARE * robot.sample_time
-        status: str = StepStatus.ok
-        enc: tuple[int, int] | None = None
-        asked = self.clock.monotonic()
-        try:
-            enc = self.device.read_encoders(deadline=sense_by)
-            self.last_sensed = replied = self.clock.monotonic()
-            sampled = self.last_sampled = self.timing.served_at(asked, replied)
-        except self.link_errors:
-            status = StepStatus.sense_fail  # the robot keeps its last command; odometry catches up next read
-            replied = self.clock.monotonic()
-            # The row's pose is still the last reading's: its time too, so a missed reading is no error
-            # sample (a stale pose against a newer reference) and adds nothing to the indices.
-            sampled = self.last_sampled
+        enc, replied, sampled = self._sense(self._sense_by(deadline))
+        status: str = StepStatus.ok if enc is not None else StepStatus.sense_fail
         if self.config.after_sense is not None:
             self.config.after_sense(k)
         pose = self.odometry.update(enc) if enc is not None else self.odometry.pose
         actuation = self.timing.actuation_time(replied)
         ref = np.full(2, math.nan)  # until the window is known to be finite
-        solve_ms, clamped = None, 0
-        demand: tuple[float | None, float | None] = (None, None)
+        solve_ms: float | None = None
+        decision: Decision | None = None
         target: tuple[int, int] | None = None  # set once a command has passed every check
-        stats.last_command = None
+        delay_ms: float | None = None
         try:
-            with np.errstate(**FLOAT_ERRORS):
+            with float_errors_raise():
                 # The window is computed every step, so Experiment 2's differences see every point. With
                 # compensation a known trajectory's starts at the actuation instant (step 0's was checked
                 # before the start); a streamed one knows only its current point.
                 offset = actuation - deadline if self.config.compensate else 0.0
-                window = self.start_window if k == 0 else self._window(k, offset)
+                window = self.start_window if k == 0 else self.source.window(k, self.controller.horizon, offset)
                 if window is None:  # a streamed reference with no fresh point: hold the robot stopped
-                    status, wanted, target = StepStatus.no_reference, (0.0, 0.0), (0, 0)
+                    status, target = StepStatus.no_reference, (0, 0)
                 else:
                     window = checked(window)
                     ref = self._reference_at(sampled - self.start, window)
                 if status == StepStatus.ok and window is not None:
-                    if not np.all(np.isfinite(pose)):
-                        raise InvalidCommand(f"non-finite pose estimate {pose.tolist()}")
-                    tick = time.perf_counter()
-                    seen, wheels_then = pose, None
+                    prediction = None
                     if self.config.compensate:
-                        seen, wheels_then = self.wheels.predict(pose, sampled, actuation)
-                        if not np.all(np.isfinite(seen)):
-                            raise InvalidCommand(f"non-finite predicted pose {seen.tolist()}")
-                    command = stats.last_command = self.controller.step(seen.copy(), window)
+                        self.wheels.advance(sampled)  # the model's state; the prediction then only reads it
+                        prediction = Prediction(self.wheels, sampled, actuation)
+                    tick = time.perf_counter()
+                    decision = decide(self.controller, robot, pose, window, prediction)
                     solve_ms = (time.perf_counter() - tick) * 1000
-                    status = command.status
-                    wanted = to_wheel_units(robot, command.wheels)
-                    demand = to_wheel_units(robot, command.demand)
-                    if wheels_then is not None and robot.motor_lag > 0:
-                        # The law asks for the mean speed over the step; through the lag that needs more.
-                        lag, ts = robot.motor_lag, robot.sample_time
-                        wanted = (shape(wanted[0], wheels_then[0], lag, ts), shape(wanted[1], wheels_then[1], lag, ts))
-                    target = (clamp_units(wanted[0], limit), clamp_units(wanted[1], limit))
+                    status, target = decision.status, decision.target
+                    if decision.invalid is not None:
+                        raise InvalidCommand(decision.invalid)
         except (InvalidCommand, FloatingPointError, OverflowError) as exc:
-            status, stats.error = StepStatus.invalid, _invalid_reason(exc)
+            status, stats.error = StepStatus.invalid, invalid_reason(exc)
         else:
-            if target is not None:
-                clamped = int(any(abs(round(w) - c) > 1 for w, c in zip(wanted, target)))
-                stats.clamps += clamped
-                stats.violations += any(d is not None and math.isfinite(d) and abs(d) > limit + 0.5 for d in demand)
+            if decision is not None:
+                stats.clamps += decision.clamped
+                stats.violations += decision.beyond_limit(robot.max_speed)
                 stats.fallbacks += status == StepStatus.fallback
-                written = self.clock.monotonic()
-                if written >= actuate_by:
-                    status = StepStatus.overrun  # the computation used up the command's slot: not the link's fault
-                else:
-                    stats.commanded = True  # from here the robot may have received it, acknowledged or not
-                    self.timing.observe_gap(written - replied)
-                    try:
-                        self.sent = self.device.set_speeds(*target, deadline=actuate_by)
-                        self.last_actuated = acked = self.clock.monotonic()
-                        effect = self.timing.served_at(written, acked)
-                        self.wheels.commanded(effect, self.sent)
-                        delay_ms = (effect - sampled) * 1000
-                    except self.link_errors as exc:
-                        status = StepStatus.actuate_fail
-                        if isinstance(exc, ReplyTimeout):
-                            # On a delayed link a timeout is mostly a late acknowledgement of a command the
-                            # robot did carry out: predict with it (the log's cmd columns stay acknowledged-only).
-                            self.wheels.commanded(written + self.timing.one_way, target)
+            if target is not None:
+                status, delay_ms = self._actuate(target, status, replied, sampled, actuate_by)
         stats.failed_steps += status in (StepStatus.sense_fail, StepStatus.actuate_fail)
         stats.max_abs_cmd = max(stats.max_abs_cmd, abs(self.sent[0]), abs(self.sent[1]))
         # A miss: this step's work ran into the next step's slot.
         stats.deadline_misses += self.clock.monotonic() > deadline + robot.sample_time
         with np.errstate(all="ignore"):  # an invalid step is logged as it is, inf and nan included
             error = float(np.hypot(*(ref - pose[:2])))
-        return StepRow(
+        demand = (None, None) if decision is None else decision.demand
+        row = StepRow(
             k=k,
             t=k * robot.sample_time,
             x=float(pose[0]),
@@ -447,26 +424,58 @@ class ControlLoop:
             status=status,
             demand_left=demand[0],
             demand_right=demand[1],
-            clamped=clamped,
+            clamped=int(decision is not None and decision.clamped and status != StepStatus.invalid),
             late_ms=(step_start - deadline) * 1000,
             t_sample=sampled - self.start,
             delay_ms=delay_ms,
         )
+        return row, None if decision is None else decision.command
 
-    def _window(self, k: int, offset: float) -> ReferenceWindow | None:
-        if offset and hasattr(self.source, "position_at"):  # a known trajectory: its window can be shifted
-            return self.source.window(k, self.controller.horizon, offset)
-        return self.source.window(k, self.controller.horizon)
+    def _sense(self, sense_by: float) -> tuple[tuple[int, int] | None, float, float]:
+        """The encoder read: (counts or None when it failed, when the reply came, when they were sampled)."""
+        asked = self.clock.monotonic()
+        try:
+            enc = self.device.read_encoders(deadline=sense_by)
+        except self.link_errors:
+            # The robot keeps its last command; odometry catches up next read. The row's pose is still the
+            # last reading's: its time too, so a missed reading is no error sample (a stale pose against a
+            # newer reference) and adds nothing to the indices.
+            return None, self.clock.monotonic(), self.last_sampled
+        self.last_sensed = replied = self.clock.monotonic()
+        self.last_sampled = self.timing.served_at(asked, replied)
+        return enc, replied, self.last_sampled
+
+    def _actuate(
+        self, target: tuple[int, int], status: str, replied: float, sampled: float, actuate_by: float
+    ) -> tuple[str, float | None]:
+        """The wheel command, unless the computation used up its slot: (the step's status, its delay ms)."""
+        written = self.clock.monotonic()
+        if written >= actuate_by:
+            return StepStatus.overrun, None  # the computation used up the command's slot: not the link's fault
+        self.stats.commanded = True  # from here the robot may have received it, acknowledged or not
+        self.timing.observe_gap(written - replied)
+        try:
+            self.sent = self.device.set_speeds(*target, deadline=actuate_by)
+        except self.link_errors as exc:
+            if isinstance(exc, ReplyTimeout):
+                # On a delayed link a timeout is mostly a late acknowledgement of a command the robot did
+                # carry out: predict with it (the log's cmd columns stay acknowledged-only).
+                self.wheels.commanded(written + self.timing.one_way, target)
+            return StepStatus.actuate_fail, None
+        self.last_actuated = acked = self.clock.monotonic()
+        effect = self.timing.served_at(written, acked)
+        self.wheels.commanded(effect, self.sent)
+        return status, (effect - sampled) * 1000
 
     def _reference_at(self, t: float, window: ReferenceWindow) -> np.ndarray:
         """r at the sampling instant: the error measures the pose against the reference of its own moment."""
-        position_at = getattr(self.source, "position_at", None)
-        if position_at is None:  # a streamed reference knows only its current point
+        point = self.source.position_at(t)
+        if point is None:  # a streamed reference knows only its current point
             return window.current
-        return checked_point(position_at(t), t)
+        return checked_point(point, t)
 
 
-def stop_robot(device: Device, budget: float = STOP_BUDGET, clock: Clock | None = None) -> bool:
+def stop_robot(device: RobotDevice, budget: float = STOP_BUDGET, clock: Clock | None = None) -> bool:
     """D,0,0, retried as fresh requests for `budget` seconds; True if the robot acknowledged it.
 
     Retries run on time, not on a count: `$` and garbled replies come back within a millisecond, and a
@@ -489,8 +498,7 @@ def stop_robot(device: Device, budget: float = STOP_BUDGET, clock: Clock | None 
 def _record(stats: LoopStats, row: StepRow) -> None:
     stats.steps += 1
     if row.status != StepStatus.no_reference:  # a robot held for want of a streamed point tracks nothing
-        if not stats.t:
-            stats.index_origin = row.t  # k Ts of the first step with a reference: 0 unless a stream began late
+        stats.step_t.append(row.t)
         stats.t.append(row.t if row.t_sample is None else row.t_sample)
         stats.errors.append(row.error)
     if row.delay_ms is not None:
@@ -502,15 +510,24 @@ def _record(stats: LoopStats, row: StepRow) -> None:
     stats.last_row = row
 
 
-def summarize(stats: LoopStats, **context: Any) -> RunSummary:
+def _counts(stats: LoopStats) -> StepCounts:
+    return StepCounts(
+        steps=stats.steps,
+        deadline_misses=stats.deadline_misses,
+        fallbacks=stats.fallbacks,
+        clamps=stats.clamps,
+        violations=stats.violations,
+        failed_steps=stats.failed_steps,
+    )
+
+
+def summarize(stats: LoopStats, **context: Any) -> RunSummary:  # Any: RunSummary's descriptive fields
     """The loop's figures of a run beside `context` (what the run was: RunSummary's first fields)."""
     p50, p99, pmax = percentiles(stats.period_ms, 50, 99, 100)
     s50, s99, smax = percentiles(stats.solve_ms, 50, 99, 100)
     d50, d99 = percentiles(stats.delay_ms, 50, 99)
     with np.errstate(all="ignore"):  # the indices of a run that blew up are inf: say so, quietly
-        # Timed from the first step with a reference (k = 0 unless a stream started late), so the
-        # wait for a planner does not weight the initial error in ITAE and ITSE.
-        metrics = tracking_indices(np.asarray(stats.t) - stats.index_origin, stats.errors)
+        metrics = run_indices(stats.step_t, stats.errors, t_sample=stats.t, finite_only=False)
     return RunSummary(
         **context,
         steps=stats.steps,

@@ -1,11 +1,20 @@
-"""Tracking indices of the paper: IAE, ISE, ITAE, ITSE by the trapezoidal rule over the samples."""
+"""Tracking indices of the paper: IAE, ISE, ITAE, ITSE by the trapezoidal rule over the samples, and the
+one rule that says which samples of a run count (`run_indices`): the run's summary, `report`, the mock's
+true pose (`truth`) and the figure's caption all take a run's indices from it."""
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Sequence
+
 import numpy as np
+import numpy.typing as npt
+
+from khepera_rhc.results import StepStatus
+
+Samples = Sequence[float] | npt.NDArray[np.float64]
 
 
-def tracking_indices(t, error) -> dict[str, float]:
+def tracking_indices(t: Samples, error: Samples) -> dict[str, float]:
     t = np.asarray(t, dtype=float)
     e = np.abs(np.asarray(error, dtype=float))
     if len(t) < 2:
@@ -19,7 +28,47 @@ def tracking_indices(t, error) -> dict[str, float]:
     }
 
 
-def percentiles(values, *qs: float) -> list[float | None]:
+def referenced_steps(statuses: Iterable[str | None]) -> npt.NDArray[np.bool_]:
+    """The steps that had a reference: a robot held for want of a streamed point (`no-reference`)
+    tracks nothing."""
+    return np.array([s != StepStatus.no_reference for s in statuses], dtype=bool)
+
+
+def run_indices(
+    t: Samples,
+    error: Samples,
+    t_sample: Samples | None = None,
+    referenced: Sequence[bool] | npt.NDArray[np.bool_] | None = None,
+    finite_only: bool = True,
+) -> dict[str, float]:
+    """A run's tracking indices, by the one rule:
+
+    - over the steps with a reference (`referenced`, default every step);
+    - each error at the instant it was measured: the step's `t_sample` where known and finite, else its
+      `t` (k Ts);
+    - timed from the first step with a reference (its `t`: 0 unless a stream began late), so a wait for
+      a planner does not weight the initial error in ITAE and ITSE.
+
+    `finite_only`: leave out the steps whose error is not finite (a log read back: an invalid step, a
+    step with no true pose); the live summary keeps them, so the indices of a run that blew up read inf.
+    """
+    t = np.asarray(t, dtype=float)
+    error = np.asarray(error, dtype=float)
+    counted = np.ones(len(t), dtype=bool) if referenced is None else np.asarray(referenced, dtype=bool)
+    if not counted.any():
+        return tracking_indices([], [])
+    origin = t[int(np.argmax(counted))]
+    when = t
+    if t_sample is not None:
+        sampled = np.asarray(t_sample, dtype=float)
+        when = np.where(np.isfinite(sampled), sampled, t)
+    if finite_only:
+        with np.errstate(invalid="ignore"):
+            counted = counted & np.isfinite(error)
+    return tracking_indices(when[counted] - origin, error[counted])
+
+
+def percentiles(values: Iterable[float | None], *qs: float) -> list[float | None]:
     data = np.asarray([v for v in values if v is not None], dtype=float)
     if data.size == 0:
         return [None for _ in qs]

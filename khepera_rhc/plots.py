@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from khepera_rhc.errors import UsageError
+from khepera_rhc.metrics import referenced_steps
 from khepera_rhc.params import DEFAULT_ROBOT
 
 # What the figure needs from a log; read_log rows or arrays keyed by these names.
@@ -88,11 +89,10 @@ def _title(summary: Mapping[str, Any] | None, fallback: str) -> str:
     return " · ".join(parts)
 
 
-def _indices_line(t: np.ndarray, error: np.ndarray) -> str:
-    from khepera_rhc.metrics import tracking_indices
+def _indices_line(cols: Mapping[str, np.ndarray], referenced: np.ndarray) -> str:
+    from khepera_rhc.metrics import run_indices
 
-    ok = np.isfinite(t) & np.isfinite(error)
-    m = tracking_indices(t[ok], error[ok])
+    m = run_indices(cols["t"], cols["error"], cols.get("t_sample"), referenced)
     return "   ".join(f"{k} {v:.3f}" for k, v in m.items())
 
 
@@ -121,9 +121,13 @@ def draw_run(
         if missing:
             raise UsageError(f"the log lacks the column(s) the figure needs: {', '.join(missing)}")
         cols = {c: np.asarray(log[c], dtype=float) for c in (*PLOT_COLUMNS, "t_sample") if c in log}
+        referenced = np.asarray(log["referenced"], dtype=bool) if "referenced" in log else None
     else:
         log = list(log)
         cols = to_columns(log, PLOT_COLUMNS + (("t_sample",) if log and "t_sample" in log[0] else ()))
+        referenced = referenced_steps(row.get("status") for row in log) if log and "status" in log[0] else None
+    if referenced is None:  # no statuses: a step without a reference point is one without a reference
+        referenced = np.isfinite(cols["x_ref"]) & np.isfinite(cols["y_ref"])
     t = cols["t"]
     if len(t) == 0:
         raise UsageError("the log has no steps to draw")
@@ -133,7 +137,7 @@ def draw_run(
     fig, axes = plt.subplots(2, 2, figsize=(13, 9.5), constrained_layout=True)
     ax_xy, ax_w, ax_th, ax_e = axes[0, 0], axes[0, 1], axes[1, 0], axes[1, 1]
     fig.suptitle(
-        (title or _title(summary, out_path.stem)) + "\n" + _indices_line(cols.get("t_sample", t), cols["error"]),
+        (title or _title(summary, out_path.stem)) + "\n" + _indices_line(cols, referenced),
         fontsize=13,
     )
 

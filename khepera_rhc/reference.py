@@ -15,6 +15,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
@@ -67,8 +68,30 @@ def unicycle_reference(velocity: Array, acceleration: Array, previous_heading: f
     return speed, turn_rate, heading
 
 
+class Reference(Protocol):
+    """What the loop asks of a reference, step by step (one instance per run): a trajectory known ahead
+    (`ReferenceSource`), a stream (`StreamedReference`), the start pose held (`HeldReference`)."""
+
+    @property
+    def ended(self) -> bool:
+        """The reference itself ended the run (a stream's {"end": true})."""
+        ...
+
+    def window(self, k: int, horizon: int = 0, offset: float = 0.0) -> ReferenceWindow | None:
+        """Step k's window (asked in order, k = 0, 1, ...), moved `offset` s ahead where the reference is
+        known ahead; None when there is no fresh point (the loop holds the robot stopped)."""
+        ...
+
+    def position_at(self, t: float) -> Array | None:
+        """r(t), for the error at the instant the encoders were sampled; None when only the current
+        point is known (then the window's is the reference)."""
+        ...
+
+
 class ReferenceSource:
     """Serves ReferenceWindow objects step by step; one instance per run (Experiment 2 has memory)."""
+
+    ended = False  # a trajectory known ahead ends with the run's duration
 
     def __init__(self, trajectory: Trajectory, sample_time: float, experiment: int = 1, initial_heading: float = 0.0):
         if experiment not in (1, 2):
@@ -128,12 +151,17 @@ class HeldReference:
     """A source that always serves the start pose standing still: the controller's offline stage of a
     streamed run, which has no point yet."""
 
+    ended = False
+
     def __init__(self, start_pose: tuple[float, float, float], sample_time: float):
         self.start_pose = start_pose
         self.sample_time = sample_time
 
-    def window(self, k: int, horizon: int = 0) -> ReferenceWindow:
+    def window(self, k: int, horizon: int = 0, offset: float = 0.0) -> ReferenceWindow:
         return held_window(np.array(self.start_pose[:2]), self.start_pose[2], k * self.sample_time, horizon)
+
+    def position_at(self, t: float) -> Array:
+        return np.array(self.start_pose[:2], dtype=float)
 
 
 STREAM_RANGE = 10.0  # m from the start pose: a point farther away is a planner's bug, not a lab's arena
@@ -228,7 +256,11 @@ class StreamedReference:
             self._received += 1
         return None
 
-    def window(self, k: int, horizon: int = 0) -> ReferenceWindow | None:
+    def position_at(self, t: float) -> None:
+        return None  # only the current point is known: the window's
+
+    def window(self, k: int, horizon: int = 0, offset: float = 0.0) -> ReferenceWindow | None:
+        """The latest point as r(k); `offset` is ignored: a stream knows no point ahead of its latest."""
         if k != self._last_k + 1:
             raise ValueError(f"reference steps must be asked in order: expected {self._last_k + 1}, got {k}")
         self._last_k = k

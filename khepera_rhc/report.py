@@ -13,9 +13,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 from khepera_rhc.errors import UsageError
-from khepera_rhc.metrics import percentiles, tracking_indices
+from khepera_rhc.metrics import percentiles, referenced_steps, run_indices
 from khepera_rhc.plots import DEFAULT_LIMIT, PLOT_COLUMNS, speed_limit, summary_beside, to_columns
 from khepera_rhc.results import StepStatus
 
@@ -123,10 +124,10 @@ def load_run(path: Path, needed: tuple[str, ...] = NEEDED) -> LoggedRun:
     return LoggedRun(path, rows, columns, statuses, summary_beside(path), notes)
 
 
-def _tracked(rows: list[dict]) -> np.ndarray:
+def _tracked(rows: list[dict[str, str]]) -> npt.NDArray[np.bool_]:
     """Rows with a reference: a robot held for want of a streamed point (no-reference) tracks nothing,
     and the indices leave it out, as the run's summary does."""
-    return np.array([r.get("status") != StepStatus.no_reference for r in rows], dtype=bool)
+    return referenced_steps(r.get("status") for r in rows)
 
 
 def _ragged(row: dict) -> bool:
@@ -182,19 +183,10 @@ def describe(run: LoggedRun) -> dict[str, Any]:
 
 
 def _indices(run: LoggedRun) -> dict[str, float]:
-    """Over the steps with a reference, timed from the first of them (as the loop's summary)."""
-    with np.errstate(invalid="ignore"):  # invalid rows (a step that blew up) are left out too
-        tracked = _tracked(run.rows) & np.isfinite(run.columns["error"])
-    if not tracked.any():
-        return tracking_indices([], [])
-    t = _index_time(run.columns)[tracked] - run.columns["t"][int(np.argmax(tracked))]
-    return tracking_indices(t, run.columns["error"][tracked])
-
-
-def _index_time(cols: dict[str, np.ndarray]) -> np.ndarray:
-    """The indices integrate over t_sample (when the error was measured) when the log has it."""
-    sampled = cols.get("t_sample")
-    return sampled if sampled is not None and np.all(np.isfinite(sampled)) else cols["t"]
+    """By the run's one rule (metrics.run_indices), as the loop's summary; invalid rows (a step that
+    blew up) are left out."""
+    cols = run.columns
+    return run_indices(cols["t"], cols["error"], cols.get("t_sample"), _tracked(run.rows))
 
 
 def _truth(run: LoggedRun) -> tuple[dict[str, Any] | None, np.ndarray | None, str | None]:
@@ -267,7 +259,7 @@ def format_report(info: dict[str, Any]) -> str:
 
 def run_report(log: Path, plot: Path | None, mcap: Path | None = None, overwrite: bool = False) -> dict[str, Any]:
     if mcap is not None:
-        from khepera_rhc.recording import check_mcap_path
+        from khepera_rhc.observers.recording import check_mcap_path
 
         check_mcap_path(Path(mcap), overwrite)  # refused before anything is printed or written
     if plot is not None:
@@ -280,7 +272,7 @@ def run_report(log: Path, plot: Path | None, mcap: Path | None = None, overwrite
     if plot is not None:
         from khepera_rhc.plots import draw_run
 
-        draw_run(run.columns, Path(plot), run.summary, true_path=_truth(run)[1])
+        draw_run({**run.columns, "referenced": _tracked(run.rows)}, Path(plot), run.summary, true_path=_truth(run)[1])
         info["plot"] = str(plot)
         print(f"figure: {plot}")
     if mcap is not None:
@@ -293,8 +285,8 @@ def run_report(log: Path, plot: Path | None, mcap: Path | None = None, overwrite
 def convert_log(log: Path, out: Path, overwrite: bool = False, name: str | None = None) -> int:
     """`report LOG.csv --mcap OUT.mcap`: a finished run to the live channels; returns the steps written."""
     from khepera_rhc.observers import DEFAULT_NAME, RunInfo
+    from khepera_rhc.observers.recording import Sink, check_mcap_path, log_times_ns, record_rows, rows_from_log
     from khepera_rhc.params import DEFAULT_ROBOT
-    from khepera_rhc.recording import Sink, check_mcap_path, log_times_ns, record_rows, rows_from_log
 
     check_mcap_path(out, overwrite)
     run = load_run(Path(log), ("t", "error", "x", "y", "theta", "x_ref", "y_ref"))

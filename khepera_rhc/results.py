@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from enum import StrEnum
 from typing import Any
@@ -37,6 +38,42 @@ class RunExit(StrEnum):
     overrun = "overrun"  # the controller overran the step
     link_too_slow = "link-too-slow"  # two round trips and the computation do not fit in Ts (before moving)
     error = "error"  # any other failure
+
+
+# The process's exit code for each way a run ends (docs/interface.md): the one table the CLI and the
+# fleet use. 2 is bad input found before anything moved: a link too slow for Ts is refused at connect.
+EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
+EXIT_CODES: dict[RunExit, int] = {
+    RunExit.running: EXIT_FAILED,  # a run that never reached an end of its own
+    RunExit.completed: EXIT_OK,
+    RunExit.interrupted: EXIT_INTERRUPTED,
+    RunExit.link_lost: EXIT_FAILED,
+    RunExit.invalid_command: EXIT_FAILED,
+    RunExit.remote_stop: EXIT_OK,
+    RunExit.overrun: EXIT_FAILED,
+    RunExit.link_too_slow: EXIT_USAGE,
+    RunExit.error: EXIT_FAILED,
+}
+# Several outcomes (a fleet's robots) give the worst: bad input over a failure over an interrupt over success.
+_SEVERITY = {EXIT_OK: 0, EXIT_INTERRUPTED: 1, EXIT_FAILED: 2, EXIT_USAGE: 3}
+
+
+def exit_code(exit: RunExit | str) -> int:
+    """The process exit code of a run that ended with `exit` (an unknown word is a failure)."""
+    try:
+        return EXIT_CODES[RunExit(exit)]
+    except ValueError:
+        return EXIT_FAILED
+
+
+def worst_code(codes: Iterable[int]) -> int:
+    """The exit code of several runs from theirs: the worst (0 when there are none)."""
+    return max(codes, key=lambda code: _SEVERITY.get(code, _SEVERITY[EXIT_FAILED]), default=EXIT_OK)
+
+
+def worst_exit_code(exits: Iterable[RunExit | str]) -> int:
+    """The exit code of several runs from their exits: the worst of theirs (0 when there are none)."""
+    return worst_code(exit_code(e) for e in exits)
 
 
 class RunMode(StrEnum):

@@ -8,19 +8,27 @@ import functools
 import math
 import os
 import shlex
+import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from khepera_rhc.errors import Interrupted, RunFailed, UsageError
 from khepera_rhc.interrupts import interrupts, signal_name
-from khepera_rhc.observers import DEFAULT_NAME, Observers, RunInfo, RunObserver
+from khepera_rhc.observers import DEFAULT_NAME, Observers, RunInfo, RunObserver, StepEvent
 from khepera_rhc.params import FIRMWARE_MAX_SPEED, Config, load_config
-from khepera_rhc.results import RunExit, RunMode, RunSummary
+from khepera_rhc.reference import Reference, StreamedReference
+from khepera_rhc.results import EXIT_FAILED, RunExit, RunMode, RunSummary, exit_code
 from khepera_rhc.runlog import RunLog, check_log_target, default_log_path, summary_path_of
 from khepera_rhc.trajectories import DEFAULT_WORKSPACE, Trajectory, check_reachable, load_trajectory, parse_pose
+
+if TYPE_CHECKING:
+    from drivers.device import Clock
+    from khepera_rhc.controllers.base import Controller
+    from khepera_rhc.loop import ControlLoop, RobotDevice
+    from khepera_rhc.observers import zenoh_io
 
 
 @dataclass
@@ -184,14 +192,14 @@ def _check_zenoh(options: RunOptions) -> None:
     if (options.zenoh_connect or options.zenoh_listen) and not (options.zenoh or options.trajectory == STREAMED):
         raise UsageError("--zenoh-connect and --zenoh-listen need --zenoh (or the trajectory zenoh)")
     if options.zenoh or options.trajectory == STREAMED:
-        from khepera_rhc.zenoh_io import check_endpoint, check_name
+        from khepera_rhc.observers.zenoh_io import check_endpoint, check_name
 
         check_name(options.name)
         for endpoint in (*options.zenoh_connect, *options.zenoh_listen):
             check_endpoint(endpoint)
 
 
-def make_source(prepared: Prepared) -> Any:
+def make_source(prepared: Prepared) -> Reference:
     """The reference as the loop asks for it: from the trajectory, or streamed (then also the one
     `zenoh_io.RobotEndpoints` feeds)."""
     from khepera_rhc.reference import ReferenceSource, StreamedReference
@@ -202,7 +210,7 @@ def make_source(prepared: Prepared) -> Any:
     return ReferenceSource(prepared.trajectory, robot.sample_time, prepared.options.experiment)
 
 
-def start_source(prepared: Prepared) -> Any:
+def start_source(prepared: Prepared) -> Reference:
     """What the controller's offline stage sees as r(0): a streamed run has no point yet, so the start
     pose standing still."""
     from khepera_rhc.reference import HeldReference, ReferenceSource
@@ -213,10 +221,10 @@ def start_source(prepared: Prepared) -> Any:
     return ReferenceSource(prepared.trajectory, robot.sample_time, prepared.options.experiment)
 
 
-def run_context(prepared: Prepared, controller: Any, log: RunLog) -> dict[str, Any]:
-    """The summary's description of the run, before its results."""
+def run_context(prepared: Prepared, controller: Controller, log_path: Path) -> dict[str, Any]:
+    """The summary's description of the run, before its results (Any: RunSummary's fields, by name)."""
     options = prepared.options
-    context = {
+    context: dict[str, Any] = {
         "trajectory": prepared.trajectory.name,
         "controller": options.controller,
         "experiment": 2 if prepared.streamed else options.experiment,
@@ -225,7 +233,7 @@ def run_context(prepared: Prepared, controller: Any, log: RunLog) -> dict[str, A
         "start_pose": list(prepared.start_pose),
         "port": options.port if not options.mock else "mock",
         "mode": options.mode,
-        "log": str(log.path),
+        "log": str(log_path),
         "started_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "compensate": options.compensate,
     }
@@ -280,111 +288,291 @@ def _check_mock_args(options: RunOptions) -> None:
         raise UsageError(f"--mock-args: {exc}") from None
 
 
-def execute(
-    prepared: Prepared,
-    on_step: Callable | None = None,
-    observers: Sequence[RunObserver] = (),
-    device_factory: Callable[[Prepared], contextlib.AbstractContextManager] | None = None,
-) -> RunSummary:
-    """Run to the end; returns the summary (also written beside the log). Raises KeyboardInterrupt on
-    Ctrl-C/SIGTERM after stopping the robot and writing the summary; RunFailed when the run failed."""
-    from khepera_rhc.controllers import make_controller
-    from khepera_rhc.loop import LoopConfig, LoopStats, link_errors, run_loop, start_controller, summarize
+DeviceFactory = Callable[["Prepared"], contextlib.AbstractContextManager[tuple["RobotDevice", "Clock"]]]
 
-    options = prepared.options
-    robot = prepared.config.robot
-    controller = make_controller(options.controller, robot, prepared.config.controllers.get(options.controller, {}))
-    # The offline stage (the RHC's SDP (20)) before connecting: a problem there is bad input, and
-    # nothing has moved.
-    start_controller(controller, start_source(prepared), prepared.start_pose)
-    source = make_source(prepared)
-    zenoh_stack = contextlib.ExitStack()
-    endpoints = None
-    if prepared.uses_zenoh:  # a session that cannot open is bad input, before anything moves
-        from khepera_rhc import zenoh_io
 
-        session = zenoh_io.open_session(zenoh_io.ZenohSettings(options.zenoh_connect, options.zenoh_listen))
-        zenoh_stack.callback(session.close)
-        endpoints = zenoh_io.RobotEndpoints(session, options.name, source if prepared.streamed else None)
-        observers = [*observers, endpoints.publisher]
-    # From the log on, a stop signal is polled, not raised: the run's way out must complete.
-    interrupts.poll()
-    try:
-        log = RunLog(prepared.log_path, overwrite=options.overwrite)
-    except BaseException:
-        zenoh_stack.close()
-        raise
-    loop_config = LoopConfig(
-        steps=prepared.steps,
-        start_pose=prepared.start_pose,
-        dead_time=options.dead_time,
-        compensate=options.compensate,
-        stop_requested=interrupts.stop_requested,
-        remote_stop=endpoints.commands.stop_requested if endpoints else (lambda: False),
-    )
-    context = run_context(prepared, controller, log)
-    watchers = Observers([*observers, *([_CallbackObserver(on_step)] if on_step else [])])
-    watchers.on_start(run_info(prepared))
-    cpu_start = time.process_time()
-    stats = LoopStats(total_steps=prepared.steps, exit=RunExit.error)
-    devices: list[Any] = []  # the device, once opened: its link counters even when connecting failed
-    with zenoh_stack, interrupts.installed():
+class RunSession:
+    """One robot's run, from its prepared options to its summary and its exit.
+
+    It owns the controller (started at once: its offline stage is checked input, before anything
+    connects), the Zenoh endpoints, the log and the observers (`open`), the device and the loop
+    (`connect`, `begin`, `step`), and the way out (`close`: D,0,0 while the link answers, the device
+    and the mock closed, the summary with the link's counters, `cpu_s`, `signal`, `true_metrics` and
+    `observer_errors`, written beside the log and given to the observers). `track` and `simulate` run
+    one session (`run`); a fleet makes one per robot and only schedules their steps on one clock.
+
+    `begin` and `step` never raise for what ends a run; `close` may be called from any thread, and
+    more than once.
+    """
+
+    def __init__(
+        self,
+        prepared: Prepared,
+        observers: Sequence[RunObserver] = (),
+        device_factory: DeviceFactory | None = None,
+        *,
+        stop_requested: Callable[[], bool] = interrupts.stop_requested,
+        after_sense: Callable[[int], None] | None = None,
+        cpu_of_thread: bool = False,
+    ) -> None:
+        from khepera_rhc.controllers import make_controller
+        from khepera_rhc.loop import start_controller
+
+        self.prepared = prepared
+        options = prepared.options
+        robot = prepared.config.robot
+        self.controller = make_controller(
+            options.controller, robot, prepared.config.controllers.get(options.controller, {})
+        )
+        # The offline stage (the RHC's SDP (20)) before connecting: a problem there is bad input, and
+        # nothing has moved.
+        start_controller(self.controller, start_source(prepared), prepared.start_pose)
+        self.source = make_source(prepared)
+        self.observers: list[RunObserver] = list(observers)
+        self.device_factory = device_factory
+        self.stop_requested = stop_requested
+        self.after_sense = after_sense
+        # cpu_s: the process's CPU time for a run alone; in a fleet, the robot's own (the calls it made).
+        self.cpu_of_thread = cpu_of_thread
+        self._cpu = 0.0
+        self._cpu_start = time.process_time()
+        self.endpoints: zenoh_io.RobotEndpoints | None = None
+        self.log: RunLog | None = None
+        self.watchers = Observers()
+        self.context: dict[str, Any] = {}  # Any: the summary's descriptive fields, by name
+        self.device: RobotDevice | None = None
+        self.loop: ControlLoop | None = None
+        self.summary: RunSummary | None = None
+        self.summary_error: str | None = None
+        self._exit: RunExit = RunExit.error  # until the loop exists: what ended the run while connecting
+        self._error: str | None = None
+        self._devices = contextlib.ExitStack()  # the device and the mock behind it
+        self._zenoh = contextlib.ExitStack()  # a session of its own, when no fleet shares one
+        self._close_lock = threading.Lock()
+
+    @property
+    def name(self) -> str:
+        return self.prepared.options.name
+
+    @property
+    def exit(self) -> RunExit:
+        if self.summary is not None:
+            return self.summary.exit
+        return self.loop.stats.exit if self.loop is not None else self._exit
+
+    @property
+    def error(self) -> str | None:
+        return self.loop.stats.error if self.loop is not None else self._error
+
+    def open(self, zenoh_session: Any = None) -> None:  # Any: a zenoh.Session (the optional extra)
+        """The Zenoh endpoints (on `zenoh_session`, else on a session of its own) and the log; the
+        observers are told the run's start. A session or a log that cannot open is bad input
+        (UsageError), and nothing has moved."""
+        options = self.prepared.options
+        if self.prepared.uses_zenoh:
+            from khepera_rhc.observers import zenoh_io
+
+            if zenoh_session is None:
+                settings = zenoh_io.ZenohSettings(options.zenoh_connect, options.zenoh_listen)
+                zenoh_session = zenoh_io.open_session(settings)
+                self._zenoh.callback(zenoh_session.close)
+            reference = self.source if isinstance(self.source, StreamedReference) else None
+            self.endpoints = zenoh_io.RobotEndpoints(zenoh_session, options.name, reference)
+            self.observers.append(self.endpoints.publisher)
+        # From the log on, a stop signal is polled, not raised: the run's way out must complete.
         interrupts.poll()
         try:
-            if interrupts.stop_requested():  # during the set-up: do not even connect
-                raise KeyboardInterrupt
-            factory = device_factory or functools.partial(_default_device, opened=devices.append)
-            with factory(prepared) as (device, clock):
-                devices.append(device)
-                try:
-                    stats = run_loop(device, controller, source, robot, loop_config, log, clock, watchers)
-                finally:
-                    interrupts.disarm()  # the robot has been stopped; nothing may cut the rest short
-        except KeyboardInterrupt:  # while connecting or starting the mock: nothing moved yet
-            stats.exit = RunExit.interrupted
-        except link_errors() as exc:  # the link failed while connecting: nothing moved yet
-            stats.exit, stats.error = RunExit.link_lost, str(exc)
+            self.log = RunLog(self.prepared.log_path, overwrite=options.overwrite)
+        except BaseException:
+            self._zenoh.close()
+            raise
+        self.context = run_context(self.prepared, self.controller, self.log.path)
+        self.watchers = Observers(self.observers)
+        self.watchers.on_start(run_info(self.prepared))
+        self._cpu_start = time.process_time()
+
+    def connect(self) -> bool:
+        """Open the device (start the mock; the set-up's D,0,0 and encoder reset). False, with the exit
+        recorded, when a stop was asked for or the link failed: nothing moved yet."""
+        from khepera_rhc.loop import ControlLoop, LoopConfig, link_errors
+
+        assert self.log is not None, "open() first"
+        with self._counting_cpu():
+            if self.stop_requested():  # during the set-up: do not even connect
+                self._exit = RunExit.interrupted
+                return False
+            factory = self.device_factory or functools.partial(_default_device, opened=self._opened)
+            try:
+                device, clock = self._devices.enter_context(factory(self.prepared))
+            except KeyboardInterrupt:
+                self._exit = RunExit.interrupted
+                return False
+            except link_errors() as exc:
+                self._exit, self._error = RunExit.link_lost, str(exc)
+                return False
+            self.device = device
+            options = self.prepared.options
+            config = LoopConfig(
+                steps=self.prepared.steps,
+                start_pose=self.prepared.start_pose,
+                dead_time=options.dead_time,
+                compensate=options.compensate,
+                stop_requested=self.stop_requested,
+                remote_stop=self.endpoints.commands.stop_requested if self.endpoints else (lambda: False),
+                after_sense=self.after_sense,
+            )
+            robot = self.prepared.config.robot
+            self.loop = ControlLoop(
+                device, self.controller, self.source, robot, config, self.log, clock, self.watchers.on_step
+            )
+            return True
+
+    def _opened(self, device: RobotDevice) -> None:
+        self.device = device  # its link counters, even when the set-up after opening fails
+
+    def begin(self) -> bool:
+        """The loop's start: the link's round trips, the first read, r(0). False when the run ended."""
+        if self.loop is None:
+            return False
+        with self._counting_cpu():
+            return self.loop.begin()
+
+    def step(self, k: int, deadline: float) -> bool:
+        """Step k, due at `deadline` on the device's clock. False once the run has ended."""
+        if self.loop is None:
+            return False
+        with self._counting_cpu():
+            return self.loop.step(k, deadline)
+
+    def run(self) -> RunSummary:
+        """A run alone: connect, steps at start + k Ts, the way out; the summary."""
+        try:
+            if self.connect() and self.begin():
+                assert self.loop is not None
+                start, ts = self.loop.clock.monotonic(), self.prepared.config.robot.sample_time
+                k = 0
+                while self.step(k, start + k * ts):
+                    k += 1
         finally:
-            interrupts.disarm()  # also when connecting failed
-            close_error = log.close()
+            if self.loop is not None:
+                with self._counting_cpu():
+                    self.loop.finish()
+            interrupts.disarm()  # the robot has been stopped; nothing may cut the rest short
+            summary = self.close()
+        return summary
+
+    def close(self) -> RunSummary:
+        """Stop the robot (once), close the device and the log, write the summary, tell the observers."""
+        with self._close_lock:
+            if self.summary is not None:
+                return self.summary
+            return self._close()
+
+    def _close(self) -> RunSummary:
+        from khepera_rhc.loop import LoopStats, summarize
+
+        if self.loop is not None:
+            with self._counting_cpu():
+                stats = self.loop.finish()
+        else:
+            stats = LoopStats(total_steps=self.prepared.steps, exit=self._exit, error=self._error)
+        options = self.prepared.options
+        try:
+            self._devices.close()  # the port, and the mock (its log complete for the true pose)
+        finally:
+            close_error = self.log.close() if self.log is not None else None
             if close_error and stats.exit in ENDED_WELL:
                 stats.exit, stats.error = RunExit.error, close_error
+            context = self.context or run_context(self.prepared, self.controller, self.prepared.log_path)
             summary = summarize(stats, **context)
             if interrupts.requested is not None:
                 summary.signal = signal_name(interrupts.requested)
-            link_stats = getattr(devices[-1], "stats", None) if devices else None
-            if dataclasses.is_dataclass(link_stats) and not isinstance(link_stats, type):
-                summary.link = dataclasses.asdict(link_stats)
-            summary.cpu_s = time.process_time() - cpu_start
-            summary.observer_errors = list(watchers.errors) or None
+            if self.device is not None and options.mode == RunMode.track:  # the serial link's counters
+                summary.link = dataclasses.asdict(self.device.stats)
+            cpu = time.process_time() - self._cpu_start if not self.cpu_of_thread else self._cpu
+            summary.cpu_s = cpu
+            summary.observer_errors = list(self.watchers.errors) or None
             if options.mock:
-                summary.true_metrics, summary.true_metrics_error = _true_metrics(prepared)
-            summary.zenoh = endpoints.summary_fields() if endpoints is not None else None
-            summary_error = log.write_summary(summary)
-            watchers.on_end(summary)
-    if summary_error:
-        stats.error = f"{stats.error}; {summary_error}" if stats.error else summary_error
-    if stats.exit == RunExit.interrupted:
-        raise Interrupted(stats.stopped or not stats.commanded, commanded=stats.commanded, signal_name=summary.signal)
-    if stats.exit == RunExit.link_too_slow:  # nothing moved: the link and Ts do not fit together
-        raise UsageError(f"{stats.error} (log: {log.path})")
-    if stats.exit not in ENDED_WELL or summary_error:
-        exit_ = RunExit.error if stats.exit in ENDED_WELL else stats.exit
-        raise RunFailed(f"run ended: {exit_}: {stats.error}{_unstopped(stats)} (log: {log.path})")
+                summary.true_metrics, summary.true_metrics_error = _true_metrics(self.prepared)
+            summary.zenoh = self.endpoints.summary_fields() if self.endpoints is not None else None
+            if self.log is not None:
+                self.summary_error = self.log.write_summary(summary)
+            self.summary = summary
+            self.watchers.on_end(summary)
+            self._zenoh.close()
+        return summary
+
+    @contextlib.contextmanager
+    def _counting_cpu(self) -> Iterator[None]:
+        tick = time.thread_time()
+        try:
+            yield
+        finally:
+            self._cpu += time.thread_time() - tick
+
+    @property
+    def stopped(self) -> bool:
+        """The robot acknowledged the final D,0,0, or was never commanded."""
+        stats = self.loop.stats if self.loop is not None else None
+        return stats is None or stats.stopped or not stats.commanded
+
+    def failure(self) -> Exception | Interrupted | None:
+        """How this run's end reaches the user (the CLI's one line and exit code): None when it did what
+        it was asked; Interrupted (130), UsageError (2: the link too slow for Ts, nothing moved) or
+        RunFailed (1) otherwise."""
+        exit_, error = self.exit, self.error
+        if self.summary_error:
+            error = f"{error}; {self.summary_error}" if error else self.summary_error
+        log = self.log.path if self.log is not None else self.prepared.log_path
+        stats = self.loop.stats if self.loop is not None else None
+        commanded = stats is not None and stats.commanded
+        if exit_ == RunExit.interrupted:
+            signal = self.summary.signal if self.summary is not None else None
+            return Interrupted(self.stopped, commanded=commanded, signal_name=signal)
+        if exit_ == RunExit.link_too_slow:  # nothing moved: the link and Ts do not fit together
+            return UsageError(f"{error} (log: {log})")
+        if exit_ not in ENDED_WELL or self.summary_error:
+            shown = RunExit.error if exit_ in ENDED_WELL else exit_
+            return RunFailed(f"run ended: {shown}: {error}{_unstopped(self.stopped)} (log: {log})")
+        return None
+
+    @property
+    def exit_code(self) -> int:
+        """The process exit code this run alone would give (results.EXIT_CODES)."""
+        return EXIT_FAILED if self.summary_error and self.exit in ENDED_WELL else exit_code(self.exit)
+
+
+def execute(
+    prepared: Prepared,
+    on_step: Callable[[StepEvent], None] | None = None,
+    observers: Sequence[RunObserver] = (),
+    device_factory: DeviceFactory | None = None,
+) -> RunSummary:
+    """Run to the end; returns the summary (also written beside the log). Raises KeyboardInterrupt on
+    Ctrl-C/SIGTERM after stopping the robot and writing the summary; RunFailed when the run failed."""
+    session = RunSession(prepared, [*observers, *([_CallbackObserver(on_step)] if on_step else [])], device_factory)
+    session.open()
+    with interrupts.installed():
+        interrupts.poll()
+        try:
+            summary = session.run()
+        finally:
+            interrupts.disarm()  # also when connecting failed
+            session.close()
+    failure = session.failure()
+    if failure is not None:
+        raise failure
     return summary
 
 
-class _CallbackObserver:
-    """A plain on_step callable (the console telemetry) as an observer."""
+class _CallbackObserver(RunObserver):
+    """A plain on_step callable as an observer."""
 
-    def __init__(self, on_step: Callable[[Any, Any], None]):
-        self.on_step = on_step
+    def __init__(self, on_step: Callable[[StepEvent], None]):
+        self._on_step = on_step
 
-    def on_start(self, info: RunInfo) -> None:
-        pass
-
-    def on_end(self, summary: RunSummary) -> None:
-        pass
+    def on_step(self, event: StepEvent) -> None:
+        self._on_step(event)
 
 
 def _true_metrics(prepared: Prepared) -> tuple[dict[str, Any] | None, str | None]:
@@ -397,22 +585,20 @@ def _true_metrics(prepared: Prepared) -> tuple[dict[str, Any] | None, str | None
         return None, str(exc)
 
 
-def _unstopped(stats: Any) -> str:
+def _unstopped(stopped: bool) -> str:
     # No watchdog on the robot: say so when the last D,0,0 was not acknowledged.
-    if stats.stopped or not stats.commanded:
-        return ""
-    return "; D,0,0 was not acknowledged: the robot may still be moving"
+    return "" if stopped else "; D,0,0 was not acknowledged: the robot may still be moving"
 
 
-def _controller_params(controller: Any) -> dict[str, Any] | None:
+def _controller_params(controller: Controller) -> dict[str, Any] | None:
     params = getattr(controller, "params", None)
     return dataclasses.asdict(params) if dataclasses.is_dataclass(params) and not isinstance(params, type) else None
 
 
 @contextlib.contextmanager
 def _default_device(
-    prepared: Prepared, opened: Callable[[Any], None] = lambda device: None
-) -> Iterator[tuple[Any, Any]]:
+    prepared: Prepared, opened: Callable[[RobotDevice], None] = lambda device: None
+) -> Iterator[tuple[RobotDevice, Clock]]:
     options = prepared.options
     robot = prepared.config.robot
     if options.mode == RunMode.simulate:

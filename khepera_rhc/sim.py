@@ -7,7 +7,7 @@ int32 encoder counts, and optionally the real robot's two imperfections, on the 
   trip. A reply due after the request's deadline is lost (ReplyTimeout at the deadline), as on the wire;
 - a first-order motor lag: each wheel's speed v approaches the command u as dv/dt = (u - v) / tau.
 
-It offers the device methods the loop uses, and runs as fast as the computer allows.
+It implements `loop.RobotDevice` in full, and runs as fast as the computer allows.
 """
 
 from __future__ import annotations
@@ -15,12 +15,13 @@ from __future__ import annotations
 import math
 import random
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import TypeVar
 
 import numpy as np
 
+from drivers.device import LinkStats
 from drivers.protocol import FIRMWARE_MAX_SPEED, Version, clamp_speed, wrap_int32
 from khepera_rhc.compensation import lag_response
 from khepera_rhc.odometry import arc_step
@@ -83,7 +84,7 @@ class IdealRobot:
     def __init__(
         self,
         robot: RobotParams,
-        start_pose,
+        start_pose: Sequence[float],
         clock: SimClock,
         max_speed: int | None = None,
         link: SimLink | None = None,
@@ -93,6 +94,7 @@ class IdealRobot:
             raise ValueError(f"motor lag must be >= 0 s, got {motor_lag}")
         self.robot = robot
         self.clock = clock
+        self.stats = LinkStats()  # requests and late replies, as the serial driver counts them
         self.max_speed = min(max_speed or robot.max_speed, FIRMWARE_MAX_SPEED)
         self.link = link or SimLink()
         self.motor_lag = motor_lag
@@ -133,6 +135,7 @@ class IdealRobot:
 
     def _exchange(self, letter: str, act: Callable[[], T], deadline: float | None) -> T:
         """One request and its reply over the link: `act` runs on the robot when the request arrives."""
+        self.stats.requests += 1
         arrival = self.clock.monotonic() + self._one_way()
         self._advance(arrival)
         result = act()
@@ -142,7 +145,10 @@ class IdealRobot:
         if late:
             from drivers.errors import ReplyTimeout
 
-            raise ReplyTimeout(letter, "no reply before the deadline (simulated link delay)")
+            error = ReplyTimeout(letter, "no reply before the deadline (simulated link delay)")
+            self.stats.errors += 1
+            self.stats.last_error = str(error)
+            raise error
         return result
 
     def _wait_until(self, t: float) -> None:
@@ -181,5 +187,5 @@ class IdealRobot:
     def stop(self, deadline: float | None = None) -> None:
         self.set_speeds(0, 0, deadline)
 
-    def close(self) -> None:
-        pass
+    def close(self) -> bool:
+        return False  # nothing to close, and no stop sent: the loop's final D,0,0 stopped it

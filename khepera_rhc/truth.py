@@ -15,8 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from khepera_rhc.metrics import tracking_indices
-from khepera_rhc.results import StepStatus
+from khepera_rhc.metrics import referenced_steps, run_indices
 
 
 def mock_log_beside(log_path: Path) -> Path:
@@ -83,20 +82,21 @@ def true_metrics(log_path: Path, mock_log: Path) -> dict[str, Any]:
     matched = match_readings(rows, read_mock_log(mock_log))
     if not matched:
         raise ValueError(f"no encoder reading of {log_path} is found in the mock's log {mock_log}")
-    t, errors = [], []
-    origin = None
-    for row, pose in matched:
-        if row.get("status") == StepStatus.no_reference:
-            continue  # held for want of a streamed point: nothing tracked (as the loop's own indices)
-        if origin is None:
-            origin = _cell(row, "t")  # k Ts of the first step with a reference, as the loop times from
-        when = _cell(row, "t_sample")
-        t.append((when if math.isfinite(when) else _cell(row, "t")) - origin)
-        errors.append(math.hypot(pose[0] - _cell(row, "x_ref"), pose[1] - _cell(row, "y_ref")))
+    # The true error of each step the mock is seen answering, NaN for the others: the indices then
+    # follow the run's one rule (metrics.run_indices), timed from the run's first referenced step.
+    true_error = {
+        id(row): math.hypot(pose[0] - _cell(row, "x_ref"), pose[1] - _cell(row, "y_ref")) for row, pose in matched
+    }
+    indices = run_indices(
+        [_cell(row, "t") for row in rows],
+        [true_error.get(id(row), math.nan) for row in rows],
+        [_cell(row, "t_sample") for row in rows],
+        referenced_steps(row.get("status") for row in rows),
+    )
     last_row, last_pose = matched[-1]
     drift = math.hypot(_cell(last_row, "x") - last_pose[0], _cell(last_row, "y") - last_pose[1])
     return {
-        **tracking_indices(t, errors),
+        **indices,
         "final_odometry_error_m": drift,
         "matched_steps": len(matched),
     }

@@ -16,8 +16,8 @@ from pathlib import Path
 import pytest
 from cli_runs import KHEPERA
 
+from khepera_rhc.observers.telemetry import LiveTelemetry, _square_limits, draw_map, sparkline
 from khepera_rhc.params import DEFAULT_ROBOT
-from khepera_rhc.telemetry import LiveTelemetry, _square_limits, draw_map, sparkline
 from khepera_rhc.trajectories import load_trajectory
 
 BRAILLE = range(0x2801, 0x2900)  # braille patterns with at least one dot

@@ -15,7 +15,8 @@ from pathlib import Path
 import pytest
 
 from khepera_rhc.errors import UsageError
-from khepera_rhc.fleet import FleetOptions, exit_code, run_fleet
+from khepera_rhc.fleet import FleetOptions, run_fleet
+from khepera_rhc.results import worst_exit_code as exit_code
 from tests.cli_runs import KHEPERA, TS, assert_left_stopped, mock_robot, wait_for_rows
 
 pytestmark = pytest.mark.realtime
@@ -107,7 +108,10 @@ def test_an_interrupted_fleet_stops_every_robot(tmp_path):
         (['name = "a"\nmock = true\nport = "/dev/null"\ntrajectory = "eight"'], "either port"),
         (['name = "a"\nmock = true\ntrajectory = "eight"', 'name = "a"\nmock = true\ntrajectory = "circle"'], "taken"),
         (['name = "a"\nmock = true\ntrajectory = "eight"\nspeed = 3'], "unknown key(s) speed"),
-        (['name = "a"\nmock = true\ntrajectory = "zenoh"'], "needs --start"),
+        (
+            ['name = "a"\nmock = true\ntrajectory = "zenoh"'],
+            "robot a: the trajectory zenoh (streamed on khepera/NAME/reference) needs start",
+        ),
         (['name = "a"\nmock = true\ntrajectory = "nowhere.csv"'], "does not exist"),
         (['name = "a"\nmock = true\ntrajectory = "eight"\nstart = [1, 2]'], "start must be"),
         (['name = "a/b"\nmock = true\ntrajectory = "eight"'], "a robot name"),

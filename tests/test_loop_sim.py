@@ -240,7 +240,7 @@ def test_commands_that_keep_failing_end_the_run_as_link_lost(tmp_path):
 
 
 def test_a_failing_telemetry_does_not_stop_the_control(tmp_path):
-    def broken_display(row, stats):
+    def broken_display(event):
         raise BrokenPipeError(32, "Broken pipe")
 
     summary = execute(prepare(RunOptions("circle", log=tmp_path / "t.csv", duration=2.0)), on_step=broken_display)

@@ -11,18 +11,18 @@ class Recorder:
     def on_start(self, info):
         self.info = info
 
-    def on_step(self, row, stats):
-        self.rows.append(row)
+    def on_step(self, event):
+        self.rows.append(event.row)
 
     def on_end(self, summary):
         self.summary = summary
 
 
 class Broken(Recorder):
-    def on_step(self, row, stats):
-        if row.k == 3:
+    def on_step(self, event):
+        if event.row.k == 3:
             raise BrokenPipeError("gone")
-        super().on_step(row, stats)
+        super().on_step(event)
 
 
 def test_every_row_reaches_each_observer_and_a_broken_one_is_dropped(tmp_path):

@@ -27,14 +27,15 @@ mcap_reader = pytest.importorskip("mcap.reader")
 mcap_protobuf = pytest.importorskip("mcap_protobuf.decoder")
 
 from khepera_rhc.errors import UsageError  # noqa: E402
-from khepera_rhc.params import DEFAULT_ROBOT  # noqa: E402
-from khepera_rhc.recording import (  # noqa: E402 - after the skips: the extra may be missing
+from khepera_rhc.observers import RunInfo, StepEvent  # noqa: E402
+from khepera_rhc.observers.recording import (  # noqa: E402 - after the skips: the extra may be missing
     ReferenceHeading,
     check_mcap_path,
     ellipse_axes,
     parse_address,
     state_message,
 )
+from khepera_rhc.params import DEFAULT_ROBOT  # noqa: E402
 from khepera_rhc.runlog import COLUMNS, StepRow  # noqa: E402
 
 NAME = "khepera"
@@ -455,8 +456,7 @@ def test_a_fleet_records_every_robot_in_one_file_on_one_clock(tmp_path: Path) ->
 def test_a_client_that_subscribes_mid_run_is_sent_the_reference_path() -> None:
     """The known path goes out once with the first step; a live viewer that subscribes later gets it
     again with the next step (entity ids travel as plain bytes in the protobuf payload)."""
-    from khepera_rhc.observers import RunInfo
-    from khepera_rhc.recording import RecordingOptions
+    from khepera_rhc.observers.recording import RecordingOptions
 
     sink, (channels,) = RecordingOptions(None, "127.0.0.1:0").open([NAME])
     path = np.column_stack([np.linspace(0, 1, 50), np.zeros(50)])
@@ -475,7 +475,7 @@ def test_a_client_that_subscribes_mid_run_is_sent_the_reference_path() -> None:
             await ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": 7, "channelId": scene_id}]}))
             await asyncio.sleep(0.3)  # the server has taken the subscription
             for k in (5, 6):
-                channels.on_step(dataclasses.replace(row, k=k), None)
+                channels.on_step(StepEvent(dataclasses.replace(row, k=k)))
             while len(scenes) < 2:
                 frame = await asyncio.wait_for(ws.recv(), 5)
                 if isinstance(frame, bytes) and frame[0] == 1:
@@ -486,7 +486,7 @@ def test_a_client_that_subscribes_mid_run_is_sent_the_reference_path() -> None:
         robot = DEFAULT_ROBOT
         channels.on_start(RunInfo(NAME, "line", "rhc", robot.sample_time, robot.max_speed, 10, path))
         for k in range(5):  # steps before anyone watches; the first carries the path
-            channels.on_step(dataclasses.replace(row, k=k), None)
+            channels.on_step(StepEvent(dataclasses.replace(row, k=k)))
         first, second = asyncio.run(client())
     assert b"reference-path" in first and b"travelled-0" in first
     assert b"reference-path" not in second  # once per subscription, not every step

@@ -14,12 +14,12 @@ from hypothesis import strategies as st
 
 from khepera_rhc.controllers import make_controller
 from khepera_rhc.loop import ControlLoop, LoopConfig, start_controller
+from khepera_rhc.observers.zenoh_io import jsonable, to_json
 from khepera_rhc.params import PRESETS
 from khepera_rhc.reference import HeldReference, ReferenceSource, StreamedReference
 from khepera_rhc.runlog import RunLog, read_log
 from khepera_rhc.sim import IdealRobot, SimClock
 from khepera_rhc.trajectories import EIGHT
-from khepera_rhc.zenoh_io import jsonable, to_json
 
 TS = PRESETS["khepera4"].sample_time
 START = (0.6, 0.0, math.pi)

@@ -24,11 +24,11 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from khepera_rhc.errors import UsageError
-from khepera_rhc.observers import RunInfo
+from khepera_rhc.observers import RunInfo, RunObserver, StepEvent
 from khepera_rhc.runlog import StepRow
 
 if TYPE_CHECKING:
-    from khepera_rhc.loop import LoopStats
+    from khepera_rhc.results import RunSummary
 
 FRAME = "world"
 FOOTPRINT_DIAMETER = 0.140  # m, the Khepera IV's body
@@ -247,7 +247,7 @@ def ellipse_axes(q: np.ndarray) -> tuple[float, float, float] | None:
     return 2 * math.sqrt(major), 2 * math.sqrt(minor), 0.5 * math.atan2(2 * b, a - c)
 
 
-class RobotChannels:
+class RobotChannels(RunObserver):
     """The RunObserver that writes one robot's channels into a Sink."""
 
     def __init__(self, sink: Sink, name: str):
@@ -264,15 +264,11 @@ class RobotChannels:
         self._chunk = 0
         self._reference_sent = False  # a known path goes out with the first step, at that step's time
 
-    def on_step(self, row: StepRow, stats: LoopStats) -> None:
-        command = getattr(stats, "last_command", None)
-        if command is None or command.ellipsoid_q is None:
-            self.publish(row, time.time_ns())
-        else:
-            self.publish(row, time.time_ns(), command.ellipsoid_q, command.ellipsoid_centre)
+    def on_step(self, event: StepEvent) -> None:
+        self.publish(event.row, time.time_ns(), event.ellipsoid_q, event.ellipsoid_centre)
 
-    def on_end(self, summary: Any) -> None:
-        self.publish_summary(summary.as_dict() if hasattr(summary, "as_dict") else summary, time.time_ns())
+    def on_end(self, summary: RunSummary) -> None:
+        self.publish_summary(summary.as_dict(), time.time_ns())
 
     # -- the channels --------------------------------------------------------------------------------
     def _open(self, name: str) -> None:

@@ -23,13 +23,11 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 from khepera_rhc.errors import UsageError
-from khepera_rhc.observers import RunInfo
+from khepera_rhc.observers import RunObserver, StepEvent
 
 if TYPE_CHECKING:
-    from khepera_rhc.loop import LoopStats
     from khepera_rhc.reference import StreamedReference
     from khepera_rhc.results import RunSummary
-    from khepera_rhc.runlog import StepRow
 
 log = logging.getLogger(__name__)
 
@@ -106,18 +104,15 @@ def to_json(value: Any) -> str:
     return json.dumps(jsonable(value), allow_nan=False)
 
 
-class StatePublisher:
+class StatePublisher(RunObserver):
     """An observer: each logged row on khepera/NAME/state, the summary on khepera/NAME/summary."""
 
     def __init__(self, session: Any, name: str):
         self._state = session.declare_publisher(key(name, "state"))
         self._summary = session.declare_publisher(key(name, "summary"))
 
-    def on_start(self, info: RunInfo) -> None:
-        pass
-
-    def on_step(self, row: StepRow, stats: LoopStats) -> None:
-        self._state.put(to_json(dataclasses.asdict(row)))
+    def on_step(self, event: StepEvent) -> None:
+        self._state.put(to_json(dataclasses.asdict(event.row)))
 
     def on_end(self, summary: RunSummary) -> None:
         self._summary.put(to_json(summary))

@@ -23,8 +23,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, Ti
 from rich.table import Table
 from rich.text import Text
 
-from khepera_rhc.loop import LoopStats
-from khepera_rhc.observers import RunInfo
+from khepera_rhc.observers import RunInfo, RunObserver, StepCounts, StepEvent
 from khepera_rhc.runlog import StepRow
 
 MAP_MIN_SIZE = (80, 24)  # columns, rows: below either, the panel shows the numbers alone
@@ -129,7 +128,7 @@ def draw_map(
     return plt.build()
 
 
-class LiveTelemetry:
+class LiveTelemetry(RunObserver):
     """Shares the latest row with a rich Live display; the loop never waits for the terminal."""
 
     def __init__(
@@ -146,7 +145,7 @@ class LiveTelemetry:
         self.sample_time = sample_time
         self._lock = threading.Lock()
         self._row: StepRow | None = None
-        self._stats: LoopStats | None = None
+        self._counts: StepCounts | None = None
         self._console = console
         self._reference: list[tuple[float, float]] = []  # the whole path when known ahead, else r(k) seen
         self._reference_known = False
@@ -199,12 +198,10 @@ class LiveTelemetry:
                 self._reference = [(float(x), float(y)) for x, y in info.reference_path]
                 self._reference_known = True
 
-    def on_end(self, summary: Any) -> None:
-        pass
-
-    def __call__(self, row: StepRow, stats: LoopStats) -> None:
+    def on_step(self, event: StepEvent) -> None:
+        row = event.row
         with self._lock:
-            self._row, self._stats = row, stats
+            self._row, self._counts = row, event.counts
             if math.isfinite(row.x) and math.isfinite(row.y):
                 self._travelled.append((row.x, row.y))
             if not self._reference_known and math.isfinite(row.x_ref) and math.isfinite(row.y_ref):
@@ -212,8 +209,6 @@ class LiveTelemetry:
             self._errors.append(row.error)
         self.progress.update(self.task, completed=row.t)
         self._stepped.set()  # the loop now sleeps until its next deadline: time to build the map
-
-    on_step = __call__
 
     def _map_size(self) -> tuple[int, int] | None:
         """Columns and rows for the map, or None when the terminal is too small for it."""
@@ -260,7 +255,7 @@ class LiveTelemetry:
 
     def _render(self) -> Group:
         with self._lock:
-            row, stats = self._row, self._stats
+            row, stats = self._row, self._counts
             errors = self._errors[-SPARK_WIDTH:]
         table = Table.grid(padding=(0, 2))
         table.add_column(style="bold cyan", justify="right")
@@ -289,7 +284,7 @@ class LiveTelemetry:
         return Group(table, *self._map_panel(), self.progress)
 
 
-class PlainTelemetry:
+class PlainTelemetry(RunObserver):
     """One line about once a second: readable in a log file or a CI transcript."""
 
     def __init__(
@@ -320,13 +315,8 @@ class PlainTelemetry:
     def __exit__(self, *exc: object) -> None:
         pass
 
-    def on_start(self, info: RunInfo) -> None:
-        pass
-
-    def on_end(self, summary: Any) -> None:
-        pass
-
-    def __call__(self, row: StepRow, stats: LoopStats) -> None:
+    def on_step(self, event: StepEvent) -> None:
+        row, stats = event.row, event.counts
         if self.header is not None:
             print(self.header, file=self.stream, flush=True)
             self.header = None
@@ -341,8 +331,6 @@ class PlainTelemetry:
             file=self.stream,
             flush=True,
         )
-
-    on_step = __call__
 
 
 def make_telemetry(
