@@ -254,7 +254,9 @@ ReferenceTimeoutOpt = Annotated[
 ]
 
 
-def _zenoh_options(zenoh: bool, connect: list[str] | None, listen: list[str] | None, name: str, timeout: float):
+def _zenoh_options(
+    zenoh: bool, connect: list[str] | None, listen: list[str] | None, name: str, timeout: float
+) -> dict[str, Any]:  # Any: RunOptions' fields, by name
     return {
         "zenoh": zenoh,
         "zenoh_connect": tuple(connect or ()),

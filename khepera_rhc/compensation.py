@@ -18,7 +18,7 @@ from __future__ import annotations
 import math
 import statistics
 from collections import deque
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 
 import numpy as np
 
@@ -102,7 +102,9 @@ class WheelModel:
         self._pending.append((effect_time, np.array(list(command), dtype=float)))
         self._pending.sort(key=lambda item: item[0])
 
-    def _pieces(self, start: float, end: float, pending: list[tuple[float, np.ndarray]], command: np.ndarray):
+    def _pieces(
+        self, start: float, end: float, pending: list[tuple[float, np.ndarray]], command: np.ndarray
+    ) -> Iterator[tuple[float, np.ndarray]]:
         """(duration, command) pieces of [start, end] with the command switching at its effect times."""
         t = start
         for effect, next_command in pending:
@@ -115,7 +117,9 @@ class WheelModel:
         if end > t:
             yield end - t, command
 
-    def _run(self, speeds: np.ndarray, command: np.ndarray, start: float, end: float, pose: np.ndarray | None):
+    def _run(
+        self, speeds: np.ndarray, command: np.ndarray, start: float, end: float, pose: np.ndarray | None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """Integrate the speeds (and a pose, if given) from start to end; returns (speeds, command, pose)."""
         speeds = speeds.copy()
         pending = [item for item in self._pending if item[0] > start]
@@ -153,4 +157,5 @@ class WheelModel:
         assert self.time is not None
         start = max(sampled, self.time)
         speeds, _, predicted = self._run(self.speeds, self.command, start, max(start, actuated), pose.copy())
+        assert predicted is not None  # a pose in, a pose out
         return predicted, speeds

@@ -43,7 +43,8 @@ class ReferenceWindow:
 
     @property
     def current(self) -> Array:
-        return self.position[0]
+        current: Array = self.position[0]
+        return current
 
     @property
     def horizon(self) -> int:

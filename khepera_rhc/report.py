@@ -39,7 +39,7 @@ class LoggedRun:
     path: Path
     rows: list[dict[str, str]]
     columns: dict[str, np.ndarray]  # numeric columns present in the log
-    statuses: Counter
+    statuses: Counter[str]
     summary: dict[str, Any] | None
     notes: list[str]
 
@@ -130,7 +130,7 @@ def _tracked(rows: list[dict[str, str]]) -> npt.NDArray[np.bool_]:
     return referenced_steps(r.get("status") for r in rows)
 
 
-def _ragged(row: dict) -> bool:
+def _ragged(row: dict[str | None, str | list[str] | None]) -> bool:
     return None in row or any(v is None for v in row.values())
 
 

@@ -15,16 +15,19 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from drivers.protocol import FIRMWARE_MAX_SPEED
 from khepera_rhc.errors import Interrupted, RunFailed, UsageError
 from khepera_rhc.interrupts import interrupts, signal_name
 from khepera_rhc.observers import DEFAULT_NAME, Observers, RunInfo, RunObserver, StepEvent
-from khepera_rhc.params import FIRMWARE_MAX_SPEED, Config, load_config
+from khepera_rhc.params import Config, load_config
 from khepera_rhc.reference import Reference, StreamedReference
 from khepera_rhc.results import EXIT_FAILED, RunExit, RunMode, RunSummary, exit_code
 from khepera_rhc.runlog import RunLog, check_log_target, default_log_path, summary_path_of
 from khepera_rhc.trajectories import DEFAULT_WORKSPACE, Trajectory, check_reachable, load_trajectory, parse_pose
 
 if TYPE_CHECKING:
+    import numpy as np
+
     from drivers.device import Clock
     from khepera_rhc.controllers.base import Controller
     from khepera_rhc.loop import ControlLoop, RobotDevice
@@ -180,7 +183,7 @@ def _streamed_trajectory(options: RunOptions) -> Trajectory:
     if options.start is None:
         raise UsageError("the trajectory zenoh (streamed on khepera/NAME/reference) needs --start x,y,theta")
 
-    def no_samples(times):
+    def no_samples(times: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         raise RuntimeError("a streamed reference has no samples ahead of time")
 
     return Trajectory(STREAMED, STREAMED_DURATION, None, no_samples)

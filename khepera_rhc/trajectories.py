@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import csv
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -31,7 +31,8 @@ class Trajectory:
         return self._sample(times)
 
     def position(self, t: float) -> Array:
-        return self.sample(t)[0][0]
+        position: Array = self.sample(t)[0][0]
+        return position
 
     def path_xy(self, step: float = 0.05) -> Array:
         """The whole path as (N, 2) points every `step` seconds, end included: for drawing it."""
@@ -39,7 +40,9 @@ class Trajectory:
         return self.sample(times)[0]
 
 
-def _sinusoid(ax: float, wx: float, px: float, ay: float, wy: float, py: float):
+def _sinusoid(
+    ax: float, wx: float, px: float, ay: float, wy: float, py: float
+) -> Callable[[Array], tuple[Array, Array, Array]]:
     """x = ax sin(wx t + px), y = ay sin(wy t + py), with exact derivatives."""
 
     def sample(t: Array) -> tuple[Array, Array, Array]:
@@ -54,7 +57,7 @@ def _sinusoid(ax: float, wx: float, px: float, ay: float, wy: float, py: float):
 DEFAULT_WORKSPACE = 10.0  # m: how far from the start the reference may go (track/simulate --workspace)
 
 
-def check_reachable(trajectory: Trajectory, start_pose, workspace: float, top_speed: float) -> None:
+def check_reachable(trajectory: Trajectory, start_pose: Sequence[float], workspace: float, top_speed: float) -> None:
     """Before anything moves: the whole reference within `workspace` m of the start position, and its
     speed within `top_speed` m/s (both wheels at the motors' ceiling). UsageError with one line."""
     times = np.union1d(np.linspace(0.0, trajectory.duration, 2001), np.asarray(trajectory.knots, dtype=float))

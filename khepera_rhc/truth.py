@@ -52,7 +52,9 @@ def _cell(row: dict[str, str], name: str) -> float:
     return float(text) if text.strip() else math.nan
 
 
-def match_readings(rows: list[dict[str, str]], entries: list[dict[str, Any]]) -> list[tuple[dict[str, str], list]]:
+def match_readings(
+    rows: list[dict[str, str]], entries: list[dict[str, Any]]
+) -> list[tuple[dict[str, str], list[float]]]:
     """(row, true pose) for each step whose encoder counts the mock is seen answering, in order."""
     readings = [
         (i, entry["tx"])

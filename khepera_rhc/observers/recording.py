@@ -402,7 +402,12 @@ class RobotChannels(RunObserver):
 
 
 def record_rows(
-    sink: Sink, name: str, rows: Iterable[StepRow], log_times: Iterable[int], info: RunInfo, summary: Mapping | None
+    sink: Sink,
+    name: str,
+    rows: Iterable[StepRow],
+    log_times: Iterable[int],
+    info: RunInfo,
+    summary: Mapping[str, Any] | None,
 ) -> int:
     """Replay logged rows into a sink (report --mcap); returns the number of steps written."""
     channels = RobotChannels(sink, name)

@@ -65,7 +65,9 @@ class _QuietStream:
             except OSError:
                 self.broken = True
 
-    def __getattr__(self, name: str):  # isatty, fileno, encoding: rich asks the real stream
+    def __getattr__(
+        self, name: str
+    ) -> Any:  # isatty, fileno, encoding: rich asks the real stream (Any: any of its attributes)
         return getattr(self._stream, name)
 
 
@@ -125,7 +127,8 @@ def draw_map(
         arrow = 0.08 * max(x1 - x0, y1 - y0)
         plt.plot([x, x + arrow * math.cos(theta)], [y, y + arrow * math.sin(theta)], marker="braille", color="red")
         plt.scatter([x], [y], marker="●", color="red")
-    return plt.build()
+    drawn: str = plt.build()  # plotext is untyped
+    return drawn
 
 
 class LiveTelemetry(RunObserver):
@@ -335,7 +338,7 @@ class PlainTelemetry(RunObserver):
 
 def make_telemetry(
     live: bool | None, title: str, total_steps: int, sample_time: float, max_speed: int, streamed: bool = False
-):
+) -> LiveTelemetry | PlainTelemetry:
     """The live dashboard on a terminal, else a line a second; `streamed`: the run's length is the
     planner's, `total_steps` only its ceiling."""
     if live is None:
