@@ -15,7 +15,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
@@ -69,6 +69,7 @@ def unicycle_reference(velocity: Array, acceleration: Array, previous_heading: f
     return speed, turn_rate, heading
 
 
+@runtime_checkable
 class Reference(Protocol):
     """What the loop asks of a reference, step by step (one instance per run): a trajectory known ahead
     (`ReferenceSource`), a stream (`StreamedReference`), the start pose held (`HeldReference`)."""
