@@ -286,3 +286,20 @@ def check_soak(run: Run, seconds: int) -> None:
         f"period p50 {period['p50']:.2f} p99 {period['p99']:.2f} max {period['max']:.2f} ms, "
         f"{garbled} garbled, {summary['link']['retries']} retries, {summary['failed_steps']} failed steps"
     )
+
+
+def write_fleet(path: Path, *robots: str) -> Path:
+    """A fleet file of `[[robot]]` tables, one per body."""
+    path.write_text("\n".join(f"[[robot]]\n{body}\n" for body in robots), encoding="utf-8")
+    return path
+
+
+def fleet(*args: str, timeout: float = 60.0) -> subprocess.CompletedProcess[str]:
+    """`khepera-rhc fleet ARGS --no-live`, to its end."""
+    return subprocess.run(
+        [*KHEPERA, "fleet", *args, "--no-live"],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        stdin=subprocess.DEVNULL,
+    )

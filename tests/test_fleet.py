@@ -17,24 +17,9 @@ import pytest
 from khepera_rhc.errors import UsageError
 from khepera_rhc.fleet import FleetOptions, run_fleet
 from khepera_rhc.results import worst_exit_code as exit_code
-from tests.cli_runs import KHEPERA, TS, assert_left_stopped, mock_robot, wait_for_rows
+from tests.cli_runs import KHEPERA, TS, assert_left_stopped, fleet, mock_robot, wait_for_rows, write_fleet
 
 pytestmark = pytest.mark.realtime
-
-
-def write_fleet(path: Path, *robots: str) -> Path:
-    path.write_text("\n".join(f"[[robot]]\n{body}\n" for body in robots), encoding="utf-8")
-    return path
-
-
-def fleet(*args: str, timeout: float = 60.0) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [*KHEPERA, "fleet", *args, "--no-live"],
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        stdin=subprocess.DEVNULL,
-    )
 
 
 def mock_entries(path: Path) -> list[dict]:
@@ -71,6 +56,10 @@ def test_killing_one_robots_mock_stops_only_that_robots_run(tmp_path):
     assert b["stopped"] and b["failed_steps"] == 0
     assert_left_stopped(mock_entries(logs / "b.mock.jsonl"))
     assert "a: link-lost" in out and "b: completed" in out
+    # a was left moving (its mock died on D,-x,y): stderr says so, naming it, as track does; b ended well.
+    (line,) = [line for line in err.splitlines() if line.strip()]
+    assert line.startswith("khepera-rhc: a: run ended: link-lost") and not a["stopped"]
+    assert "D,0,0 was not acknowledged: the robot may still be moving" in line
     # One clock: the robots' step k share the deadline, so their lateness, not their start, differs.
     rows_a = (logs / "a.csv").read_text().splitlines()[1:]
     rows_b = (logs / "b.csv").read_text().splitlines()[1:]
@@ -94,9 +83,15 @@ def test_an_interrupted_fleet_stops_every_robot(tmp_path):
     os.kill(process.pid, signal.SIGTERM)
     out, err = process.communicate(timeout=30)
     assert process.returncode == 130, out + err
+    # One line per robot on stderr, as track's one line, each naming its robot and the signal.
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert sorted(line.split(":")[1].strip() for line in lines) == ["a", "b"], err
+    for line in lines:
+        assert line.startswith("khepera-rhc: ") and "interrupted by SIGTERM; robot sent D,0,0" in line
     for name in ("a", "b"):
         s = summary(logs, name)
         assert s["exit"] == "interrupted" and s["stopped"] and s["steps"] < s["planned_steps"]
+        assert s["signal"] == "SIGTERM" and s["cpu_s"] > 0 and s["true_metrics"]["matched_steps"] > 0
         assert_left_stopped(mock_entries(logs / f"{name}.mock.jsonl"))
 
 

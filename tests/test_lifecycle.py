@@ -22,22 +22,7 @@ from khepera_rhc.errors import UsageError
 from khepera_rhc.fleet import FleetOptions, robot_options, run_fleet
 from khepera_rhc.results import EXIT_CODES, RunExit, RunMode, exit_code, worst_exit_code
 from khepera_rhc.run import RunOptions, execute, prepare
-from tests.cli_runs import KHEPERA, TS, mock_robot, wait_for_rows
-
-
-def write_fleet(path: Path, *robots: str) -> Path:
-    path.write_text("\n".join(f"[[robot]]\n{body}\n" for body in robots), encoding="utf-8")
-    return path
-
-
-def fleet_command(*args: str, timeout: float = 60.0) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [*KHEPERA, "fleet", *args, "--no-live"],
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        stdin=subprocess.DEVNULL,
-    )
+from tests.cli_runs import KHEPERA, TS, fleet, write_fleet
 
 
 def stderr_lines(text: str) -> list[str]:
@@ -100,68 +85,16 @@ def test_a_fleet_robots_summary_has_every_key_of_a_track_summary(tmp_path):
 
 
 @pytest.mark.realtime
-def test_an_interrupted_fleet_names_the_signal_and_each_robot_on_stderr(tmp_path):
-    logs = tmp_path / "logs"
-    spec = write_fleet(
-        tmp_path / "fleet.toml",
-        'name = "a"\nmock = true\ntrajectory = "eight"\ncontroller = "fl-pd"',
-        'name = "b"\nmock = true\ntrajectory = "circle"\ncontroller = "fl-pd"',
-    )
-    process = subprocess.Popen(
-        [*KHEPERA, "fleet", str(spec), "--log-dir", str(logs), "--no-live"],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    wait_for_rows(logs / "b.csv", 5, process)
-    os.kill(process.pid, signal.SIGTERM)
-    _, err = process.communicate(timeout=30)
-    assert process.returncode == 130, err
-    lines = stderr_lines(err)
-    assert sorted(line.split(":")[1].strip() for line in lines) == ["a", "b"], err
-    for line in lines:
-        assert line.startswith("khepera-rhc: ") and "interrupted by SIGTERM; robot sent D,0,0" in line
-    for name in ("a", "b"):
-        assert json.loads((logs / f"{name}.json").read_text())["signal"] == "SIGTERM"
-
-
-@pytest.mark.realtime
 def test_a_link_too_slow_in_a_fleet_is_exit_2_with_one_line(tmp_path):
     """As in track: the link and Ts do not fit together, refused before the robot moves."""
     logs = tmp_path / "logs"
     spec = write_fleet(tmp_path / "fleet.toml", 'name = "slow"\nport = "kh4mock://?latency=80"\ntrajectory = "circle"')
-    done = fleet_command(str(spec), "--log-dir", str(logs), "--duration", "2")
+    done = fleet(str(spec), "--log-dir", str(logs), "--duration", "2")
     assert done.returncode == 2, done.stdout + done.stderr
     (line,) = stderr_lines(done.stderr)
     assert line.startswith("khepera-rhc: slow: link too slow for Ts") and "smallest workable Ts" in line
     summary = json.loads((logs / "slow.json").read_text())
     assert summary["exit"] == "link-too-slow" and summary["steps"] == 0
-
-
-@pytest.mark.realtime
-def test_a_fleet_robot_left_moving_is_named_on_stderr(tmp_path):
-    """Its mock killed mid-run: the final D,0,0 cannot be acknowledged, and stderr says so, naming it."""
-    logs = tmp_path / "logs"
-    with mock_robot(tmp_path / "a.mock.jsonl", "--start=0.6,0,3.141592653589793") as (mock_a, port_a):
-        spec = write_fleet(
-            tmp_path / "fleet.toml",
-            f'name = "a"\nport = "{port_a}"\ntrajectory = "eight"\ncontroller = "fl-pd"',
-            'name = "b"\nmock = true\ntrajectory = "circle"\ncontroller = "fl-pd"',
-        )
-        process = subprocess.Popen(
-            [*KHEPERA, "fleet", str(spec), "--duration", "3", "--log-dir", str(logs), "--no-live"],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-        )
-        wait_for_rows(logs / "a.csv", 8, process)
-        mock_a.kill()
-        _, err = process.communicate(timeout=60)
-    assert process.returncode == 1, err
-    (line,) = stderr_lines(err)  # b completed: nothing to say about it
-    assert line.startswith("khepera-rhc: a: run ended: link-lost")
-    assert "D,0,0 was not acknowledged: the robot may still be moving" in line
-    assert not json.loads((logs / "a.json").read_text())["stopped"]
 
 
 @pytest.mark.realtime
@@ -208,10 +141,10 @@ def test_fleet_overwrite_replaces_the_logs_as_its_advice_says(tmp_path):
     logs.mkdir()
     (logs / "a.csv").write_text("mine\n")
     spec = write_fleet(tmp_path / "fleet.toml", 'name = "a"\nmock = true\ntrajectory = "circle"\ncontroller = "fl-pd"')
-    refused = fleet_command(str(spec), "--log-dir", str(logs), "--duration", "1")
+    refused = fleet(str(spec), "--log-dir", str(logs), "--duration", "1")
     assert refused.returncode == 2 and "pass --overwrite to replace it" in refused.stderr
     assert (logs / "a.csv").read_text() == "mine\n"
-    done = fleet_command(str(spec), "--log-dir", str(logs), "--duration", "1", "--overwrite")
+    done = fleet(str(spec), "--log-dir", str(logs), "--duration", "1", "--overwrite")
     assert done.returncode == 0, done.stderr
     assert (logs / "a.csv").read_text().startswith("k,t,")
     assert json.loads((logs / "a.json").read_text())["steps"] == int(1 / TS) + 1
