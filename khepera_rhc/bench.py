@@ -17,7 +17,7 @@ import json
 import math
 import resource
 import time
-from typing import Any
+from typing import Any  # Any: the benchmark's JSON output
 
 import numpy as np
 

@@ -15,7 +15,7 @@ import json
 import tempfile
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any  # Any: one JSON object per run
 
 from khepera_rhc.errors import UsageError
 from khepera_rhc.experiments.claims import evaluate_claims

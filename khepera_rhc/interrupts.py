@@ -14,7 +14,7 @@ import select
 import signal
 import stat
 from collections.abc import Iterator
-from typing import Any
+from typing import Any  # Any: signal handlers and frames as the signal module gives them
 
 _NAMES = (
     "SIGINT",

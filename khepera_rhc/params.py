@@ -12,7 +12,7 @@ import tomllib
 from collections.abc import Collection, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any  # Any: TOML values, checked against the dataclass fields they override
 
 from drivers.protocol import FIRMWARE_MAX_SPEED  # re-exported: the ceiling is the driver's (one owner)
 from khepera_rhc.errors import UsageError

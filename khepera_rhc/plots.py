@@ -11,7 +11,7 @@ import json
 import math
 from collections.abc import Iterable, Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any  # Any: rows and summaries as JSON-like data (read_log's strings, the summary's values)
 
 import numpy as np
 

@@ -10,7 +10,7 @@ import csv
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any  # Any: the report and the summary beside the log as JSON-like data
 
 import numpy as np
 import numpy.typing as npt

@@ -11,7 +11,7 @@ import json
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from enum import StrEnum
-from typing import Any
+from typing import Any  # Any: the summary's JSON values (robot and controller parameters, link counters)
 
 
 class StepStatus(StrEnum):

@@ -13,7 +13,7 @@ import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any  # Any: the summary's descriptive fields by name, and the zenoh extra's session
 
 from drivers.protocol import FIRMWARE_MAX_SPEED
 from khepera_rhc.errors import Interrupted, RunFailed, UsageError

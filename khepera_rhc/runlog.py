@@ -13,7 +13,7 @@ import stat
 from dataclasses import asdict, dataclass, fields
 from datetime import datetime
 from pathlib import Path
-from typing import Any
+from typing import Any  # Any: a CSV cell is any column's value
 
 from khepera_rhc.errors import UsageError
 from khepera_rhc.results import RunExit, RunSummary, StepStatus

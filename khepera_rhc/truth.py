@@ -11,7 +11,7 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
-from typing import Any
+from typing import Any  # Any: the mock's log entries, parsed JSON
 
 import numpy as np
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import importlib
 from collections.abc import Mapping
-from typing import Any
+from typing import Any  # Any: TOML overrides, checked by params.override
 
 from khepera_rhc.controllers.base import Command, Controller
 from khepera_rhc.errors import UsageError

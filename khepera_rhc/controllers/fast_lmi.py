@@ -38,7 +38,7 @@ before using it. Clarabel is an interior-point solver without warm start, so the
 from __future__ import annotations
 
 import time
-from typing import Any
+from typing import Any  # Any: clarabel's solver and settings (untyped)
 
 import clarabel
 import cvxpy as cp

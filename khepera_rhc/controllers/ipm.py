@@ -28,7 +28,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from typing import Any
+from typing import Any  # Any: numba-compiled kernels take numpy arrays whose shapes and dtypes numba checks
 
 import numba
 import numpy as np

@@ -26,7 +26,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Any  # Any: TOML overrides, checked by params.override
 
 import cvxpy as cp
 import numpy as np

@@ -19,7 +19,7 @@ in closed form, every block passes a Cholesky factorization with lmi23's margin:
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any  # Any: clarabel's settings (untyped)
 
 import numpy as np
 

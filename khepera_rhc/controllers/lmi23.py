@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any  # Any: numba-compiled kernels and their arrays (numba is untyped)
 
 import numpy as np
 import numpy.typing as npt

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass
-from typing import Any
+from typing import Any  # Any: cvxpy expressions (cvxpy is untyped)
 
 import cvxpy as cp
 import numpy as np

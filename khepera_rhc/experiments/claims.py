@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Any  # Any: results of any controller's run, read by key
 
 from khepera_rhc.experiments.paper import EXPERIMENTS, INDICES, PAPER_ORDER, PRESET, TRAJECTORIES, Case, paper_results
 from khepera_rhc.experiments.runner import RunResult

@@ -6,7 +6,7 @@ The figures are the paper's (the real Khepera IV; docs/method.md section 6), as 
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any
+from typing import Any  # Any: the paper's tables as JSON-like data
 
 INDICES = ("IAE", "ISE", "ITAE", "ITSE")
 TRAJECTORIES = ("eight", "circle")

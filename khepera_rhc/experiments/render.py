@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any  # Any: table rows as JSON-like data
 
 from khepera_rhc.experiments.claims import Claim, fmt
 from khepera_rhc.experiments.paper import (

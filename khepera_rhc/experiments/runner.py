@@ -6,7 +6,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any  # Any: a run's summary as JSON-like data
 
 from khepera_rhc.errors import RunFailed, UsageError
 from khepera_rhc.experiments.paper import EXPERIMENTS, INDICES, PAPER_ORDER, PRESET, TRAJECTORIES, Case

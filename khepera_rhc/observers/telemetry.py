@@ -15,7 +15,7 @@ import math
 import sys
 import threading
 import time
-from typing import Any, TextIO
+from typing import Any, TextIO  # Any: rich renderables and the terminal stream's attributes
 
 from rich.console import Console, Group
 from rich.live import Live

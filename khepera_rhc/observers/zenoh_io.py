@@ -20,7 +20,7 @@ import os
 import threading
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any  # Any: the zenoh extra's session and samples (untyped), and JSON values
 
 from khepera_rhc.errors import UsageError
 from khepera_rhc.observers import RunObserver, StepEvent
