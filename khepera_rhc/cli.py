@@ -19,7 +19,6 @@ import typer
 from drivers.protocol import FIRMWARE_MAX_SPEED
 from khepera_rhc.errors import RunFailed, UsageError
 from khepera_rhc.params import DEFAULT_ROBOT
-from khepera_rhc.results import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_USAGE
 
 if TYPE_CHECKING:
     from khepera_rhc.observers.recording import RecordingOptions
@@ -130,6 +129,8 @@ def _fail(message: str, code: int) -> None:
 
 def _guarded(action: Callable[[], Any]) -> Any:
     """Run a command body, turning the project's errors into one line and an exit code."""
+    from khepera_rhc.results import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_USAGE  # the one table's codes
+
     try:
         return action()
     except UsageError as exc:
