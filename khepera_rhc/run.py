@@ -365,6 +365,8 @@ class RunSession:
 
     @property
     def error(self) -> str | None:
+        if self.summary is not None:
+            return self.summary.error
         return self.loop.stats.error if self.loop is not None else self._error
 
     def open(self, zenoh_session: Any = None) -> None:  # Any: a zenoh.Session (the optional extra)
