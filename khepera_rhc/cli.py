@@ -21,7 +21,9 @@ from khepera_rhc.errors import RunFailed, UsageError
 from khepera_rhc.params import DEFAULT_ROBOT
 
 if TYPE_CHECKING:
-    from khepera_rhc.observers.recording import RecordingOptions
+    import contextlib
+
+    from khepera_rhc.observers.recording import RecordingOptions, RobotChannels
     from khepera_rhc.run import RunOptions
 
 app = typer.Typer(
@@ -267,6 +269,20 @@ def _zenoh_options(
     }
 
 
+def _open_recording(
+    stack: contextlib.ExitStack[bool | None], recording: RecordingOptions | None, names: list[str]
+) -> dict[str, RobotChannels]:
+    """The MCAP file and the Foxglove server (one for every robot named), in `stack`; each robot's
+    recorder by name. Before anything moves: an existing --mcap file or a busy port is bad usage (exit 2)."""
+    if recording is None or not recording.wanted:
+        return {}
+    sink, channels = recording.open(names)
+    stack.enter_context(sink)
+    if sink.url:
+        typer.echo(f"foxglove: serving {sink.url} (Foxglove app: Open connection, Foxglove WebSocket)")
+    return dict(zip(names, channels))
+
+
 def _run(options: RunOptions, live: bool | None, recording: RecordingOptions | None = None) -> None:
     import contextlib
 
@@ -283,14 +299,7 @@ def _run(options: RunOptions, live: bool | None, recording: RecordingOptions | N
     robot = prepared.config.robot
     telemetry = make_telemetry(live, title, prepared.steps, robot.sample_time, robot.max_speed, prepared.streamed)
     with contextlib.ExitStack() as stack:
-        observers = []
-        if recording is not None and recording.wanted:
-            # Before anything moves: an existing --mcap file or a busy port is bad usage (exit 2).
-            sink, channels = recording.open([options.name])
-            stack.enter_context(sink)
-            observers.extend(channels)
-            if sink.url:
-                typer.echo(f"foxglove: serving {sink.url} (Foxglove app: Open connection, Foxglove WebSocket)")
+        observers = list(_open_recording(stack, recording, [options.name]).values())
         stack.enter_context(telemetry)
         summary = execute(prepared, observers=[*observers, telemetry])  # the display is an observer too
     m = summary.metrics
@@ -498,16 +507,11 @@ def fleet(
         shown = sys.stdout.isatty() if live is None else live
         recording = RecordingOptions(mcap, foxglove, overwrite)
         with contextlib.ExitStack() as stack:
-            recorders = {}
-            if recording.wanted:
-                # One file and one server for the fleet, channels per robot name; refused (exit 2) before
-                # anything moves, like the run itself.
-                names = [o.name for o in robot_options(options, options.log_dir or Path("runs"))]
-                sink, channels = recording.open(names)
-                stack.enter_context(sink)
-                recorders = dict(zip(names, channels))
-                if sink.url:
-                    typer.echo(f"foxglove: serving {sink.url} (Foxglove app: Open connection, Foxglove WebSocket)")
+            # One file and one server for the fleet, channels per robot name.
+            names = (
+                [o.name for o in robot_options(options, options.log_dir or Path("runs"))] if recording.wanted else []
+            )
+            recorders = _open_recording(stack, recording, names)
             code, robots = run_fleet(
                 options,
                 display=lambda robots: dashboard(robots, shown),
