@@ -70,7 +70,9 @@ def test_a_fleet_robots_summary_has_every_key_of_a_track_summary(tmp_path):
         'name = "a"\nmock = true\ntrajectory = "circle"\ncontroller = "fl-pd"',
         'name = "b"\nmock = true\ntrajectory = "eight"\ncontroller = "fl-pd"',
     )
+    process_before = time.process_time()
     code, robots = run_fleet(FleetOptions(spec, duration=1.5, log_dir=logs))
+    process_cpu = time.process_time() - process_before
     assert code == 0
     track_keys = set(json.loads((tmp_path / "alone.json").read_text()))
     assert {"true_metrics", "link", "cpu_s"} <= track_keys and alone.true_metrics is not None
@@ -80,8 +82,8 @@ def test_a_fleet_robots_summary_has_every_key_of_a_track_summary(tmp_path):
         assert on_disk["cpu_s"] > 0
         assert on_disk["true_metrics"]["matched_steps"] == on_disk["steps"]
         assert on_disk["link"]["requests"] > on_disk["steps"]
-    # Each robot's CPU is its own thread's: together no more than the process's.
-    assert sum(r.summary.cpu_s for r in robots) < alone.cpu_s * 10
+    # Each robot's CPU is its own (its thread's calls): together no more than the process's.
+    assert 0 < sum(r.summary.cpu_s for r in robots) <= process_cpu
 
 
 @pytest.mark.realtime
