@@ -33,6 +33,7 @@ app = typer.Typer(
 
 EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 1, 2, 130
 LOGGERS = ("drivers", "khepera_rhc")  # the link's events are logged under `drivers`
+RUN_COMMANDS = ("track", "simulate", "fleet")  # they drive robots: they keep the stop-signal handlers
 
 
 def configure_logging(verbosity: int) -> None:
@@ -74,6 +75,7 @@ def _print_version(value: bool) -> None:
 
 @app.callback()
 def global_options(
+    ctx: typer.Context,
     verbose: int = typer.Option(
         0,
         "--verbose",
@@ -86,6 +88,19 @@ def global_options(
     ),
 ) -> None:
     configure_logging(verbose)
+    _settle_startup_signals(ctx.invoked_subcommand)
+
+
+def _settle_startup_signals(command: str | None) -> None:
+    """`khepera_rhc.launch` took over the stop signals before the imports: a signal that came meanwhile
+    ends the process now (exit 130, one line); a command that drives no robot gets the default
+    handlers back, so it stops as any program does."""
+    from khepera_rhc.interrupts import interrupts, signal_name
+
+    if interrupts.requested is not None:
+        _fail(f"interrupted by {signal_name(interrupts.requested)} while starting; nothing was done", EXIT_INTERRUPTED)
+    if command not in RUN_COMMANDS:
+        interrupts.restore()
 
 
 class Robot(StrEnum):
@@ -269,7 +284,7 @@ def _run(options: RunOptions, live: bool | None, recording: RecordingOptions | N
     import contextlib
 
     from khepera_rhc.interrupts import interrupts
-    from khepera_rhc.run import execute, prepare
+    from khepera_rhc.run import execute, prepare, run_files
     from khepera_rhc.telemetry import make_telemetry
 
     # For the rest of the process: a Ctrl-C or SIGTERM from here on ends the run cleanly (exit 130),
@@ -284,7 +299,8 @@ def _run(options: RunOptions, live: bool | None, recording: RecordingOptions | N
         observers = []
         if recording is not None and recording.wanted:
             # Before anything moves: an existing --mcap file or a busy port is bad usage (exit 2).
-            sink, channels = recording.open([options.name])
+            # The MCAP is never one of the run's own files or inputs.
+            sink, channels = recording.open([options.name], taken=run_files(options, prepared.log_path))
             stack.enter_context(sink)
             observers.extend(channels)
             if sink.url:
@@ -474,6 +490,7 @@ def fleet(
 
     from khepera_rhc.fleet import FleetOptions, dashboard, robot_options, run_fleet
     from khepera_rhc.recording import RecordingOptions
+    from khepera_rhc.run import run_files
 
     def action() -> int:
         from khepera_rhc.interrupts import interrupts
@@ -496,8 +513,16 @@ def fleet(
             if recording.wanted:
                 # One file and one server for the fleet, channels per robot name; refused (exit 2) before
                 # anything moves, like the run itself.
-                names = [o.name for o in robot_options(options, options.log_dir or Path("runs"))]
-                sink, channels = recording.open(names)
+                planned = robot_options(options, options.log_dir or Path("runs"))
+                names = [o.name for o in planned]
+                taken = [("the fleet file", fleet_file)]
+                for robot_run in planned:
+                    assert robot_run.log is not None  # robot_options gives every robot its log
+                    taken += [
+                        (f"{what} of robot {robot_run.name}", path)
+                        for what, path in run_files(robot_run, robot_run.log)
+                    ]
+                sink, channels = recording.open(names, taken=taken)
                 stack.enter_context(sink)
                 recorders = dict(zip(names, channels))
                 if sink.url:

@@ -333,7 +333,7 @@ def _drive(
         robot.loop = ControlLoop(
             None, robot.controller, robot.source, p.config.robot, loop_config, robot.log, clock, robot.watchers
         )
-        robot.watchers.on_start(run_info(p))
+        robot.watchers.on_start(run_info(p, robot.source))
     for robot in robots:  # connect each: one whose link fails is dropped, the others go on
         if interrupts.stop_requested():
             robot.loop.stats.exit = RunExit.interrupted

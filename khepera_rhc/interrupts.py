@@ -92,9 +92,13 @@ class Interrupts:
 
     def install(self, raising: bool = False) -> bool:
         """Take over the stop signals, armed (polled, or raising while nothing can move yet); False if
-        already done (then only re-armed) or not on the main thread."""
+        already done (then only re-armed) or not on the main thread. Raising, when a signal came since
+        they were taken over (the process was still starting): KeyboardInterrupt now."""
         if self._previous is not None:
             self.arm(raising)
+            if raising and self.requested is not None:
+                self.disarm()
+                raise KeyboardInterrupt
             return False
         try:
             self._previous = {sig: signal.signal(sig, self._handle) for sig in STOP_SIGNALS}

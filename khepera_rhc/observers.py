@@ -8,7 +8,7 @@ loop goes on; nothing here may block for long (publish, enqueue, return).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Protocol
 
@@ -33,6 +33,7 @@ class RunInfo:
     max_speed: int  # speed units, the policy limit of the run
     total_steps: int
     reference_path: np.ndarray | None = None  # (N, 2) m, the whole reference when known ahead; None if streamed
+    rejected_points: Callable[[], int] | None = None  # a streamed reference: how many points it refused so far
 
 
 class RunObserver(Protocol):

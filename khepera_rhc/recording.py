@@ -14,9 +14,11 @@ the travelled path is sent in chunks so that cost does not grow with the run's l
 
 from __future__ import annotations
 
+import contextlib
 import math
+import os
 import time
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -25,7 +27,7 @@ import numpy as np
 
 from khepera_rhc.errors import UsageError
 from khepera_rhc.observers import RunInfo
-from khepera_rhc.runlog import StepRow
+from khepera_rhc.runlog import StepRow, check_output_is_its_own
 
 if TYPE_CHECKING:
     from khepera_rhc.loop import LoopStats
@@ -53,18 +55,37 @@ def parse_address(text: str) -> tuple[str, int]:
     return host, port
 
 
-def check_mcap_path(path: Path, overwrite: bool) -> Path:
-    """Refuse, before anything moves, an MCAP path that exists (unless overwrite) or cannot be created."""
+def check_mcap_path(path: Path, overwrite: bool, taken: Sequence[tuple[str, Path]] = ()) -> Path:
+    """Refuse, before anything moves, an MCAP path that is one of the run's own files or inputs (`taken`:
+    (what, path) pairs), that exists (unless overwrite), or that cannot be created or written."""
     path = Path(path)
+    check_output_is_its_own("--mcap", path, list(taken))
     if path.is_dir():
         raise UsageError(f"--mcap {path} is a directory; give a file path such as run.mcap")
-    if path.exists() and not overwrite:
+    if os.path.lexists(path) and not overwrite:
         raise UsageError(f"--mcap {path} exists; pass --overwrite to replace it")
+    if os.path.lexists(path) and not path.is_file():
+        raise UsageError(f"--mcap {path} exists and is not a regular file; give a file path such as run.mcap")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise UsageError(f"--mcap {path}: cannot create its directory: {exc.strerror or exc}") from None
+    _probe_writable(path)
     return path
+
+
+def _probe_writable(path: Path) -> None:
+    """Open the file for writing now (created and removed again when it is new; an existing one is left as
+    it is): a read-only filesystem or a forbidden directory is bad input, not a run without its recording."""
+    existed = path.exists()
+    try:
+        fd = os.open(path, os.O_WRONLY | os.O_CLOEXEC | (0 if existed else os.O_CREAT | os.O_EXCL), 0o644)
+    except OSError as exc:
+        raise UsageError(f"--mcap {path} cannot be written: {exc.strerror or exc}") from None
+    os.close(fd)
+    if not existed:
+        with contextlib.suppress(OSError):
+            path.unlink()
 
 
 def _foxglove() -> Any:
@@ -128,10 +149,11 @@ class Sink:
         mcap_path: Path | None = None,
         server: tuple[str, int] | None = None,
         overwrite: bool = False,
+        taken: Sequence[tuple[str, Path]] = (),
     ):
         self._fg = _foxglove()
         self.context = self._fg.Context()
-        self.mcap_path = None if mcap_path is None else check_mcap_path(mcap_path, overwrite)
+        self.mcap_path = None if mcap_path is None else check_mcap_path(mcap_path, overwrite, taken)
         self.overwrite = overwrite
         self.address = server
         self._writer: Any = None
@@ -432,10 +454,11 @@ class RecordingOptions:
     def wanted(self) -> bool:
         return self.mcap is not None or self.foxglove is not None
 
-    def open(self, names: Iterable[str]) -> tuple[Sink, list[RobotChannels]]:
-        """The sink, one observer per robot name, and the server started once their channels exist."""
+    def open(self, names: Iterable[str], taken: Sequence[tuple[str, Path]] = ()) -> tuple[Sink, list[RobotChannels]]:
+        """The sink, one observer per robot name, and the server started once their channels exist.
+        `taken`: the run's own files and inputs, (what, path), which the MCAP may not be."""
         server = None if self.foxglove is None else parse_address(self.foxglove)
-        sink = Sink(self.mcap, server, self.overwrite)
+        sink = Sink(self.mcap, server, self.overwrite, taken)
         try:
             channels = [RobotChannels(sink, name) for name in names]
             sink.serve()

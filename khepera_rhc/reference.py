@@ -136,7 +136,13 @@ class HeldReference:
         return held_window(np.array(self.start_pose[:2]), self.start_pose[2], k * self.sample_time, horizon)
 
 
-STREAM_RANGE = 10.0  # m from the start pose: a point farther away is a planner's bug, not a lab's arena
+STREAM_RANGE = 10.0  # m from the start pose unless the run's --workspace says: a point farther is refused
+MIN_POINT_INTERVAL = 1e-3  # s: timed points closer than this are a planner's bug (their differences blow up)
+
+
+def json_number(value: object) -> bool:
+    """A JSON number: int or float, not a bool (JSON true is no coordinate) and not a string."""
+    return isinstance(value, int | float) and not isinstance(value, bool)
 
 
 class StreamedReference:
@@ -147,7 +153,11 @@ class StreamedReference:
 
     `offer()` is called from the transport's thread with the raw message; `window()` from the loop.
     `window()` returns None when there is no fresh point (none yet, or none for `timeout` s): the loop
-    then holds the robot stopped. Malformed and out-of-range messages are counted and ignored.
+    then holds the robot stopped. A bad message is counted and ignored, and the run goes on: not JSON,
+    a coordinate or "t" that is not a JSON number, a point beyond `max_range` m of the start (the run's
+    workspace), a timed point less than MIN_POINT_INTERVAL after the last or implying a speed beyond
+    `max_speed` m/s (both wheels at the motors' ceiling), and a stream that mixes timed and untimed points
+    (the first point accepted sets which). Each kind of rejection is logged once; `rejected` counts all.
     """
 
     def __init__(
@@ -157,18 +167,22 @@ class StreamedReference:
         timeout: float = 0.5,
         clock: Callable[[], float] = time.monotonic,
         max_range: float = STREAM_RANGE,
+        max_speed: float = math.inf,
     ):
         self.start = np.array(start_pose[:2], dtype=float)
         self.sample_time = sample_time
         self.timeout = timeout
         self.clock = clock
         self.max_range = max_range
+        self.max_speed = max_speed
         self._lock = threading.Lock()
         self._latest: tuple[float, Array, float] | None = None  # (time, xy, arrival)
+        self._timed: bool | None = None  # whether the stream's points carry "t" (set by the first accepted)
         self._received = 0
         self._ended = False
-        self.rejected = 0  # malformed or out-of-range messages
+        self.rejected = 0  # messages refused, for the summary and the live display
         self.first_rejection: str | None = None  # the first one's reason, for the log and the summary
+        self._kinds_logged: set[str] = set()
         self._seen: deque[tuple[float, Array]] = deque(maxlen=3)
         self._used = 0  # the count of points received at the previous step
         self._heading = float(start_pose[2])
@@ -188,42 +202,74 @@ class StreamedReference:
     def offer(self, payload: bytes | str) -> str | None:
         """Take one message; returns why it was rejected (None when it was accepted)."""
         arrival = self.clock()
-        reason = self._parse(payload, arrival)
-        if reason is not None:
-            with self._lock:
-                self.rejected += 1
-                first = self.first_rejection is None
-                if first:
-                    self.first_rejection = reason
-            if first:
-                log.warning("streamed reference: ignored a message: %s (further ones are only counted)", reason)
+        rejection = self._parse(payload, arrival)
+        if rejection is None:
+            return None
+        kind, reason = rejection
+        with self._lock:
+            self.rejected += 1
+            if self.first_rejection is None:
+                self.first_rejection = reason
+            new_kind = kind not in self._kinds_logged
+            self._kinds_logged.add(kind)
+        if new_kind:  # one line per kind: a stream that goes wrong in a new way says so
+            log.warning("streamed reference: ignored a message: %s (further ones like it are only counted)", reason)
         return reason
 
-    def _parse(self, payload: bytes | str, arrival: float) -> str | None:
+    def _parse(self, payload: bytes | str, arrival: float) -> tuple[str, str] | None:
+        """None for an accepted message, else (the kind of rejection, the reason)."""
         try:
             message = json.loads(payload)
         except (ValueError, UnicodeDecodeError) as exc:
-            return f"not JSON ({exc})"
+            return "json", f"not JSON ({exc})"
         if not isinstance(message, dict):
-            return f"not a JSON object: {str(message)[:60]}"
-        if message.get("end") is True:
+            return "json", f"not a JSON object: {str(message)[:60]}"
+        text = json.dumps(message)[:80]
+        if "end" in message:
+            if message["end"] is not True:
+                return "end", f'"end" must be true to end the run: {text}'
             with self._lock:
                 self._ended = True
             return None
-        try:
-            x, y = float(message["x"]), float(message["y"])
-            t = float(message["t"]) if message.get("t") is not None else arrival
-        except (KeyError, TypeError, ValueError):
-            return f'needs numbers "x" and "y" (m), optional "t" (s): {json.dumps(message)[:80]}'
+        x, y, t_given = message.get("x"), message.get("y"), message.get("t")
+        if not (json_number(x) and json_number(y) and (t_given is None or json_number(t_given))):
+            return "type", f'needs JSON numbers "x" and "y" (m), optional "t" (s), no strings or booleans: {text}'
+        x, y = float(message["x"]), float(message["y"])
+        t = arrival if t_given is None else float(t_given)
         if not all(math.isfinite(v) for v in (x, y, t)):
-            return f"non-finite value in {json.dumps(message)[:80]}"
+            return "finite", f"non-finite value in {text}"
         point = np.array([x, y])
         distance = float(np.hypot(*(point - self.start)))
         if distance > self.max_range:
-            return f"point ({x:g}, {y:g}) is {distance:.4g} m from the start, over {self.max_range:g} m"
+            return (
+                "range",
+                f"point ({x:g}, {y:g}) is {distance:.4g} m from the start, over {self.max_range:g} m (--workspace)",
+            )
+        timed = t_given is not None
         with self._lock:
-            if self._latest is not None and t <= self._latest[0]:
-                return f"t = {t:g} s does not follow the previous point's {self._latest[0]:g} s"
+            if self._timed is not None and timed != self._timed:
+                had = 'a "t"' if self._timed else 'no "t"'
+                return "mixed", f"the stream's first point had {had}: timed and untimed points do not mix ({text})"
+            latest = self._latest
+            if latest is not None and timed:
+                step = t - latest[0]
+                if step <= 0:
+                    return "order", f"t = {t:g} s does not follow the previous point's {latest[0]:g} s"
+                if step < MIN_POINT_INTERVAL:
+                    return (
+                        "interval",
+                        f"t = {t:g} s is {step:.3g} s after the previous point: under {MIN_POINT_INTERVAL:g} s",
+                    )
+                speed = float(np.hypot(*(point - latest[1]))) / step
+                if speed > self.max_speed:
+                    return (
+                        "speed",
+                        f"point ({x:g}, {y:g}) at t = {t:g} s implies {speed:.4g} m/s from the previous point, "
+                        f"beyond the wheels' {self.max_speed:.3g} m/s",
+                    )
+            elif latest is not None and t <= latest[0]:  # arrival times: a clock that did not advance
+                return "order", f"arrived at the same instant as the previous point ({t:g} s)"
+            self._timed = timed
             self._latest = (t, point, arrival)
             self._received += 1
         return None

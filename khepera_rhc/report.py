@@ -265,11 +265,22 @@ def format_report(info: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def report_files(log: Path, plot: Path | None = None) -> list[tuple[str, Path]]:
+    """What `report` reads (the log, its summary, the mock's log beside it) and draws (--plot): an MCAP
+    written from them may be none of them."""
+    from khepera_rhc.runlog import summary_path_of
+    from khepera_rhc.truth import mock_log_beside
+
+    files = [("the run log", Path(log)), ("its summary", summary_path_of(log)), ("its mock log", mock_log_beside(log))]
+    return files + ([("the --plot figure", Path(plot))] if plot is not None else [])
+
+
 def run_report(log: Path, plot: Path | None, mcap: Path | None = None, overwrite: bool = False) -> dict[str, Any]:
     if mcap is not None:
         from khepera_rhc.recording import check_mcap_path
 
-        check_mcap_path(Path(mcap), overwrite)  # refused before anything is printed or written
+        # Refused before anything is printed or written: an existing file, or one the report reads.
+        check_mcap_path(Path(mcap), overwrite, report_files(log, plot))
     if plot is not None:
         for own in (Path(log), Path(log).with_suffix(".json")):
             if Path(plot).resolve() == own.resolve():
@@ -296,7 +307,7 @@ def convert_log(log: Path, out: Path, overwrite: bool = False, name: str | None 
     from khepera_rhc.params import DEFAULT_ROBOT
     from khepera_rhc.recording import Sink, check_mcap_path, log_times_ns, record_rows, rows_from_log
 
-    check_mcap_path(out, overwrite)
+    check_mcap_path(out, overwrite, report_files(log))
     run = load_run(Path(log), ("t", "error", "x", "y", "theta", "x_ref", "y_ref"))
     try:
         rows = rows_from_log(run.rows)
@@ -314,5 +325,5 @@ def convert_log(log: Path, out: Path, overwrite: bool = False, name: str | None 
         total_steps=len(rows),
         reference_path=reference,  # a finished run's whole reference is known: sent once, as live
     )
-    with Sink(out, None, overwrite) as sink:
+    with Sink(out, None, overwrite, report_files(log)) as sink:
         return record_rows(sink, info.name, rows, log_times_ns(rows, run.summary, log), info, run.summary)

@@ -19,7 +19,14 @@ from khepera_rhc.interrupts import interrupts, signal_name
 from khepera_rhc.observers import DEFAULT_NAME, Observers, RunInfo, RunObserver
 from khepera_rhc.params import FIRMWARE_MAX_SPEED, Config, load_config
 from khepera_rhc.results import RunExit, RunMode, RunSummary
-from khepera_rhc.runlog import RunLog, check_log_target, default_log_path, summary_path_of
+from khepera_rhc.runlog import (
+    RunLog,
+    check_log_target,
+    default_log_path,
+    same_file,
+    summary_path_of,
+    summary_reserve_of,
+)
 from khepera_rhc.trajectories import DEFAULT_WORKSPACE, Trajectory, check_reachable, load_trajectory, parse_pose
 
 
@@ -142,11 +149,10 @@ def _log_path(options: RunOptions, trajectory: Trajectory) -> Path:
         raise UsageError(
             f"--log {log_path}: the JSON summary is written beside the log as <stem>.json; give a .csv path"
         )
-    inputs = [Path(options.trajectory)] if options.trajectory not in ("eight", "circle", STREAMED) else []
-    inputs += [options.config] if options.config is not None else []
+    inputs = run_inputs(options)
     for output in _outputs(log_path, options):
-        for given in inputs:
-            if _same_file(output, given):
+        for _, given in inputs:
+            if same_file(output, given):
                 raise UsageError(f"--log {log_path} would write {output}, which is an input of this run ({given})")
     check_log_target(log_path, options.overwrite)
     if options.mock:
@@ -160,11 +166,26 @@ def _outputs(log_path: Path, options: RunOptions) -> list[Path]:
     return [log_path, summary_path_of(log_path), *([log_path.with_suffix(".mock.jsonl")] if options.mock else [])]
 
 
-def _same_file(a: Path, b: Path) -> bool:
-    try:
-        return a.resolve() == b.resolve() or (a.exists() and b.exists() and os.path.samefile(a, b))
-    except OSError:
-        return False
+def run_inputs(options: RunOptions) -> list[tuple[str, Path]]:
+    """The files a run reads: its trajectory file and its --config."""
+    inputs = []
+    if options.trajectory not in ("eight", "circle", STREAMED):
+        inputs.append(("the trajectory", Path(options.trajectory)))
+    if options.config is not None:
+        inputs.append(("the --config file", Path(options.config)))
+    return inputs
+
+
+def run_files(options: RunOptions, log_path: Path) -> list[tuple[str, Path]]:
+    """Every file a run reads or writes, (what, path): no other output (an MCAP) may be one of them."""
+    outputs = [
+        ("the run log", log_path),
+        ("the run's JSON summary", summary_path_of(log_path)),
+        ("the summary's reserve", summary_reserve_of(log_path)),
+    ]
+    if options.mock:
+        outputs.append(("the mock robot's log", log_path.with_suffix(".mock.jsonl")))
+    return [*run_inputs(options), *outputs]
 
 
 def _streamed_trajectory(options: RunOptions) -> Trajectory:
@@ -198,7 +219,15 @@ def make_source(prepared: Prepared) -> Any:
 
     robot = prepared.config.robot
     if prepared.streamed:
-        return StreamedReference(prepared.start_pose, robot.sample_time, prepared.options.reference_timeout)
+        # Every point is checked as a file trajectory is before the start: within the workspace, and
+        # no faster than both wheels at the motors' ceiling.
+        return StreamedReference(
+            prepared.start_pose,
+            robot.sample_time,
+            prepared.options.reference_timeout,
+            max_range=prepared.options.workspace,
+            max_speed=FIRMWARE_MAX_SPEED * robot.speed_unit,
+        )
     return ReferenceSource(prepared.trajectory, robot.sample_time, prepared.options.experiment)
 
 
@@ -240,8 +269,11 @@ def run_context(prepared: Prepared, controller: Any, log: RunLog) -> dict[str, A
     return context
 
 
-def run_info(prepared: Prepared) -> RunInfo:
+def run_info(prepared: Prepared, source: Any = None) -> RunInfo:
+    """What observers are told at the start; `source` (the run's reference) gives a streamed run's
+    count of refused points to the live display."""
     options, robot = prepared.options, prepared.config.robot
+    rejected = getattr(source, "rejected", None)
     return RunInfo(
         name=options.name,
         trajectory=prepared.trajectory.name,
@@ -250,6 +282,7 @@ def run_info(prepared: Prepared) -> RunInfo:
         max_speed=robot.max_speed,
         total_steps=prepared.steps,
         reference_path=None if prepared.streamed else prepared.trajectory.path_xy(),
+        rejected_points=None if rejected is None else (lambda: int(source.rejected)),
     )
 
 
@@ -324,7 +357,7 @@ def execute(
     )
     context = run_context(prepared, controller, log)
     watchers = Observers([*observers, *([_CallbackObserver(on_step)] if on_step else [])])
-    watchers.on_start(run_info(prepared))
+    watchers.on_start(run_info(prepared, source))
     cpu_start = time.process_time()
     stats = LoopStats(total_steps=prepared.steps, exit=RunExit.error)
     devices: list[Any] = []  # the device, once opened: its link counters even when connecting failed

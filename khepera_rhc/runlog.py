@@ -75,11 +75,22 @@ class LogWriteError(Exception):
     """A row could not be written (disk full, I/O error): the run stops, the robot is stopped."""
 
 
+class OutputWriteError(LogWriteError):
+    """Another of the run's outputs (its MCAP recording) could not be written: the run stops as it does
+    when the log cannot be written, so that no output is silently cut short."""
+
+
 SUMMARY_RESERVE = 4096  # bytes kept allocated for the summary, so a full disk can still take it
 
 
 def summary_path_of(path: Path) -> Path:
     return Path(path).with_suffix(".json")
+
+
+def summary_reserve_of(path: Path) -> Path:
+    """The file kept allocated for the summary during the run, renamed over it at the end."""
+    summary = summary_path_of(path)
+    return summary.with_name(summary.name + ".tmp")
 
 
 def check_log_target(path: Path, overwrite: bool) -> None:
@@ -92,6 +103,25 @@ def check_log_target(path: Path, overwrite: bool) -> None:
             raise UsageError(f"--log {path}: {target} exists and is not a regular file; give a .csv file path")
         if not overwrite:
             raise UsageError(f"--log {path}: {target} exists; pass --overwrite to replace it, or choose another path")
+
+
+def same_file(a: Path, b: Path) -> bool:
+    """The same path once resolved, or the same file on disk (a hard link, a symlink's target)."""
+    try:
+        return Path(a).resolve() == Path(b).resolve() or (
+            os.path.exists(a) and os.path.exists(b) and os.path.samefile(a, b)
+        )
+    except OSError:
+        return False
+
+
+def check_output_is_its_own(flag: str, path: Path, taken: list[tuple[str, Path]]) -> None:
+    """Refuse, before anything moves, an output path that is one of the run's inputs or another of its
+    outputs: `taken` holds (what it is, its path), e.g. ("the run log", runs/a.csv). Writing it would
+    replace that file, or lose what was written there."""
+    for what, other in taken:
+        if same_file(path, other):
+            raise UsageError(f"{flag} {path} is {what} ({other}); give it a path of its own")
 
 
 class RunLog:
@@ -107,7 +137,7 @@ class RunLog:
     def __init__(self, path: Path, overwrite: bool = False):
         self.path = Path(path)
         self.summary_path = summary_path_of(self.path)
-        self._reserve = self.summary_path.with_name(self.summary_path.name + ".tmp")
+        self._reserve = summary_reserve_of(self.path)
         self.rows = 0
         self.failed: str | None = None  # why the log stopped taking rows
         self._fd: int | None = None

@@ -15,6 +15,7 @@ import math
 import sys
 import threading
 import time
+from collections.abc import Callable
 from typing import Any, TextIO
 
 from rich.console import Console, Group
@@ -157,6 +158,7 @@ class LiveTelemetry:
         self._closing = threading.Event()
         self._mapper: threading.Thread | None = None
         self._switch_interval = sys.getswitchinterval()
+        self.rejected_points: Callable[[], int] | None = None
         if streamed:  # the planner ends it: an open-ended bar and the time so far, not the 1 h ceiling
             columns = (TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.completed:.1f} s"))
             self.progress = Progress(*columns, TimeElapsedColumn())
@@ -194,6 +196,7 @@ class LiveTelemetry:
 
     # As an observer: the reference path at the start, every row, nothing at the end.
     def on_start(self, info: RunInfo) -> None:
+        self.rejected_points = info.rejected_points
         if info.reference_path is not None:
             with self._lock:
                 self._reference = [(float(x), float(y)) for x, y in info.reference_path]
@@ -269,8 +272,11 @@ class LiveTelemetry:
             table.add_row("status", "starting…")
             return Group(table, self.progress)
         table.add_row("pose", f"x {row.x:+.3f} m  y {row.y:+.3f} m  θ {row.theta:+.3f} rad")
-        table.add_row("reference", f"x {row.x_ref:+.3f} m  y {row.y_ref:+.3f} m")
-        table.add_row("error", f"{row.error * 1000:7.1f} mm  {sparkline(errors)}")
+        if math.isfinite(row.x_ref) and math.isfinite(row.y_ref):
+            table.add_row("reference", f"x {row.x_ref:+.3f} m  y {row.y_ref:+.3f} m")
+            table.add_row("error", f"{row.error * 1000:7.1f} mm  {sparkline(errors)}")
+        else:
+            table.add_row("reference", "no point yet: the robot is held stopped")
         for side, value in (("left", row.cmd_left), ("right", row.cmd_right)):
             table.add_row(f"cmd {side}", f"{value:+5d} / {self.max_speed}  {_bar(value, self.max_speed)}")
         solve = "-" if row.solve_ms is None else f"{row.solve_ms:6.2f} ms"
@@ -284,7 +290,8 @@ class LiveTelemetry:
         table.add_row(
             "events",
             f"misses {stats.deadline_misses}  fallbacks {stats.fallbacks}  clamps {stats.clamps}  "
-            f"failed steps {stats.failed_steps}  status {row.status}",
+            f"failed steps {stats.failed_steps}{_rejected_text(self.rejected_points, '  rejected points ')}  "
+            f"status {row.status}",
         )
         return Group(table, *self._map_panel(), self.progress)
 
@@ -303,6 +310,7 @@ class PlainTelemetry:
         streamed: bool = False,
     ):
         self.stream = stream or sys.stdout
+        self.rejected_points: Callable[[], int] | None = None
         self.every = max(1, int(round(every_s / sample_time)))
         self.total = total_steps
         # Printed with the first step, so a run refused before it starts shows only its error.
@@ -321,7 +329,7 @@ class PlainTelemetry:
         pass
 
     def on_start(self, info: RunInfo) -> None:
-        pass
+        self.rejected_points = info.rejected_points
 
     def on_end(self, summary: Any) -> None:
         pass
@@ -335,14 +343,27 @@ class PlainTelemetry:
         solve = "-" if row.solve_ms is None else f"{row.solve_ms:.2f}"
         print(
             f"t={row.t:6.2f}s k={row.k:4d} pose=({row.x:+.3f},{row.y:+.3f},{row.theta:+.2f}) "
-            f"ref=({row.x_ref:+.3f},{row.y_ref:+.3f}) err={row.error * 1000:6.1f}mm "
+            f"{reference_text(row)} "
             f"cmd=({row.cmd_left:+4d},{row.cmd_right:+4d}) solve={solve}ms "
-            f"misses={stats.deadline_misses} fallbacks={stats.fallbacks} {row.status}",
+            f"misses={stats.deadline_misses} fallbacks={stats.fallbacks}{_rejected_text(self.rejected_points)} "
+            f"{row.status}",
             file=self.stream,
             flush=True,
         )
 
     on_step = __call__
+
+
+def reference_text(row: StepRow) -> str:
+    """`ref=(x,y) err=...mm`, or what a step without a reference point had (a stream not yet started)."""
+    if not (math.isfinite(row.x_ref) and math.isfinite(row.y_ref)):
+        return "ref=(none yet)" + " " * 10 + "err=     -  "
+    return f"ref=({row.x_ref:+.3f},{row.y_ref:+.3f}) err={row.error * 1000:6.1f}mm"
+
+
+def _rejected_text(rejected_points: Callable[[], int] | None, label: str = " rejected=") -> str:
+    """The streamed points refused so far, for a streamed run's display; empty otherwise."""
+    return "" if rejected_points is None else f"{label}{rejected_points()}"
 
 
 def make_telemetry(

@@ -4,7 +4,8 @@ the remote stop in. Keys, for a robot NAME:
     khepera/NAME/state      out, one JSON object per step: the CSV row's columns (NaN/None -> null)
     khepera/NAME/summary    out, the JSON summary, once at the end
     khepera/NAME/reference  in, {"x": m, "y": m[, "t": s]}; {"end": true} ends the run
-    khepera/NAME/cmd        in, {"stop": true}: stop at the next step boundary (exit remote-stop)
+    khepera/NAME/cmd        in, {"stop": true}: stop at the next step boundary (exit remote-stop); any
+                            "stop" key stops, whatever its value
 
 `zenoh` (the optional extra `.[zenoh]`) is imported here only, and this module only when a run asks
 for Zenoh. Callbacks run on Zenoh's threads: they only parse and hand over, under a lock.
@@ -124,7 +125,9 @@ class StatePublisher:
 
 
 class RemoteCommands:
-    """khepera/NAME/cmd: {"stop": true} sets the stop flag; anything else is counted and logged once."""
+    """khepera/NAME/cmd: a JSON object with a "stop" key stops the run, whatever the key's value: a
+    planner that meant to stop the robot and wrote "stop": 1 or "stop": "yes" is obeyed, and told so
+    (anything but true is logged as taken for a stop). Any other message is counted and logged once."""
 
     def __init__(self, session: Any, name: str):
         self.key = key(name, "cmd")
@@ -136,17 +139,19 @@ class RemoteCommands:
     def _on_sample(self, sample: Any) -> None:
         try:
             message = json.loads(sample.payload.to_bytes())
-            stop = isinstance(message, dict) and message.get("stop") is True
         except (ValueError, UnicodeDecodeError):
-            stop = False
+            message = None
+        stop = isinstance(message, dict) and "stop" in message
         with self._lock:
             if stop:
                 self._stop = True
-                return
-            self.rejected += 1
-            first = self.rejected == 1
+            else:
+                self.rejected += 1
+            first = not stop and self.rejected == 1
+        if stop and message["stop"] is not True:
+            log.warning('%s: "stop": %s taken as a stop (any "stop" key stops the run)', self.key, message["stop"])
         if first:
-            log.warning('%s: ignored a message that is not {"stop": true} (further ones are only counted)', self.key)
+            log.warning('%s: ignored a message without a "stop" key (further ones are only counted)', self.key)
 
     def stop_requested(self) -> bool:
         with self._lock:

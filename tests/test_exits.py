@@ -15,6 +15,7 @@ import pty
 import resource
 import signal
 import subprocess
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -241,14 +242,63 @@ def test_a_signal_ends_a_run_blocked_on_a_fifo_trajectory(tmp_path: Path, name: 
     os.mkfifo(fifo)  # nobody writes to it: opening it blocks
     log = tmp_path / "run.csv"
     process = start(log, "track", *LIGHT, str(fifo), "--mock", "--start", "0,0,0")
-    time.sleep(1.5)
-    assert process.poll() is None
+    # Signalled once the run is blocked reading the FIFO, however long a loaded machine takes to get
+    # there: a writer can open it (without blocking) only once the run has it open for reading. The
+    # write end is kept open and silent, so the run stays blocked, now in its read.
+    writer = None
+    waited = time.monotonic()
+    while writer is None:
+        assert process.poll() is None, process.communicate()
+        assert time.monotonic() - waited < 120, "the run never opened its trajectory"
+        try:
+            writer = os.open(fifo, os.O_WRONLY | os.O_NONBLOCK)
+        except OSError:  # ENXIO: no reader yet
+            time.sleep(0.05)
     process.send_signal(getattr(signal, name))
-    _, stderr = process.communicate(timeout=30)
+    try:
+        _, stderr = process.communicate(timeout=30)
+    finally:
+        os.close(writer)
     assert process.returncode == 130, stderr
     line = one_line(stderr, f"interrupted by {name}", "before any wheel command was sent")
     assert "D,0,0" not in line  # nothing was sent: it must not claim so
     assert not log.exists()
+
+
+STARTUP_SIGNAL = """
+import os, signal, sys
+from importlib.metadata import entry_points
+
+def hook(event, args):  # SIGTERM at the instant the command starts importing its heavy modules
+    if event == "import" and args[0] == "{module}" and not sent:
+        sent.append(True)
+        os.kill(os.getpid(), signal.SIGTERM)
+
+sent = []
+sys.addaudithook(hook)
+sys.argv = ["khepera-rhc", *sys.argv[1:]]
+main = entry_points(group="console_scripts")["khepera-rhc"].load()  # what the installed command runs
+main()
+"""
+
+
+@pytest.mark.parametrize(
+    "module, args",
+    [
+        ("typer", ("simulate", "circle", "--duration", "1")),
+        ("numpy", ("simulate", "circle", "--duration", "1")),
+        ("typer", ("report", "nothing.csv")),
+    ],
+)
+def test_a_signal_while_the_command_is_still_starting_gives_130(tmp_path: Path, module: str, args: tuple) -> None:
+    """A SIGTERM 0.3 s after the start gave 143 (the default action, before the handlers were
+    installed). Sent here while the command imports typer or numpy, from inside the process, so the
+    instant does not depend on the machine's load."""
+    argv = [sys.executable, "-c", STARTUP_SIGNAL.replace("{module}", module), *args]
+    done = subprocess.run(argv, capture_output=True, text=True, timeout=120, cwd=tmp_path, stdin=subprocess.DEVNULL)
+    assert done.returncode == 130, (done.returncode, done.stderr[-2000:])
+    one_line(done.stderr, "interrupted by SIGTERM")
+    assert not list(tmp_path.iterdir())  # nothing was run: no log, no summary
 
 
 # --- 4. overwriting, locks, inputs ------------------------------------------------------------

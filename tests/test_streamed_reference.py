@@ -200,3 +200,126 @@ def test_report_of_a_streamed_run_leaves_the_held_steps_out_as_the_summary_does(
     from_report = describe(load_run(loop.log.path))["metrics"]
     assert from_report == pytest.approx(from_summary, rel=1e-6)
     assert from_summary["IAE"] > 0 and stats.index_origin == pytest.approx(4 * TS)
+
+
+# --- issue 23: a streamed point is held to what a file trajectory is held to ------------------------
+
+
+@pytest.mark.parametrize(
+    "message",
+    [
+        '{"x": true, "y": false}',  # JSON booleans are Python ints: they once drove the robot to (1, 0)
+        '{"x": "0.3", "y": "0.1", "t": "2"}',
+        '{"x": 0.3, "y": 0.1, "t": true}',
+        '{"x": 0.3, "y": null}',
+        '{"x": [0.3], "y": 0.1}',
+    ],
+)
+def test_a_coordinate_or_t_that_is_not_a_json_number_is_refused(message):
+    streamed = StreamedReference(START, TS, clock=lambda: 0.0)
+    assert "JSON numbers" in streamed.offer(message)
+    assert streamed.received == 0 and streamed.rejected == 1 and streamed.window(0) is None
+
+
+def test_end_must_be_true_and_says_so():
+    streamed = StreamedReference(START, TS, clock=lambda: 0.0)
+    assert '"end" must be true' in streamed.offer('{"end": 1}')
+    assert not streamed.ended
+
+
+def test_a_streamed_run_refuses_points_beyond_its_workspace():
+    """`--workspace` reaches the streamed reference: a point 0.6 m from the start of a 0.5 m workspace is
+    refused, one 0.4 m away is taken."""
+    from khepera_rhc.results import RunMode
+    from khepera_rhc.run import RunOptions, make_source, prepare
+
+    options = RunOptions("zenoh", mode=RunMode.simulate, start="0.3,0,1.5708", workspace=0.5, log=None)
+    source = make_source(prepare(options))
+    assert "over 0.5 m (--workspace)" in source.offer(point(0.9, 0.0, 1.0))
+    assert source.offer(point(0.7, 0.0, 1.0)) is None
+    assert source.received == 1
+
+
+def test_timed_points_too_close_or_too_fast_are_refused_and_the_stream_goes_on(tmp_path):
+    """(0.3, 0, t = 1e-310) then (5, 0, t = 2e-310): finite and increasing, but their difference
+    overflowed and ended the run `invalid-command`. They are refused as bad points; later points drive."""
+    from khepera_rhc.params import FIRMWARE_MAX_SPEED
+
+    robot = PRESETS["khepera4"]
+    top = FIRMWARE_MAX_SPEED * robot.speed_unit
+    clock = SimClock()
+    source = StreamedReference(START, TS, clock=clock.monotonic, max_speed=top)
+    assert source.offer(point(0.6, 0.0, 1e-310)) is None
+    assert "under 0.001 s" in source.offer(point(5.0, 0.0, 2e-310))
+    assert "beyond the wheels" in source.offer(point(0.6 + 2 * top * TS, 0.0, TS))  # twice the top speed
+    assert source.offer(point(0.6 + 0.5 * top * TS, 0.0, TS)) is None  # half of it
+    assert source.rejected == 2 and source.received == 2
+    loop, device = _loop(tmp_path, source, clock, steps=6)
+    assert loop.begin()
+    k = 0
+    while loop.step(k, k * TS):
+        source.offer(point(0.6 + 0.5 * top * TS * (k + 2), 0.0, TS * (k + 2)))
+        k += 1
+    stats = loop.finish()
+    assert stats.exit == "completed", stats.error
+    assert any(c != (0, 0) for c in device.commands[:-1]) and device.commands[-1] == (0, 0)
+
+
+@pytest.mark.parametrize("first_timed", [True, False])
+def test_timed_and_untimed_points_do_not_mix_and_each_kind_of_rejection_is_logged(first_timed, caplog):
+    """A point without "t" got the arrival time (about 1650 s of monotonic clock); every timed point
+    after it was refused as "t goes back", and only the first refusal was logged."""
+    clock = SimClock()
+    clock.sleep_until(1650.0)
+    source = StreamedReference(START, TS, clock=clock.monotonic)
+    first, other = (point(0.6, 0.0, 0.0), point(0.6, 0.01)) if first_timed else (point(0.6, 0.0), point(0.6, 0.01, 1.0))
+    with caplog.at_level("WARNING", logger="khepera_rhc.reference"):
+        assert source.offer(first) is None
+        for _ in range(3):
+            assert "do not mix" in source.offer(other)
+        assert "not JSON" in source.offer("junk")
+    assert source.rejected == 4
+    warnings = [r.getMessage() for r in caplog.records]
+    assert len(warnings) == 2 and "do not mix" in warnings[0] and "not JSON" in warnings[1], warnings
+
+
+def test_the_console_shows_the_refused_points_and_no_nan_before_the_first_point():
+    import io
+
+    from khepera_rhc.observers import RunInfo
+    from khepera_rhc.runlog import StepRow
+    from khepera_rhc.telemetry import PlainTelemetry
+
+    source = StreamedReference(START, TS, clock=lambda: 0.0)
+    for bad in ("junk", '{"x": true, "y": 0}', point(100.0, 0.0)):
+        source.offer(bad)
+    out = io.StringIO()
+    shown = PlainTelemetry("zenoh · rhc", 100, TS, 800, stream=out, streamed=True)
+    shown.on_start(RunInfo("k", "zenoh", "rhc", TS, 800, 100, None, rejected_points=lambda: source.rejected))
+    nan = float("nan")
+    row = StepRow(0, 0.0, 0.6, 0.0, math.pi, nan, nan, nan, 0, 0, 0, 0, None, None, "no-reference")
+    shown(row, type("Stats", (), {"deadline_misses": 0, "fallbacks": 0})())
+    line = out.getvalue().splitlines()[-1]
+    assert "nan" not in line.lower() and "rejected=3" in line and "ref=(none yet)" in line, line
+
+
+@pytest.mark.parametrize("message", ['{"stop": true}', '{"stop": 1}', '{"stop": "yes"}', '{"stop": false}'])
+def test_any_stop_key_stops_the_run(message):
+    """`"stop": 1` and `"stop": "yes"` were ignored while the robot drove on: any "stop" key is a stop."""
+    from khepera_rhc.zenoh_io import RemoteCommands
+
+    class Session:
+        def declare_subscriber(self, key, callback):
+            self.callback = callback
+
+    class Sample:
+        def __init__(self, text):
+            self.payload = type("Payload", (), {"to_bytes": lambda _: text.encode()})()
+
+    session = Session()
+    commands = RemoteCommands(session, "k1")
+    session.callback(Sample('{"go": true}'))
+    session.callback(Sample("junk"))
+    assert not commands.stop_requested() and commands.rejected == 2
+    session.callback(Sample(message))
+    assert commands.stop_requested()
