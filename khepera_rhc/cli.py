@@ -54,12 +54,59 @@ def configure_logging(verbosity: int) -> None:
             pass
 
     level = logging.WARNING if verbosity <= 0 else logging.INFO if verbosity == 1 else logging.DEBUG
+    _quiet_libraries(verbosity, StderrHandler)
     for name in LOGGERS:
         logger = logging.getLogger(name)
         logger.setLevel(logging.ERROR if name == "drivers" and verbosity <= 0 else level)
         if not any(getattr(h, "khepera_rhc_cli", False) for h in logger.handlers):
             handler = StderrHandler()
             handler.khepera_rhc_cli = True  # type: ignore[attr-defined]  # installed once per process
+            handler.setFormatter(logging.Formatter("khepera-rhc: %(name)s: %(message)s"))
+            logger.addHandler(handler)
+        logger.propagate = False
+
+
+LIBRARY_LOGGERS = ("foxglove", "zenoh")  # native libraries that log through Python's logging
+LIBRARY_BURST = 5  # messages per logger per LIBRARY_WINDOW_S shown with -v; the rest counted
+LIBRARY_WINDOW_S = 10.0
+
+
+def _quiet_libraries(verbosity: int, handler_type: type) -> None:
+    """The optional libraries' own messages (a garbage WebSocket client made the Foxglove SDK log 372
+    lines in 10 s) are hidden unless -v, then rate-limited and without build-machine source paths: what
+    matters to the run reaches the user as the command's own line."""
+    import logging
+    import re
+    import time
+
+    source_path = re.compile(r"\s*\bat /\S+\.rs:\d+\.?")
+
+    class RateLimited(logging.Filter):
+        def __init__(self) -> None:
+            super().__init__()
+            self.window_start, self.shown, self.dropped = -LIBRARY_WINDOW_S, 0, 0
+
+        def filter(self, record: logging.LogRecord) -> bool:
+            now = time.monotonic()
+            if now - self.window_start >= LIBRARY_WINDOW_S:
+                if self.dropped:
+                    record.msg = f"{record.getMessage()} ({self.dropped} more messages were not shown)"
+                    record.args = ()
+                self.window_start, self.shown, self.dropped = now, 0, 0
+            if self.shown >= LIBRARY_BURST:
+                self.dropped += 1
+                return False
+            self.shown += 1
+            record.msg, record.args = source_path.sub("", record.getMessage()), ()
+            return True
+
+    for name in LIBRARY_LOGGERS:
+        logger = logging.getLogger(name)
+        logger.setLevel(logging.WARNING if verbosity >= 1 else logging.CRITICAL + 1)
+        if not any(getattr(h, "khepera_rhc_cli", False) for h in logger.handlers):
+            handler = handler_type()
+            handler.khepera_rhc_cli = True  # installed once per process
+            handler.addFilter(RateLimited())
             handler.setFormatter(logging.Formatter("khepera-rhc: %(name)s: %(message)s"))
             logger.addHandler(handler)
         logger.propagate = False
@@ -81,7 +128,8 @@ def global_options(
         "--verbose",
         "-v",
         count=True,
-        help="diagnostics on stderr: -v the link's events (retries, timeouts, reconnects), -vv every detail",
+        help="diagnostics on stderr: -v the link's events (retries, timeouts, reconnects) and the Foxglove "
+        "and Zenoh libraries' warnings (rate-limited), -vv every detail",
     ),
     version: bool = typer.Option(
         False, "--version", is_eager=True, callback=_print_version, help="print the version and exit"

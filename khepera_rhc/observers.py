@@ -3,7 +3,9 @@ Foxglove). Each is an observer: told what the run is at the start, given every l
 summary at the end.
 
 The control comes first: an observer that raises is switched off for the rest of the run and the
-loop goes on; nothing here may block for long (publish, enqueue, return).
+loop goes on; nothing here may block for long (publish, enqueue, return). One exception: an output of
+the run (the MCAP recording) that cannot be written raises LogWriteError, and the run stops as it does
+when its log cannot be written.
 """
 
 from __future__ import annotations
@@ -11,6 +13,8 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Protocol
+
+from khepera_rhc.runlog import LogWriteError
 
 if TYPE_CHECKING:
     import numpy as np
@@ -53,6 +57,8 @@ class Observers:
         for observer in list(self._active):
             try:
                 getattr(observer, method)(*args)
+            except LogWriteError:  # an output of the run (its recording) failed: the run stops, as for its log
+                raise
             except Exception as exc:  # noqa: BLE001 - whatever an observer did, the robot comes first
                 self._active.remove(observer)
                 self.errors.append(f"{type(observer).__name__}: {type(exc).__name__}: {exc}")

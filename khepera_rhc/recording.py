@@ -17,6 +17,7 @@ from __future__ import annotations
 import contextlib
 import math
 import os
+import threading
 import time
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, fields
@@ -25,9 +26,9 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from khepera_rhc.errors import UsageError
+from khepera_rhc.errors import RunFailed, UsageError
 from khepera_rhc.observers import RunInfo
-from khepera_rhc.runlog import StepRow, check_output_is_its_own
+from khepera_rhc.runlog import OutputWriteError, StepRow, check_output_is_its_own
 
 if TYPE_CHECKING:
     from khepera_rhc.loop import LoopStats
@@ -36,6 +37,7 @@ FRAME = "world"
 FOOTPRINT_DIAMETER = 0.140  # m, the Khepera IV's body
 FOOTPRINT_HEIGHT = 0.058  # m
 PATH_CHUNK = 64  # travelled-path points per scene entity: a step resends only the newest chunk
+FLUSH_EVERY_S = 1.0  # s of run time per MCAP chunk: a file cut short (a full disk, a kill) loses at most this
 DEFAULT_PORT = 8765
 DEFAULT_HOST = "127.0.0.1"
 
@@ -157,6 +159,9 @@ class Sink:
         self.overwrite = overwrite
         self.address = server
         self._writer: Any = None
+        self._flush_lock = threading.Lock()
+        self._flushed_at = 0.0  # the run time (s) of the last chunk written
+        self.failed: str | None = None  # why the recording stopped taking messages
         self.server: Any = None
         self.host: str | None = None
         self._resend: set[str] = set()  # robots whose reference path a newly subscribed client has not seen
@@ -185,7 +190,38 @@ class Sink:
     def open_recording(self) -> None:
         if self.mcap_path is None or self._writer is not None:
             return
-        self._writer = _foxglove().open_mcap(self.mcap_path, allow_overwrite=self.overwrite, context=self.context)
+        try:
+            self._writer = _foxglove().open_mcap(self.mcap_path, allow_overwrite=self.overwrite, context=self.context)
+        except Exception as exc:  # the SDK's own error type: the file went away or filled since the check
+            # Before the first step (it was checked before anything moved): dropped as an observer, in
+            # the summary's observer_errors.
+            raise RuntimeError(self._failure("cannot create", exc).args[0]) from None
+
+    def flush_due(self, t: float) -> None:
+        """At run time `t` (s): end the MCAP chunk once FLUSH_EVERY_S has passed since the last, so what is
+        on disk is whole chunks. Raises OutputWriteError when the file cannot take it (the run then stops
+        as it does when its log cannot be written); the chunks already written stay readable."""
+        if self._writer is None:
+            return
+        with self._flush_lock:
+            if self.failed is not None:
+                raise OutputWriteError(self.failed)
+            if t - self._flushed_at < FLUSH_EVERY_S:
+                return
+            self._flushed_at = t
+            try:
+                self._writer.flush()
+            except Exception as exc:  # the SDK's error type, e.g. "MCAP error: I/O error from writing"
+                raise self._failure("cannot write", exc) from None
+
+    def _failure(self, doing: str, exc: BaseException) -> OutputWriteError:
+        reason = " ".join(str(exc).split())[:160]
+        with contextlib.suppress(OSError):
+            room = os.statvfs(Path(self.mcap_path or ".").parent)
+            if room.f_bavail * room.f_frsize < 64 * 1024:
+                reason = f"its disk is full ({reason})"
+        self.failed = f"{doing} the recording {self.mcap_path}: {reason}"
+        return OutputWriteError(self.failed)
 
     def take_resend(self, name: str) -> bool:
         if name in self._resend:
@@ -193,19 +229,29 @@ class Sink:
             return True
         return False
 
-    def close(self) -> None:
+    def close(self) -> str | None:
+        """Finish the file (its summary section) and stop the server; never raises. Returns why the file
+        could not be finished, when that is news (a recording that failed during the run said so then)."""
+        problem = None
         if self._writer is not None:
-            self._writer.close()
-            self._writer = None
+            writer, self._writer = self._writer, None
+            try:
+                writer.close()
+            except Exception as exc:  # the SDK's error type; the chunks written before stay readable
+                if self.failed is None:
+                    problem = self._failure("cannot finish", exc).args[0]
         if self.server is not None:
             self.server.stop()
             self.server = None
+        return problem
 
     def __enter__(self) -> Sink:
         return self
 
     def __exit__(self, *exc: object) -> None:
-        self.close()
+        problem = self.close()
+        if problem is not None and exc[0] is None:  # a run that failed already said why: one line
+            raise RunFailed(f"{problem}; the messages written before that are readable")
 
 
 def _listener(sink: Sink) -> Any:
@@ -287,13 +333,18 @@ class RobotChannels:
         self._reference_sent = False  # a known path goes out with the first step, at that step's time
 
     def on_step(self, row: StepRow, stats: LoopStats) -> None:
+        if self.sink.failed is not None:  # the run is stopping for it: nothing more goes to the file
+            return
         command = getattr(stats, "last_command", None)
         if command is None or command.ellipsoid_q is None:
             self.publish(row, time.time_ns())
         else:
             self.publish(row, time.time_ns(), command.ellipsoid_q, command.ellipsoid_centre)
+        self.sink.flush_due(row.t)
 
     def on_end(self, summary: Any) -> None:
+        if self.sink.failed is not None:
+            return
         self.publish_summary(summary.as_dict() if hasattr(summary, "as_dict") else summary, time.time_ns())
 
     # -- the channels --------------------------------------------------------------------------------

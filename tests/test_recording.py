@@ -6,6 +6,7 @@ and the live server seen by a plain WebSocket client on the loopback.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import csv
 import dataclasses
 import json
@@ -502,3 +503,145 @@ def test_a_bare_foxglove_flag_means_the_apps_default_address():
     for address in ("9000", "0.0.0.0:9000", "[::1]:9000"):
         assert fill(["simulate", "eight", "--foxglove", address]) == ["simulate", "eight", "--foxglove", address]
     assert fill(["simulate", "eight", "--foxglove=9000"]) == ["simulate", "eight", "--foxglove=9000"]
+
+
+# --- issue 23: an MCAP never replaces a file of the run, a recording that cannot be written is refused or
+# stops the run --------------------------------------------------------------------------------------
+
+
+def simulate(tmp_path: Path, *args: str, **popen) -> subprocess.CompletedProcess[str]:
+    argv = [*KHEPERA, "simulate", "--controller", "fl-pd", *args]
+    return subprocess.run(argv, capture_output=True, text=True, timeout=120, cwd=tmp_path, **popen)
+
+
+def only_line(done: subprocess.CompletedProcess[str], *fragments: str) -> str:
+    lines = [line for line in done.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("khepera-rhc: ") and "Traceback" not in done.stderr, done.stderr
+    for fragment in fragments:
+        assert fragment in lines[0], lines[0]
+    return lines[0]
+
+
+@pytest.mark.parametrize(
+    "log, mcap, what",
+    [
+        ("m.csv", "m.json", "the run's JSON summary"),
+        ("m.csv", "m.csv", "the run log"),
+        ("m.csv", "m.json.tmp", "the summary's reserve"),
+        ("m.csv", "path.csv", "the trajectory"),
+        ("m.csv", "sub/../path.csv", "the trajectory"),
+    ],
+)
+def test_the_mcap_is_never_one_of_the_runs_own_files_or_inputs(tmp_path: Path, log: str, mcap: str, what: str) -> None:
+    (tmp_path / "sub").mkdir()
+    trajectory = tmp_path / "path.csv"
+    trajectory.write_text("# start: 0,0,0\nt,x,y\n0,0,0\n1,0.05,0\n2,0.1,0\n")
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir() if p.is_file()}
+    done = simulate(tmp_path, "path.csv", "--log", log, "--mcap", mcap, "--overwrite")
+    assert done.returncode == 2, done.stderr
+    only_line(done, "--mcap", what)
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir() if p.is_file()} == before
+
+
+def test_a_fleet_mcap_is_never_a_robots_log_or_the_fleet_file(tmp_path: Path) -> None:
+    fleet = tmp_path / "two.toml"
+    fleet.write_text('[[robot]]\nname = "k1"\nmock = true\ntrajectory = "circle"\n')
+    for mcap, what in ((tmp_path / "D" / "k1.csv", "the run log of robot k1"), (fleet, "the fleet file")):
+        done = subprocess.run(
+            [*KHEPERA, "fleet", str(fleet), "--log-dir", str(tmp_path / "D"), "--mcap", str(mcap), "--overwrite"],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+        assert done.returncode == 2, done.stderr
+        only_line(done, what)
+    assert not (tmp_path / "D").exists()
+
+
+def test_report_never_writes_its_mcap_over_the_log_it_reads(tmp_path: Path) -> None:
+    assert simulate(tmp_path, "circle", "--duration", "1", "--log", "r.csv").returncode == 0
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    for target, what in (("r.csv", "the run log"), ("r.json", "its summary")):
+        done = subprocess.run(
+            [*KHEPERA, "report", "r.csv", "--mcap", target, "--overwrite"],
+            capture_output=True,
+            text=True,
+            cwd=tmp_path,
+            timeout=60,
+        )
+        assert done.returncode == 2, done.stderr
+        only_line(done, what)
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before
+
+
+def test_an_mcap_that_cannot_be_created_is_refused_before_anything_moves(tmp_path: Path) -> None:
+    """On a read-only filesystem the run moved and exited 0 without its recording."""
+    readonly = tmp_path / "ro"
+    readonly.mkdir()
+    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", "ro,size=64k", "tmpfs", str(readonly)], capture_output=True)
+    if mounted.returncode != 0:
+        pytest.skip(f"cannot mount a read-only tmpfs here: {mounted.stderr.decode().strip()}")
+    try:
+        done = simulate(tmp_path, "circle", "--duration", "1", "--log", "run.csv", "--mcap", str(readonly / "run.mcap"))
+        assert done.returncode == 2, done.stderr
+        only_line(done, "cannot be written", "Read-only file system")
+        assert not (tmp_path / "run.csv").exists()
+    finally:
+        subprocess.run(["umount", str(readonly)], check=True)
+
+
+def readable_states(path: Path) -> int:
+    """/NAME/state messages the mcap library reads from a file that may be cut short (no summary, a
+    partial last chunk): in file order, up to the cut."""
+    count = 0
+    with open(path, "rb") as f:
+        try:
+            for _schema, channel, _message in mcap_reader.NonSeekingReader(f).iter_messages(log_time_order=False):
+                count += channel.topic == f"/{NAME}/state"
+        except Exception:  # noqa: BLE001 - the cut: whatever the reader says about a truncated record
+            pass
+    return count
+
+
+@contextlib.contextmanager
+def small_disk(where: Path, size: str):
+    """A tmpfs of `size` at `where` (root only): a disk that fills up."""
+    where.mkdir()
+    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(where)], capture_output=True)
+    if mounted.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {mounted.stderr.decode().strip()}")
+    try:
+        yield where
+    finally:
+        subprocess.run(["umount", str(where)], check=True)
+
+
+@pytest.mark.parametrize("full", ["tmpfs", "file-size-limit"])
+def test_a_full_disk_while_recording_stops_the_run_cleanly_and_keeps_what_was_recorded(tmp_path: Path, full) -> None:
+    """A 51-line traceback from the writer's close and exit 1 while the summary said `completed`; the
+    MCAP then held 0 readable messages."""
+    import resource
+
+    limit = 60_000  # bytes: the MCAP (about 550 B a step) fills it long before the log (about 165 B)
+    with contextlib.ExitStack() as stack:
+        if full == "tmpfs":
+            disk = stack.enter_context(small_disk(tmp_path / "disk", "200k"))
+            popen = {}
+        else:
+            disk = tmp_path
+
+            def apply() -> None:  # Python ignores SIGXFSZ: a write past the limit fails with EFBIG
+                resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+
+            popen = {"preexec_fn": apply}
+        mcap = disk / "run.mcap"
+        done = simulate(tmp_path, "circle", "--duration", "300", "--log", "run.csv", "--mcap", str(mcap), **popen)
+        assert done.returncode == 1, done.stderr
+        only_line(done, "run ended: error", "cannot write the recording")
+        summary = json.loads((tmp_path / "run.json").read_text())
+        assert summary["exit"] == "error" and "recording" in summary["error"] and summary["stopped"], summary
+        rows = list(csv.DictReader((tmp_path / "run.csv").open()))
+        assert 20 < len(rows) < 300 / DEFAULT_ROBOT.sample_time and len(rows) == summary["steps"]
+        states = readable_states(mcap)
+        # Whole chunks of a second each: at most the last second (and the failing step) is lost.
+        assert len(rows) - math.ceil(1.0 / DEFAULT_ROBOT.sample_time) - 1 <= states <= len(rows), (states, len(rows))
