@@ -32,8 +32,9 @@ def reference(t: float, size: float, period: float) -> tuple[float, float]:
     return size * math.cos(s), size * math.sin(s) * math.cos(s)
 
 
-def session_config(connect: list[str], listen: list[str]) -> zenoh.Config:
-    config = zenoh.Config()
+def session_config(connect: list[str], listen: list[str], path: str | None = None) -> zenoh.Config:
+    """A peer session; `path` a Zenoh JSON5 file (examples/zenoh-secure/planner.json5: its certificate)."""
+    config = zenoh.Config.from_file(path) if path else zenoh.Config()
     config.insert_json5("mode", '"peer"')
     if connect:
         config.insert_json5("connect/endpoints", json.dumps(connect))
@@ -50,6 +51,7 @@ def main() -> None:
     parser.add_argument("--name", default="khepera", help="the robot's --name")
     parser.add_argument("--connect", action="append", default=[], metavar="ENDPOINT")
     parser.add_argument("--listen", action="append", default=[], metavar="ENDPOINT")
+    parser.add_argument("--config", metavar="FILE", help="a Zenoh JSON5 file (TLS certificates: docs/security.md)")
     parser.add_argument("--rate", type=float, default=20.0, help="points per second")
     parser.add_argument("--duration", type=float, default=40.0, help="seconds to stream, then {'end': true}")
     parser.add_argument("--size", type=float, default=0.5, help="half-width of the figure, m")
@@ -58,7 +60,14 @@ def main() -> None:
     parser.add_argument("--stop", action="store_true", help="end with {'stop': true} instead of {'end': true}")
     args = parser.parse_args()
 
-    with zenoh.open(session_config(args.connect, args.listen)) as session:
+    with zenoh.open(session_config(args.connect, args.listen, args.config)) as session:
+        # zenoh.open succeeds even when every endpoint refused us (a wrong certificate, nobody there):
+        # say so, rather than stream to nobody.
+        time.sleep(1.0)
+        linked = [str(link.dst) for link in session.info.links()]
+        for endpoint in args.connect:
+            if not any(dst.split("/", 1)[-1].rsplit(":", 1)[-1] == endpoint.rsplit(":", 1)[-1] for dst in linked):
+                print(f"planner: no session through {endpoint} (nobody listening, or refused)", flush=True)
         points = session.declare_publisher(f"khepera/{args.name}/reference")
         commands = session.declare_publisher(f"khepera/{args.name}/cmd")
         last_state: dict = {}

@@ -287,7 +287,8 @@ ZenohOpt = Annotated[
         "--zenoh",
         rich_help_panel=ZENOH_PANEL,
         help="open a Zenoh peer session: state on khepera/NAME/state, summary on khepera/NAME/summary, "
-        'a {"stop": true} on khepera/NAME/cmd stops the run (needs the zenoh extra)',
+        'a {"stop": true} on khepera/NAME/cmd stops the run; with no endpoint it listens on tcp/127.0.0.1:7447 '
+        "only (needs the zenoh extra)",
     ),
 ]
 ZenohConnectOpt = Annotated[
@@ -296,7 +297,8 @@ ZenohConnectOpt = Annotated[
         "--zenoh-connect",
         metavar="ENDPOINT",
         rich_help_panel=ZENOH_PANEL,
-        help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable; turns multicast scouting off)",
+        help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable; turns multicast scouting off; "
+        "one that gives no session within 2 s is named on stderr)",
     ),
 ]
 ZenohListenOpt = Annotated[
@@ -306,6 +308,25 @@ ZenohListenOpt = Annotated[
         metavar="ENDPOINT",
         rich_help_panel=ZENOH_PANEL,
         help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable; turns multicast scouting off)",
+    ),
+]
+ZenohScoutOpt = Annotated[
+    bool,
+    typer.Option(
+        "--zenoh-scout",
+        rich_help_panel=ZENOH_PANEL,
+        help="join the lab's network by Zenoh's multicast scouting: any host there can then reach the robot "
+        "(default: with no endpoint, listen on tcp/127.0.0.1:7447 only; see docs/security.md)",
+    ),
+]
+ZenohConfigOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--zenoh-config",
+        metavar="FILE",
+        rich_help_panel=ZENOH_PANEL,
+        help="a Zenoh JSON5 configuration: TLS, user/password authentication, access control "
+        "(examples/zenoh-secure.json5, docs/security.md); endpoints given here are added to it",
     ),
 ]
 NameOpt = Annotated[str, typer.Option(rich_help_panel=ZENOH_PANEL, help="the robot's name in every Zenoh key")]
@@ -318,13 +339,23 @@ ReferenceTimeoutOpt = Annotated[
 ]
 
 
-def _zenoh_options(zenoh: bool, connect: list[str] | None, listen: list[str] | None, name: str, timeout: float):
+def _zenoh_options(
+    zenoh: bool,
+    connect: list[str] | None,
+    listen: list[str] | None,
+    name: str,
+    timeout: float,
+    scout: bool = False,
+    config: Path | None = None,
+):
     return {
         "zenoh": zenoh,
         "zenoh_connect": tuple(connect or ()),
         "zenoh_listen": tuple(listen or ()),
         "name": name,
         "reference_timeout": timeout,
+        "zenoh_scout": scout,
+        "zenoh_config": config,
     }
 
 
@@ -402,6 +433,8 @@ def track(
     zenoh: ZenohOpt = False,
     zenoh_connect: ZenohConnectOpt = None,
     zenoh_listen: ZenohListenOpt = None,
+    zenoh_scout: ZenohScoutOpt = False,
+    zenoh_config: ZenohConfigOpt = None,
     name: NameOpt = "khepera",
     reference_timeout: ReferenceTimeoutOpt = 0.5,
     mcap: McapOpt = None,
@@ -432,7 +465,7 @@ def track(
             overwrite=overwrite,
             workspace=DEFAULT_WORKSPACE if workspace is None else workspace,
             compensate=compensate,
-            **_zenoh_options(zenoh, zenoh_connect, zenoh_listen, name, reference_timeout),
+            **_zenoh_options(zenoh, zenoh_connect, zenoh_listen, name, reference_timeout, zenoh_scout, zenoh_config),
         )
         _run(options, live, RecordingOptions(mcap, foxglove, overwrite))
 
@@ -470,6 +503,8 @@ def simulate(
     zenoh: ZenohOpt = False,
     zenoh_connect: ZenohConnectOpt = None,
     zenoh_listen: ZenohListenOpt = None,
+    zenoh_scout: ZenohScoutOpt = False,
+    zenoh_config: ZenohConfigOpt = None,
     name: NameOpt = "khepera",
     reference_timeout: ReferenceTimeoutOpt = 0.5,
     mcap: McapOpt = None,
@@ -501,7 +536,7 @@ def simulate(
         latency_ms=latency,
         jitter_ms=jitter,
         motor_lag=motor_lag,
-        **_zenoh_options(zenoh, zenoh_connect, zenoh_listen, name, reference_timeout),
+        **_zenoh_options(zenoh, zenoh_connect, zenoh_listen, name, reference_timeout, zenoh_scout, zenoh_config),
     )
     _guarded(lambda: _run(options, live, RecordingOptions(mcap, foxglove, overwrite)))
 
@@ -525,6 +560,8 @@ def fleet(
     zenoh: ZenohOpt = False,
     zenoh_connect: ZenohConnectOpt = None,
     zenoh_listen: ZenohListenOpt = None,
+    zenoh_scout: ZenohScoutOpt = False,
+    zenoh_config: ZenohConfigOpt = None,
     reference_timeout: ReferenceTimeoutOpt = 0.5,
     mcap: McapOpt = None,
     foxglove: FoxgloveOpt = None,
@@ -553,6 +590,8 @@ def fleet(
             zenoh_listen=tuple(zenoh_listen or ()),
             reference_timeout=reference_timeout,
             dead_time=dead_time,
+            zenoh_scout=zenoh_scout,
+            zenoh_config=zenoh_config,
         )
         shown = sys.stdout.isatty() if live is None else live
         recording = RecordingOptions(mcap, foxglove, overwrite)

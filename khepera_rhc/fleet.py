@@ -66,6 +66,8 @@ class FleetOptions:
     zenoh_listen: tuple[str, ...] = ()
     reference_timeout: float = 0.5
     dead_time: float = 1.0
+    zenoh_scout: bool = False
+    zenoh_config: Path | None = None
 
 
 def _start_text(value: Any, where: str) -> str:
@@ -149,6 +151,8 @@ def robot_options(fleet: FleetOptions, log_dir: Path) -> list[RunOptions]:
                 zenoh_connect=fleet.zenoh_connect,
                 zenoh_listen=fleet.zenoh_listen,
                 reference_timeout=fleet.reference_timeout,
+                zenoh_scout=fleet.zenoh_scout,
+                zenoh_config=fleet.zenoh_config,
             )
         )
     return options
@@ -277,7 +281,10 @@ def run_fleet(
         if fleet.zenoh or any(p.streamed for p in prepared):
             from khepera_rhc import zenoh_io
 
-            session = zenoh_io.open_session(zenoh_io.ZenohSettings(fleet.zenoh_connect, fleet.zenoh_listen))
+            settings = zenoh_io.ZenohSettings(
+                fleet.zenoh_connect, fleet.zenoh_listen, fleet.zenoh_scout, fleet.zenoh_config
+            )
+            session = zenoh_io.open_session(settings)
             stack.callback(session.close)
         for p, controller in zip(prepared, controllers):
             source = make_source(p)

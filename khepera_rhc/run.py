@@ -57,6 +57,8 @@ class RunOptions:
     zenoh_connect: tuple[str, ...] = ()
     zenoh_listen: tuple[str, ...] = ()
     reference_timeout: float = 0.5  # s without a fresh streamed point before the robot is held stopped
+    zenoh_scout: bool = False  # join the lab's network by multicast scouting (default: loopback only)
+    zenoh_config: Path | None = None  # a Zenoh JSON5 configuration file (TLS, authentication, access control)
 
 
 STREAMED = "zenoh"  # the trajectory argument of a reference streamed on khepera/NAME/reference
@@ -202,8 +204,13 @@ def _streamed_trajectory(options: RunOptions) -> Trajectory:
 def _check_zenoh(options: RunOptions) -> None:
     if not (math.isfinite(options.reference_timeout) and options.reference_timeout > 0):
         raise UsageError(f"--reference-timeout must be a positive number of seconds, got {options.reference_timeout}")
-    if (options.zenoh_connect or options.zenoh_listen) and not (options.zenoh or options.trajectory == STREAMED):
-        raise UsageError("--zenoh-connect and --zenoh-listen need --zenoh (or the trajectory zenoh)")
+    networked = options.zenoh_connect or options.zenoh_listen or options.zenoh_scout or options.zenoh_config
+    if networked and not (options.zenoh or options.trajectory == STREAMED):
+        raise UsageError(
+            "--zenoh-connect, --zenoh-listen, --zenoh-scout and --zenoh-config need --zenoh (or the trajectory zenoh)"
+        )
+    if options.zenoh_config is not None and not Path(options.zenoh_config).is_file():
+        raise UsageError(f"--zenoh-config {options.zenoh_config}: no such file")
     if options.zenoh or options.trajectory == STREAMED:
         from khepera_rhc.zenoh_io import check_endpoint, check_name
 
@@ -336,7 +343,11 @@ def execute(
     if prepared.uses_zenoh:  # a session that cannot open is bad input, before anything moves
         from khepera_rhc import zenoh_io
 
-        session = zenoh_io.open_session(zenoh_io.ZenohSettings(options.zenoh_connect, options.zenoh_listen))
+        session = zenoh_io.open_session(
+            zenoh_io.ZenohSettings(
+                options.zenoh_connect, options.zenoh_listen, options.zenoh_scout, options.zenoh_config
+            )
+        )
         zenoh_stack.callback(session.close)
         endpoints = zenoh_io.RobotEndpoints(session, options.name, source if prepared.streamed else None)
         observers = [*observers, endpoints.publisher]

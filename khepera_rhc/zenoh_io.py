@@ -18,9 +18,11 @@ import json
 import logging
 import math
 import os
+import re
 import threading
 from collections.abc import Mapping
 from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from khepera_rhc.errors import UsageError
@@ -56,34 +58,114 @@ def check_endpoint(endpoint: str) -> str:
     return endpoint
 
 
+DEFAULT_LISTEN = "tcp/127.0.0.1:7447"  # no endpoint given: this host only, where a local planner connects
+CONNECT_WAIT_S = 2.0  # s after opening for each connect endpoint to give a session
+
+
 @dataclass(frozen=True)
 class ZenohSettings:
+    """Where the session listens and connects. Closed by default: with no endpoint, no --zenoh-scout and no
+    --zenoh-config, it listens on DEFAULT_LISTEN only and does not scout, so no other host can join."""
+
     connect: tuple[str, ...] = ()
     listen: tuple[str, ...] = ()
+    scout: bool = False  # --zenoh-scout: join the lab's network by multicast scouting (Zenoh's default)
+    config_file: Path | None = None  # --zenoh-config: a Zenoh JSON5 file (TLS, authentication, access control)
 
 
-def open_session(settings: ZenohSettings) -> Any:
-    """A peer-mode session. With explicit endpoints, multicast and gossip scouting are off: the user said
-    where the peers are (and tests stay on the loopback). ZENOH_CONFIG, when set, is the base config."""
+def _clean(message: str) -> str:
+    """A Zenoh error on one line, without the build machine's source paths ("at /root/.cargo/...rs:61.")."""
+    return " ".join(re.sub(r"\s*\bat /\S+\.rs:\d+\.?", "", str(message)).split())[:240]
+
+
+def session_config(settings: ZenohSettings, zenoh: Any) -> Any:
+    """The session's zenoh.Config: the --zenoh-config file (else ZENOH_CONFIG) as the base, the endpoints
+    given on top; with endpoints (or none at all and no --zenoh-scout), no scouting."""
+    if settings.config_file is not None:
+        path = Path(settings.config_file)
+        if not path.is_file():
+            raise UsageError(f"--zenoh-config {path}: no such file")
+        try:
+            config = zenoh.Config.from_file(str(path))
+        except zenoh.ZError as exc:
+            raise UsageError(f"--zenoh-config {path}: {_clean(str(exc))}") from None
+    elif os.environ.get("ZENOH_CONFIG"):
+        config = zenoh.Config.from_env()
+    else:
+        config = zenoh.Config()
+        config.insert_json5("mode", '"peer"')
+    if settings.connect:
+        config.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
+    if settings.listen:
+        config.insert_json5("listen/endpoints", json.dumps(list(settings.listen)))
+    given_file = settings.config_file is not None or bool(os.environ.get("ZENOH_CONFIG"))
+    if not (settings.connect or settings.listen or settings.scout or given_file):
+        config.insert_json5("listen/endpoints", json.dumps([DEFAULT_LISTEN]))
+    if settings.connect or settings.listen or not (settings.scout or given_file):
+        config.insert_json5("scouting/multicast/enabled", "false")
+        config.insert_json5("scouting/gossip/enabled", "false")
+    return config
+
+
+def open_session(settings: ZenohSettings, wait: float = CONNECT_WAIT_S) -> Any:
+    """A session as `session_config` says. A connect endpoint that gives no session within `wait` s (nobody
+    listening, a wrong certificate or password) is named on stderr: the run goes on, but a robot that
+    expected a planner, or a planner streaming to nobody, must know."""
     try:
         import zenoh
     except ImportError:
-        raise UsageError("--zenoh needs the zenoh extra: pip install 'khepera-rhc[zenoh]'") from None
+        raise UsageError("--zenoh needs the zenoh extra: pip install -e '.[zenoh]' (from a clone)") from None
+    config = session_config(settings, zenoh)
     try:
-        config = zenoh.Config.from_env() if os.environ.get("ZENOH_CONFIG") else zenoh.Config()
-        config.insert_json5("mode", '"peer"')
-        if settings.connect:
-            config.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
-        if settings.listen:
-            config.insert_json5("listen/endpoints", json.dumps(list(settings.listen)))
-        if settings.connect or settings.listen:
-            config.insert_json5("scouting/multicast/enabled", "false")
-            config.insert_json5("scouting/gossip/enabled", "false")
-        return zenoh.open(config)
+        session = zenoh.open(config)
     except zenoh.ZError as exc:
-        endpoints = " ".join([*settings.connect, *settings.listen]) or "default"
-        message = " ".join(str(exc).split())[:200]
-        raise UsageError(f"cannot open a Zenoh session (endpoints {endpoints}): {message}") from None
+        endpoints = " ".join([*settings.connect, *settings.listen]) or DEFAULT_LISTEN
+        hint = (
+            "; is another run listening there? give --zenoh-listen or --zenoh-connect" if "in use" in str(exc) else ""
+        )
+        raise UsageError(f"cannot open a Zenoh session (endpoints {endpoints}): {_clean(str(exc))}{hint}") from None
+    missing = unconnected(session, settings.connect, wait)
+    for endpoint in missing:
+        log.warning(
+            "Zenoh: no session through %s after %g s (nobody listening, or refused: certificate, "
+            "password or access rules); nothing reaches this run that way",
+            endpoint,
+            wait,
+        )
+    return session
+
+
+def unconnected(session: Any, endpoints: tuple[str, ...], wait: float) -> list[str]:
+    """The connect endpoints without a link after at most `wait` s."""
+    import time
+
+    deadline = time.monotonic() + wait
+    while True:
+        linked = [str(link.dst) for link in session.info.links()]
+        missing = [e for e in endpoints if not any(_same_endpoint(e, dst) for dst in linked)]
+        if not missing or time.monotonic() >= deadline:
+            return missing
+        time.sleep(0.05)
+
+
+def _same_endpoint(endpoint: str, dst: str) -> bool:
+    """tcp/localhost:7447 and a link to tcp/127.0.0.1:7447 are one endpoint (metadata after ? or # aside)."""
+    import socket
+
+    def split(text: str) -> tuple[str, str, str]:
+        protocol, _, address = re.split(r"[?#]", text, maxsplit=1)[0].partition("/")
+        host, _, port = address.rpartition(":")
+        return protocol, host.strip("[]"), port
+
+    (p1, h1, port1), (p2, h2, port2) = split(endpoint), split(dst)
+    if (p1, port1) != (p2, port2):
+        return False
+    if h1 == h2:
+        return True
+    try:
+        return h2 in {info[4][0] for info in socket.getaddrinfo(h1, None)}
+    except OSError:
+        return False
 
 
 def jsonable(value: Any) -> Any:

@@ -132,7 +132,8 @@ def test_a_pause_holds_the_robot_still_bad_points_never_move_it_and_end_ends(tmp
     assert run.returncode == 0, run.describe()
     assert run.summary["exit"] == "completed"
     assert run.summary["zenoh"]["rejected_points"] == 3
-    assert "ignored a message" in run.stderr and run.stderr.count("ignored a message") == 1
+    # One line for each kind of refusal (a non-finite value, a point out of range, not JSON), not one each.
+    assert run.stderr.count("ignored a message") == 3, run.stderr
     rows = referenced(run.rows)
     statuses = [r["status"] for r in rows]
     held = [i for i, s in enumerate(statuses) if s == "no-reference"]
