@@ -386,13 +386,39 @@ def _run(options: RunOptions, live: bool | None, recording: RecordingOptions | N
                 typer.echo(f"foxglove: serving {sink.url} (Foxglove app: Open connection, Foxglove WebSocket)")
         stack.enter_context(telemetry)
         summary = execute(prepared, observers=[*observers, telemetry])  # the display is an observer too
+    lines = [
+        f"{summary.exit}: {summary.steps} steps, {indices_text(summary)}, max |cmd| {summary.max_abs_cmd}, "
+        f"misses {summary.deadline_misses}, fallbacks {summary.fallbacks}"
+    ]
+    truth = summary.true_metrics
+    if truth and not _no_referenced_step(summary):
+        lines.append(
+            f"true pose (mock): IAE {truth['IAE']:.3f} ISE {truth['ISE']:.3f} ITAE {truth['ITAE']:.3f} "
+            f"ITSE {truth['ITSE']:.3f}; final odometry error {truth['final_odometry_error_m'] * 1000:.1f} mm"
+        )
+    elif summary.true_metrics_error:
+        lines.append(f"true pose (mock): not available: {summary.true_metrics_error}")
+    log_path = Path(summary.log)
+    beside = [f"summary {log_path.with_suffix('.json')}"]
+    if options.mock:
+        beside.append(f"mock log {log_path.with_suffix('.mock.jsonl')}")
+    lines.append(f"log: {summary.log} ({', '.join(beside)})")
+    _say("\n".join(lines))
+
+
+def _no_referenced_step(summary: Any) -> bool:
+    """A streamed run that never received a point tracked nothing: its indices are no result at all."""
+    return summary.trajectory == "zenoh" and not (summary.zenoh or {}).get("received_points")
+
+
+def indices_text(summary: Any, short: bool = False) -> str:
+    """`IAE ... ISE ...` of a run's summary, or "no referenced step" when no step had a reference."""
+    if _no_referenced_step(summary):
+        return "no referenced step (no point was received), no indices"
     m = summary.metrics
-    _say(
-        f"{summary.exit}: {summary.steps} steps, IAE {m['IAE']:.3f} ISE {m['ISE']:.3f} "
-        f"ITAE {m['ITAE']:.3f} ITSE {m['ITSE']:.3f}, max |cmd| {summary.max_abs_cmd}, "
-        f"misses {summary.deadline_misses}, fallbacks {summary.fallbacks}\n"
-        f"log: {summary.log}"
-    )
+    if short:
+        return f"IAE {m['IAE']:.3f}"
+    return f"IAE {m['IAE']:.3f} ISE {m['ISE']:.3f} ITAE {m['ITAE']:.3f} ITSE {m['ITSE']:.3f}"
 
 
 @app.command(
@@ -623,10 +649,9 @@ def fleet(
             summary = robot.summary
             if summary is None:
                 continue
-            m = summary.metrics
             error = f" ({summary.error})" if summary.error else ""
             typer.echo(
-                f"{robot.name}: {summary.exit}{error}: {summary.steps} steps, IAE {m['IAE']:.3f}, "
+                f"{robot.name}: {summary.exit}{error}: {summary.steps} steps, {indices_text(summary, short=True)}, "
                 f"period p99 {summary.period_ms.get('p99') or 0:.1f} ms, log {summary.log}"
             )
         return code

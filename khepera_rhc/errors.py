@@ -17,3 +17,8 @@ class Interrupted(KeyboardInterrupt):
         self.stopped = stopped  # the robot acknowledged the D,0,0 (or never moved)
         self.commanded = commanded  # a wheel command was ever sent: the robot may have moved
         self.signal_name = signal_name  # e.g. "SIGTERM"; None when not known
+
+
+def install_hint(extra: str) -> str:
+    """How to get an optional extra, worded as the README's install does it (a clone, installed editable)."""
+    return f"pip install -e '.[{extra}]' in a clone of khepera-rhc"

@@ -15,13 +15,13 @@ from typing import Any
 
 import numpy as np
 
-from khepera_rhc.errors import UsageError
+from khepera_rhc.errors import UsageError, install_hint
 from khepera_rhc.params import DEFAULT_ROBOT
 
 # What the figure needs from a log; read_log rows or arrays keyed by these names.
 PLOT_COLUMNS = ("t", "x", "y", "theta", "x_ref", "y_ref", "error", "cmd_left", "cmd_right")
 DEFAULT_LIMIT = DEFAULT_ROBOT.max_speed  # speed units, when no summary says otherwise
-MATPLOTLIB_MISSING = "matplotlib is not installed: install the plots extra: pip install 'khepera-rhc[plots]'"
+MATPLOTLIB_MISSING = f"matplotlib is not installed: install the plots extra: {install_hint('plots')}"
 
 
 def to_columns(rows: Iterable[Mapping[str, Any]], names: Iterable[str]) -> dict[str, np.ndarray]:

@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from khepera_rhc.errors import RunFailed, UsageError
+from khepera_rhc.errors import RunFailed, UsageError, install_hint
 from khepera_rhc.observers import RunInfo
 from khepera_rhc.runlog import OutputWriteError, StepRow, check_output_is_its_own
 
@@ -41,7 +41,7 @@ FLUSH_EVERY_S = 1.0  # s of run time per MCAP chunk: a file cut short (a full di
 DEFAULT_PORT = 8765
 DEFAULT_HOST = "127.0.0.1"
 
-INSTALL_HINT = "needs the foxglove extra: pip install 'khepera-rhc[foxglove]'"
+INSTALL_HINT = f"needs the foxglove extra: {install_hint('foxglove')}"
 
 
 def parse_address(text: str) -> tuple[str, int]:

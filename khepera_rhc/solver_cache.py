@@ -9,6 +9,8 @@ from __future__ import annotations
 import sys
 import time
 
+from khepera_rhc.errors import install_hint
+
 
 def main() -> int:
     import numpy as np
@@ -17,7 +19,7 @@ def main() -> int:
     from khepera_rhc.params import robot_preset
 
     if not numba_available():
-        print("numba is not installed: rhc uses Clarabel (pip install 'khepera-rhc[numba]')", file=sys.stderr)
+        print(f"numba is not installed: rhc uses Clarabel ({install_hint('numba')})", file=sys.stderr)
         return 1
     from khepera_rhc.controllers import ipm
 

@@ -91,8 +91,14 @@ def load_trajectory(spec: str) -> Trajectory:
         return BUILTIN[spec]
     path = Path(spec)
     if path.suffix.lower() != ".csv" and not path.exists():
+        import difflib
+
+        names = [*BUILTIN, "zenoh"]  # zenoh: the reference streamed in (run.STREAMED)
+        close = difflib.get_close_matches(spec, names, n=1, cutoff=0.6)
+        hint = f"did you mean {close[0]!r}? " if close else ""
         raise UsageError(
-            f"unknown trajectory {spec!r}: use 'eight', 'circle' or the path of a CSV file with header t,x,y"
+            f"unknown trajectory {spec!r}: {hint}use 'eight', 'circle', 'zenoh' (points streamed on "
+            "khepera/NAME/reference) or the path of a CSV file with header t,x,y"
         )
     return load_csv(path)
 

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from khepera_rhc.errors import UsageError
+from khepera_rhc.errors import UsageError, install_hint
 from khepera_rhc.observers import RunInfo
 
 if TYPE_CHECKING:
@@ -114,7 +114,7 @@ def open_session(settings: ZenohSettings, wait: float = CONNECT_WAIT_S) -> Any:
     try:
         import zenoh
     except ImportError:
-        raise UsageError("--zenoh needs the zenoh extra: pip install -e '.[zenoh]' (from a clone)") from None
+        raise UsageError(f"--zenoh needs the zenoh extra: {install_hint('zenoh')}") from None
     config = session_config(settings, zenoh)
     try:
         session = zenoh.open(config)

@@ -59,3 +59,25 @@ def test_quiet_keeps_the_drivers_warnings_for_verbose(tmp_path):
     assert "link-lost" in quiet.stderr and "khepera-rhc: drivers." not in quiet.stderr
     # the driver's account: its retries, the requests it gave up on, the stop at close not acknowledged
     assert any(line.startswith("khepera-rhc: drivers.") for line in loud.stderr.splitlines()), loud.stderr
+
+
+def test_library_noise_is_hidden_unless_verbose_then_rate_limited_without_build_paths(capsys) -> None:
+    """A garbage WebSocket client made the Foxglove SDK put 372 lines on stderr in 10 s; Zenoh's errors
+    named the build machine's source files."""
+    import logging
+
+    from khepera_rhc.cli import LIBRARY_BURST, configure_logging
+
+    library = logging.getLogger("foxglove.websocket.server")
+    configure_logging(0)
+    for _ in range(50):
+        library.warning("bad client frame")
+    assert capsys.readouterr().err == ""
+    configure_logging(1)
+    for i in range(50):
+        library.warning("bad client frame %d at /root/.cargo/git/checkouts/zenoh/io/src/tcp.rs:61.", i)
+    lines = capsys.readouterr().err.splitlines()
+    assert len(lines) == LIBRARY_BURST, lines
+    assert all(line.startswith("khepera-rhc: foxglove.websocket.server: bad client frame") for line in lines)
+    assert not any(".cargo" in line or ".rs:" in line for line in lines), lines
+    configure_logging(0)

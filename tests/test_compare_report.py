@@ -251,7 +251,7 @@ def test_plots_without_matplotlib_say_how_to_install_it(monkeypatch, tmp_path):
     from khepera_rhc import plots
 
     monkeypatch.setitem(sys.modules, "matplotlib", None)
-    with pytest.raises(UsageError, match=r"pip install 'khepera-rhc\[plots\]'"):
+    with pytest.raises(UsageError, match=r"pip install -e '\.\[plots\]'"):  # as the README installs
         plots.draw_run({c: [0.0, DEFAULT_ROBOT.sample_time] for c in plots.PLOT_COLUMNS}, tmp_path / "x.png")
 
 

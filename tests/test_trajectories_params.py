@@ -69,8 +69,11 @@ def test_bad_csv_trajectories(tmp_path, text, message):
 
 
 def test_unknown_trajectory_and_missing_file():
-    with pytest.raises(UsageError, match="unknown trajectory"):
+    with pytest.raises(UsageError, match="unknown trajectory") as refused:
         load_trajectory("square")
+    assert "did you mean" not in str(refused.value) and "'zenoh'" in str(refused.value)
+    with pytest.raises(UsageError, match="did you mean 'eight'"):
+        load_trajectory("eigth")
     with pytest.raises(UsageError, match="does not exist"):
         load_trajectory("/nonexistent/path.csv")
 

@@ -29,7 +29,7 @@ from khepera_rhc.controllers.lmi23 import (
     scaled_instance,
     strictly_feasible_point,
 )
-from khepera_rhc.errors import UsageError
+from khepera_rhc.errors import UsageError, install_hint
 from khepera_rhc.params import RobotParams, check_positive_definite, override
 from khepera_rhc.reference import ReferenceWindow
 
@@ -158,7 +158,7 @@ class RecedingHorizonController:
 
     def _make_online_problem(self) -> OnlineSolver:
         if self.solver == "ipm" and not numba_available():
-            log.warning("rhc: numba is not installed; solving (23) with Clarabel (pip install 'khepera-rhc[numba]')")
+            log.warning("rhc: numba is not installed; solving (23) with Clarabel (%s)", install_hint("numba"))
             self.solver = "clarabel"
         return online_solver(self.solver, self.weights)
 

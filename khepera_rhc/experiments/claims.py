@@ -87,7 +87,7 @@ def claim_limit(runs: Mapping[Case, RunResult] | None, limit: int | None = None)
     for case in RHC_CASES:
         r = runs[case]
         ok &= r.violations == 0 and r.max_abs_cmd is not None and r.max_abs_cmd <= limit
-        parts.append(f"{case[1]} exp{case[2]}: violations {r.violations}, max |cmd| {r.max_abs_cmd}")
+        parts.append(f"{case[1]} exp{case[2]}: asked beyond the limit {r.violations}, max |cmd| {r.max_abs_cmd}")
     return ("holds" if ok else "does not hold"), "; ".join([f"limit {limit}", *parts])
 
 
@@ -170,7 +170,7 @@ def evaluate_claims(runs: Mapping[Case, RunResult], controllers: list[str]) -> l
         claims.append(Claim(text, ours_check[0], ours_check[1], paper_text))
 
     add(
-        "rhc respects the wheel limit at every step (violations 0, max |cmd| <= limit)",
+        "rhc respects the wheel limit at every step (no step asked beyond it, max |cmd| <= limit)",
         claim_limit(completed, limit),
         claim_limit(None),
     )

@@ -88,7 +88,7 @@ def rich_table(table: str, rows: list[dict[str, Any]]) -> Table:
         out.add_column(f"{i}\nours", justify="right")
         out.add_column(f"{i}\npaper", justify="right", style="dim")
     out.add_column("max\n|cmd|", justify="right")
-    out.add_column("viol.", justify="right")
+    out.add_column("asked\n>limit", justify="right")  # steps whose demand exceeded the limit (then clamped)
     notes = any(_status_note(row) for row in rows)
     if notes:
         out.add_column("", no_wrap=True)
@@ -108,7 +108,7 @@ def markdown_table(table: str, rows: list[dict[str, Any]]) -> str:
     header = (
         ["controller"]
         + [f"{i} {w}" for i in INDICES for w in ("ours", "paper")]
-        + ["max \\|cmd\\|", "violations", "note"]
+        + ["max \\|cmd\\|", "steps asked beyond the limit", "note"]
     )
     lines = [
         f"### {_table_title(table)}",
@@ -144,7 +144,11 @@ def markdown_report(
         f"Simulated with the `{PRESET}` preset (R = {robot.wheel_radius:g} m, D = {robot.wheel_distance:g} m, "
         f"Ts = {robot.sample_time:g} s, limit {robot.max_speed} speed units) "
         "on the ideal kinematic robot; the paper's figures are from the real Khepera IV. "
-        f"{len(runs)} runs in {elapsed:.1f} s.",
+        f'{len(runs)} runs in {elapsed:.1f} s{_load()}. "max |cmd|" is the largest wheel command sent; '
+        '"steps asked beyond the limit" counts the steps whose law asked a wheel for more than the limit '
+        "(the command sent was clamped to it), not commands beyond it.",
+        "",
+        "This file is written whole by `khepera-rhc compare --markdown FILE`: edits are lost when it is run again.",
         "",
     ]
     for table in (*CASE_TABLES, "V"):
@@ -160,6 +164,18 @@ def markdown_report(
             f"Figures: `{plots_dir}/<trajectory>-exp<experiment>-<controller>.png`; logs: `{plots_dir}/logs/`.",
         ]
     return "\n".join(parts) + "\n"
+
+
+def _load() -> str:
+    """The machine's load while the runs took their time, when it can be read: the time means little
+    without it."""
+    import os
+
+    try:
+        load = os.getloadavg()[0]
+    except OSError:
+        return ""
+    return f" (load average {load:.1f} on {os.cpu_count()} cores)"
 
 
 def console(stderr: bool = False) -> Console:
