@@ -76,10 +76,9 @@ def _quiet_libraries(verbosity: int, handler_type: type) -> None:
     lines in 10 s) are hidden unless -v, then rate-limited and without build-machine source paths: what
     matters to the run reaches the user as the command's own line."""
     import logging
-    import re
     import time
 
-    source_path = re.compile(r"\s*\bat /\S+\.rs:\d+\.?")
+    from khepera_rhc.errors import without_build_paths
 
     class RateLimited(logging.Filter):
         def __init__(self) -> None:
@@ -97,7 +96,7 @@ def _quiet_libraries(verbosity: int, handler_type: type) -> None:
                 self.dropped += 1
                 return False
             self.shown += 1
-            record.msg, record.args = source_path.sub("", record.getMessage()), ()
+            record.msg, record.args = without_build_paths(record.getMessage()), ()
             return True
 
     for name in LIBRARY_LOGGERS:

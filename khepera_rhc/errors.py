@@ -1,5 +1,7 @@
 """Errors the CLI turns into one clear line and an exit code."""
 
+import re
+
 
 class UsageError(Exception):
     """Bad input from the user (a file, a flag, a value): exit 2, before anything moves."""
@@ -22,3 +24,12 @@ class Interrupted(KeyboardInterrupt):
 def install_hint(extra: str) -> str:
     """How to get an optional extra, worded as the README's install does it (a clone, installed editable)."""
     return f"pip install -e '.[{extra}]' in a clone of khepera-rhc"
+
+
+_BUILD_PATH = re.compile(r"\s*\bat /\S+\.rs:\d+\.?")  # a native library's source location
+
+
+def without_build_paths(text: str) -> str:
+    """A native library's message without the paths of the machine it was built on ("at /root/.cargo/
+    .../tcp.rs:61."): they mean nothing to a user and take half the line."""
+    return _BUILD_PATH.sub("", text)

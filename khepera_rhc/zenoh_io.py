@@ -25,7 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from khepera_rhc.errors import UsageError, install_hint
+from khepera_rhc.errors import UsageError, install_hint, without_build_paths
 from khepera_rhc.observers import RunInfo
 
 if TYPE_CHECKING:
@@ -75,7 +75,7 @@ class ZenohSettings:
 
 def _clean(message: str) -> str:
     """A Zenoh error on one line, without the build machine's source paths ("at /root/.cargo/...rs:61.")."""
-    return " ".join(re.sub(r"\s*\bat /\S+\.rs:\d+\.?", "", str(message)).split())[:240]
+    return " ".join(without_build_paths(str(message)).split())[:240]
 
 
 def session_config(settings: ZenohSettings, zenoh: Any) -> Any:

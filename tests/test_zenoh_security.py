@@ -252,3 +252,22 @@ def test_a_connect_endpoint_that_gives_no_session_is_named(tmp_path: Path) -> No
     assert done.returncode == 0, done.stderr
     lines = [line for line in done.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and f"no session through {nobody}" in lines[0], done.stderr
+
+
+def test_a_busy_listen_endpoint_is_refused_in_one_line_without_build_paths(tmp_path: Path) -> None:
+    """Zenoh's errors named files of the machine the wheel was built on (/root/.cargo/...rs:61)."""
+    port = free_port()
+    config = zenoh.Config()
+    config.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    config.insert_json5("scouting/multicast/enabled", "false")
+    with zenoh.open(config):
+        done = subprocess.run(
+            [*KHEPERA, "simulate", "eight", "--zenoh", "--zenoh-listen", f"tcp/127.0.0.1:{port}",
+             "--log", str(tmp_path / "run.csv")],
+            capture_output=True, text=True, timeout=120,
+        )  # fmt: skip
+    assert done.returncode == 2, done.stderr
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Address already in use" in lines[0] and "another run" in lines[0], lines
+    assert ".rs:" not in lines[0] and ".cargo" not in lines[0], lines
+    assert not (tmp_path / "run.csv").exists()
