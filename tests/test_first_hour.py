@@ -41,7 +41,7 @@ def test_a_streamed_run_without_a_point_says_no_referenced_step(tmp_path: Path) 
 def test_compares_wheel_column_names_what_it_counts() -> None:
     from khepera_rhc.experiments.render import markdown_table, rich_table
 
-    row = {"controller": "rhc", "label": "rhc", "ours": None, "paper": None, "max_abs_cmd": 250, "violations": 3}
+    row = {"controller": "rhc", "label": "rhc", "ours": None, "paper": None, "max_abs_cmd": 17, "violations": 3}
     row["status"] = "completed"
     header = markdown_table("I", [row]).splitlines()[2]
     assert "steps asked beyond the limit" in header and "violations" not in header

@@ -46,7 +46,6 @@ SOCKETS = r"""
 import json, subprocess, sys, time
 argv = json.loads(sys.argv[1])
 run = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-time.sleep(float(sys.argv[2]))  # the session is open by then: the run is past its start
 def table(name):
     rows = []
     for line in open(f"/proc/net/{name}").read().splitlines()[1:]:
@@ -54,6 +53,14 @@ def table(name):
         address, port = local.rsplit(":", 1)
         rows.append({"address": address, "port": int(port, 16), "state": state})
     return rows
+# The session is open once the run listens (in this namespace it is the only process): however long a
+# loaded machine takes to get there, then a little more for the rest of the session's sockets.
+until = time.monotonic() + float(sys.argv[2])
+while run.poll() is None and time.monotonic() < until:
+    if any(s["state"] == "0A" for s in table("tcp") + table("tcp6")):
+        break
+    time.sleep(0.05)
+time.sleep(1.0)
 found = {name: table(name) for name in ("tcp", "tcp6", "udp", "udp6")}
 run.terminate()
 out, err = run.communicate(timeout=30)
@@ -61,13 +68,17 @@ print(json.dumps({"sockets": found, "returncode": run.returncode, "stderr": err}
 """
 
 
-def sockets_of_a_run(tmp_path: Path, *args: str, settle: float = 4.0) -> dict:
-    """Run `khepera-rhc ARGS` alone in a private network namespace; its sockets after `settle` s."""
+def sockets_of_a_run(tmp_path: Path, *args: str, wait: float = 90.0) -> dict:
+    """Run `khepera-rhc ARGS` alone in a private network namespace; its sockets once it listens (at most
+    `wait` s)."""
     if os.geteuid() != 0 or shutil.which("unshare") is None:
         pytest.skip("needs root and unshare for a private network namespace")
     argv = [*KHEPERA, *args, "--log", str(tmp_path / "run.csv"), "--no-live"]
-    script = f"ip link set lo up && {sys.executable} -c '{SOCKETS}' '{json.dumps(argv)}' {settle}"
-    done = subprocess.run(["unshare", "-n", "sh", "-c", script], capture_output=True, text=True, timeout=120)
+    helper = tmp_path / "sockets.py"
+    helper.write_text(SOCKETS)
+    script = 'ip link set lo up && "$0" "$1" "$2" "$3"'  # the arguments unquoted by no shell
+    command = ["unshare", "-n", "sh", "-c", script, sys.executable, str(helper), json.dumps(argv), str(wait)]
+    done = subprocess.run(command, capture_output=True, text=True, timeout=180)
     if done.returncode != 0 and "unshare" in done.stderr:
         pytest.skip(f"no private network namespace here: {done.stderr.strip()}")
     assert done.returncode == 0, done.stderr
