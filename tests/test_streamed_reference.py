@@ -323,3 +323,24 @@ def test_any_stop_key_stops_the_run(message):
     assert not commands.stop_requested() and commands.rejected == 2
     session.callback(Sample(message))
     assert commands.stop_requested()
+
+
+def test_the_live_panel_shows_the_refused_points_and_waits_for_the_first_point():
+    import io
+
+    from rich.console import Console
+
+    from khepera_rhc.observers import RunInfo
+    from khepera_rhc.runlog import StepRow
+    from khepera_rhc.telemetry import LiveTelemetry
+
+    console = Console(file=io.StringIO(), width=120)
+    panel = LiveTelemetry("zenoh · rhc", 100, TS, 800, console=console, streamed=True)
+    panel.on_start(RunInfo("k", "zenoh", "rhc", TS, 800, 100, None, rejected_points=lambda: 4))
+    nan = float("nan")
+    row = StepRow(0, 0.0, 0.6, 0.0, math.pi, nan, nan, nan, 0, 0, 0, 0, None, None, "no-reference")
+    stats = type("Stats", (), {"deadline_misses": 0, "fallbacks": 0, "clamps": 0, "failed_steps": 0})()
+    panel(row, stats)
+    console.print(panel._render())
+    text = console.file.getvalue()
+    assert "rejected points 4" in text and "no point yet" in text and "nan" not in text.lower(), text
