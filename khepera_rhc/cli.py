@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import os
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from enum import StrEnum
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any, TextIO  # Any: a command's result, whatever it returns
@@ -34,6 +34,7 @@ app = typer.Typer(
 )
 
 LOGGERS = ("drivers", "khepera_rhc")  # the link's events are logged under `drivers`
+RUN_COMMANDS = ("track", "simulate", "fleet")  # they drive robots: they keep the stop-signal handlers
 
 
 def configure_logging(verbosity: int) -> None:
@@ -54,12 +55,58 @@ def configure_logging(verbosity: int) -> None:
             pass
 
     level = logging.WARNING if verbosity <= 0 else logging.INFO if verbosity == 1 else logging.DEBUG
+    _quiet_libraries(verbosity, StderrHandler)
     for name in LOGGERS:
         logger = logging.getLogger(name)
         logger.setLevel(logging.ERROR if name == "drivers" and verbosity <= 0 else level)
         if not any(getattr(h, "khepera_rhc_cli", False) for h in logger.handlers):
             handler = StderrHandler()
             handler.khepera_rhc_cli = True  # type: ignore[attr-defined]  # installed once per process
+            handler.setFormatter(logging.Formatter("khepera-rhc: %(name)s: %(message)s"))
+            logger.addHandler(handler)
+        logger.propagate = False
+
+
+LIBRARY_LOGGERS = ("foxglove", "zenoh")  # native libraries that log through Python's logging
+LIBRARY_BURST = 5  # messages per logger per LIBRARY_WINDOW_S shown with -v; the rest counted
+LIBRARY_WINDOW_S = 10.0
+
+
+def _quiet_libraries(verbosity: int, handler_type: type) -> None:
+    """The optional libraries' own messages (a garbage WebSocket client made the Foxglove SDK log 372
+    lines in 10 s) are hidden unless -v, then rate-limited and without build-machine source paths: what
+    matters to the run reaches the user as the command's own line."""
+    import logging
+    import time
+
+    from khepera_rhc.errors import without_build_paths
+
+    class RateLimited(logging.Filter):
+        def __init__(self) -> None:
+            super().__init__()
+            self.window_start, self.shown, self.dropped = -LIBRARY_WINDOW_S, 0, 0
+
+        def filter(self, record: logging.LogRecord) -> bool:
+            now = time.monotonic()
+            if now - self.window_start >= LIBRARY_WINDOW_S:
+                if self.dropped:
+                    record.msg = f"{record.getMessage()} ({self.dropped} more messages were not shown)"
+                    record.args = ()
+                self.window_start, self.shown, self.dropped = now, 0, 0
+            if self.shown >= LIBRARY_BURST:
+                self.dropped += 1
+                return False
+            self.shown += 1
+            record.msg, record.args = without_build_paths(record.getMessage()), ()
+            return True
+
+    for name in LIBRARY_LOGGERS:
+        logger = logging.getLogger(name)
+        logger.setLevel(logging.WARNING if verbosity >= 1 else logging.CRITICAL + 1)
+        if not any(getattr(h, "khepera_rhc_cli", False) for h in logger.handlers):
+            handler = handler_type()
+            handler.khepera_rhc_cli = True  # installed once per process
+            handler.addFilter(RateLimited())
             handler.setFormatter(logging.Formatter("khepera-rhc: %(name)s: %(message)s"))
             logger.addHandler(handler)
         logger.propagate = False
@@ -75,18 +122,34 @@ def _print_version(value: bool) -> None:
 
 @app.callback()
 def global_options(
+    ctx: typer.Context,
     verbose: int = typer.Option(
         0,
         "--verbose",
         "-v",
         count=True,
-        help="diagnostics on stderr: -v the link's events (retries, timeouts, reconnects), -vv every detail",
+        help="diagnostics on stderr: -v the link's events (retries, timeouts, reconnects) and the Foxglove "
+        "and Zenoh libraries' warnings (rate-limited), -vv every detail",
     ),
     version: bool = typer.Option(
         False, "--version", is_eager=True, callback=_print_version, help="print the version and exit"
     ),
 ) -> None:
     configure_logging(verbose)
+    _settle_startup_signals(ctx.invoked_subcommand)
+
+
+def _settle_startup_signals(command: str | None) -> None:
+    """`khepera_rhc.launch` took over the stop signals before the imports: a signal that came meanwhile
+    ends the process now (exit 130, one line); a command that drives no robot gets the default
+    handlers back, so it stops as any program does."""
+    from khepera_rhc.interrupts import interrupts, signal_name
+    from khepera_rhc.results import EXIT_INTERRUPTED
+
+    if interrupts.requested is not None:
+        _fail(f"interrupted by {signal_name(interrupts.requested)} while starting; nothing was done", EXIT_INTERRUPTED)
+    if command not in RUN_COMMANDS:
+        interrupts.restore()
 
 
 class Robot(StrEnum):
@@ -226,7 +289,8 @@ ZenohOpt = Annotated[
         "--zenoh",
         rich_help_panel=ZENOH_PANEL,
         help="open a Zenoh peer session: state on khepera/NAME/state, summary on khepera/NAME/summary, "
-        'a {"stop": true} on khepera/NAME/cmd stops the run (needs the zenoh extra)',
+        'a {"stop": true} on khepera/NAME/cmd stops the run; with no endpoint it listens on tcp/127.0.0.1:7447 '
+        "only (needs the zenoh extra)",
     ),
 ]
 ZenohConnectOpt = Annotated[
@@ -235,7 +299,8 @@ ZenohConnectOpt = Annotated[
         "--zenoh-connect",
         metavar="ENDPOINT",
         rich_help_panel=ZENOH_PANEL,
-        help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable; turns multicast scouting off)",
+        help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable; turns multicast scouting off; "
+        "one that gives no session within 2 s is named on stderr)",
     ),
 ]
 ZenohListenOpt = Annotated[
@@ -245,6 +310,25 @@ ZenohListenOpt = Annotated[
         metavar="ENDPOINT",
         rich_help_panel=ZENOH_PANEL,
         help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable; turns multicast scouting off)",
+    ),
+]
+ZenohScoutOpt = Annotated[
+    bool,
+    typer.Option(
+        "--zenoh-scout",
+        rich_help_panel=ZENOH_PANEL,
+        help="join the lab's network by Zenoh's multicast scouting: any host there can then reach the robot "
+        "(default: with no endpoint, listen on tcp/127.0.0.1:7447 only; see docs/security.md)",
+    ),
+]
+ZenohConfigOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--zenoh-config",
+        metavar="FILE",
+        rich_help_panel=ZENOH_PANEL,
+        help="a Zenoh JSON5 configuration: TLS, user/password authentication, access control "
+        "(examples/zenoh-secure.json5, docs/security.md); endpoints given here are added to it",
     ),
 ]
 NameOpt = Annotated[str, typer.Option(rich_help_panel=ZENOH_PANEL, help="the robot's name in every Zenoh key")]
@@ -258,7 +342,13 @@ ReferenceTimeoutOpt = Annotated[
 
 
 def _zenoh_options(
-    zenoh: bool, connect: list[str] | None, listen: list[str] | None, name: str, timeout: float
+    zenoh: bool,
+    connect: list[str] | None,
+    listen: list[str] | None,
+    name: str,
+    timeout: float,
+    scout: bool = False,
+    config: Path | None = None,
 ) -> dict[str, Any]:  # Any: RunOptions' fields, by name
     return {
         "zenoh": zenoh,
@@ -266,17 +356,23 @@ def _zenoh_options(
         "zenoh_listen": tuple(listen or ()),
         "name": name,
         "reference_timeout": timeout,
+        "zenoh_scout": scout,
+        "zenoh_config": config,
     }
 
 
 def _open_recording(
-    stack: contextlib.ExitStack[bool | None], recording: RecordingOptions | None, names: list[str]
+    stack: contextlib.ExitStack[bool | None],
+    recording: RecordingOptions | None,
+    names: list[str],
+    taken: Sequence[tuple[str, Path]] = (),
 ) -> dict[str, RobotChannels]:
     """The MCAP file and the Foxglove server (one for every robot named), in `stack`; each robot's
-    recorder by name. Before anything moves: an existing --mcap file or a busy port is bad usage (exit 2)."""
+    recorder by name. Before anything moves: an existing --mcap file, one that is among the `taken`
+    files (the runs' own and their inputs) or a busy port is bad usage (exit 2)."""
     if recording is None or not recording.wanted:
         return {}
-    sink, channels = recording.open(names)
+    sink, channels = recording.open(names, taken=list(taken))
     stack.enter_context(sink)
     if sink.url:
         typer.echo(f"foxglove: serving {sink.url} (Foxglove app: Open connection, Foxglove WebSocket)")
@@ -288,7 +384,7 @@ def _run(options: RunOptions, live: bool | None, recording: RecordingOptions | N
 
     from khepera_rhc.interrupts import interrupts
     from khepera_rhc.observers.telemetry import make_telemetry
-    from khepera_rhc.run import execute, prepare
+    from khepera_rhc.run import execute, prepare, run_files
 
     # For the rest of the process: a Ctrl-C or SIGTERM from here on ends the run cleanly (exit 130),
     # and once the run has ended more of them cannot cut the summary or the exit code short.
@@ -299,16 +395,44 @@ def _run(options: RunOptions, live: bool | None, recording: RecordingOptions | N
     robot = prepared.config.robot
     telemetry = make_telemetry(live, title, prepared.steps, robot.sample_time, robot.max_speed, prepared.streamed)
     with contextlib.ExitStack() as stack:
-        observers = list(_open_recording(stack, recording, [options.name]).values())
+        # The MCAP is never one of the run's own files or inputs.
+        taken = run_files(options, prepared.log_path)
+        observers = list(_open_recording(stack, recording, [options.name], taken).values())
         stack.enter_context(telemetry)
         summary = execute(prepared, observers=[*observers, telemetry])  # the display is an observer too
+    lines = [
+        f"{summary.exit}: {summary.steps} steps, {indices_text(summary)}, max |cmd| {summary.max_abs_cmd}, "
+        f"misses {summary.deadline_misses}, fallbacks {summary.fallbacks}"
+    ]
+    truth = summary.true_metrics
+    if truth and not _no_referenced_step(summary):
+        lines.append(
+            f"true pose (mock): IAE {truth['IAE']:.3f} ISE {truth['ISE']:.3f} ITAE {truth['ITAE']:.3f} "
+            f"ITSE {truth['ITSE']:.3f}; final odometry error {truth['final_odometry_error_m'] * 1000:.1f} mm"
+        )
+    elif summary.true_metrics_error:
+        lines.append(f"true pose (mock): not available: {summary.true_metrics_error}")
+    log_path = Path(summary.log)
+    beside = [f"summary {log_path.with_suffix('.json')}"]
+    if options.mock:
+        beside.append(f"mock log {log_path.with_suffix('.mock.jsonl')}")
+    lines.append(f"log: {summary.log} ({', '.join(beside)})")
+    _say("\n".join(lines))
+
+
+def _no_referenced_step(summary: Any) -> bool:
+    """A streamed run that never received a point tracked nothing: its indices are no result at all."""
+    return summary.trajectory == "zenoh" and not (summary.zenoh or {}).get("received_points")
+
+
+def indices_text(summary: Any, short: bool = False) -> str:
+    """`IAE ... ISE ...` of a run's summary, or "no referenced step" when no step had a reference."""
+    if _no_referenced_step(summary):
+        return "no referenced step (no point was received), no indices"
     m = summary.metrics
-    _say(
-        f"{summary.exit}: {summary.steps} steps, IAE {m['IAE']:.3f} ISE {m['ISE']:.3f} "
-        f"ITAE {m['ITAE']:.3f} ITSE {m['ITSE']:.3f}, max |cmd| {summary.max_abs_cmd}, "
-        f"misses {summary.deadline_misses}, fallbacks {summary.fallbacks}\n"
-        f"log: {summary.log}"
-    )
+    if short:
+        return f"IAE {m['IAE']:.3f}"
+    return f"IAE {m['IAE']:.3f} ISE {m['ISE']:.3f} ITAE {m['ITAE']:.3f} ITSE {m['ITSE']:.3f}"
 
 
 @app.command(
@@ -349,6 +473,8 @@ def track(
     zenoh: ZenohOpt = False,
     zenoh_connect: ZenohConnectOpt = None,
     zenoh_listen: ZenohListenOpt = None,
+    zenoh_scout: ZenohScoutOpt = False,
+    zenoh_config: ZenohConfigOpt = None,
     name: NameOpt = "khepera",
     reference_timeout: ReferenceTimeoutOpt = 0.5,
     mcap: McapOpt = None,
@@ -379,7 +505,7 @@ def track(
             overwrite=overwrite,
             workspace=DEFAULT_WORKSPACE if workspace is None else workspace,
             compensate=compensate,
-            **_zenoh_options(zenoh, zenoh_connect, zenoh_listen, name, reference_timeout),
+            **_zenoh_options(zenoh, zenoh_connect, zenoh_listen, name, reference_timeout, zenoh_scout, zenoh_config),
         )
         _run(options, live, RecordingOptions(mcap, foxglove, overwrite))
 
@@ -417,6 +543,8 @@ def simulate(
     zenoh: ZenohOpt = False,
     zenoh_connect: ZenohConnectOpt = None,
     zenoh_listen: ZenohListenOpt = None,
+    zenoh_scout: ZenohScoutOpt = False,
+    zenoh_config: ZenohConfigOpt = None,
     name: NameOpt = "khepera",
     reference_timeout: ReferenceTimeoutOpt = 0.5,
     mcap: McapOpt = None,
@@ -448,7 +576,7 @@ def simulate(
         latency_ms=latency,
         jitter_ms=jitter,
         motor_lag=motor_lag,
-        **_zenoh_options(zenoh, zenoh_connect, zenoh_listen, name, reference_timeout),
+        **_zenoh_options(zenoh, zenoh_connect, zenoh_listen, name, reference_timeout, zenoh_scout, zenoh_config),
     )
     _guarded(lambda: _run(options, live, RecordingOptions(mcap, foxglove, overwrite)))
 
@@ -472,6 +600,8 @@ def fleet(
     zenoh: ZenohOpt = False,
     zenoh_connect: ZenohConnectOpt = None,
     zenoh_listen: ZenohListenOpt = None,
+    zenoh_scout: ZenohScoutOpt = False,
+    zenoh_config: ZenohConfigOpt = None,
     reference_timeout: ReferenceTimeoutOpt = 0.5,
     mcap: McapOpt = None,
     foxglove: FoxgloveOpt = None,
@@ -486,6 +616,7 @@ def fleet(
 
     from khepera_rhc.fleet import FleetOptions, dashboard, robot_options, run_fleet
     from khepera_rhc.observers.recording import RecordingOptions
+    from khepera_rhc.run import run_files
 
     def action() -> int:
         from khepera_rhc.interrupts import interrupts
@@ -503,15 +634,22 @@ def fleet(
             reference_timeout=reference_timeout,
             dead_time=dead_time,
             overwrite=overwrite,
+            zenoh_scout=zenoh_scout,
+            zenoh_config=zenoh_config,
         )
         shown = sys.stdout.isatty() if live is None else live
         recording = RecordingOptions(mcap, foxglove, overwrite)
         with contextlib.ExitStack() as stack:
-            # One file and one server for the fleet, channels per robot name.
-            names = (
-                [o.name for o in robot_options(options, options.log_dir or Path("runs"))] if recording.wanted else []
-            )
-            recorders = _open_recording(stack, recording, names)
+            # One file and one server for the fleet, channels per robot name; never one of the robots'
+            # files or the fleet file.
+            planned = robot_options(options, options.log_dir or Path("runs")) if recording.wanted else []
+            taken = [("the fleet file", fleet_file)]
+            for robot_run in planned:
+                assert robot_run.log is not None  # robot_options gives every robot its log
+                taken += [
+                    (f"{what} of robot {robot_run.name}", path) for what, path in run_files(robot_run, robot_run.log)
+                ]
+            recorders = _open_recording(stack, recording, [o.name for o in planned], taken)
             code, robots = run_fleet(
                 options,
                 display=lambda robots: dashboard(robots, shown),
@@ -521,10 +659,9 @@ def fleet(
             summary = robot.summary
             if summary is None:
                 continue
-            m = summary.metrics
             error = f" ({summary.error})" if summary.error else ""
             typer.echo(
-                f"{robot.name}: {summary.exit}{error}: {summary.steps} steps, IAE {m['IAE']:.3f}, "
+                f"{robot.name}: {summary.exit}{error}: {summary.steps} steps, {indices_text(summary, short=True)}, "
                 f"period p99 {summary.period_ms.get('p99') or 0:.1f} ms, log {summary.log}"
             )
         for robot in robots:  # one line per robot whose run did not end well, as track's one line

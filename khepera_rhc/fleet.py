@@ -60,6 +60,8 @@ class FleetOptions:
     reference_timeout: float = 0.5
     dead_time: float = 1.0
     overwrite: bool = False  # replace existing logs and summaries (and the --mcap file)
+    zenoh_scout: bool = False
+    zenoh_config: Path | None = None
 
 
 def _start_text(value: Any, where: str) -> str:  # Any: a TOML value, checked here
@@ -153,6 +155,8 @@ def robot_options(fleet: FleetOptions, log_dir: Path) -> list[RunOptions]:
                 zenoh_listen=fleet.zenoh_listen,
                 reference_timeout=fleet.reference_timeout,
                 overwrite=fleet.overwrite,
+                zenoh_scout=fleet.zenoh_scout,
+                zenoh_config=fleet.zenoh_config,
             )
         )
     return options
@@ -293,7 +297,10 @@ def run_fleet(
         if any(p.uses_zenoh for p in prepared):
             from khepera_rhc.observers import zenoh_io
 
-            zenoh_session = zenoh_io.open_session(zenoh_io.ZenohSettings(fleet.zenoh_connect, fleet.zenoh_listen))
+            settings = zenoh_io.ZenohSettings(
+                fleet.zenoh_connect, fleet.zenoh_listen, fleet.zenoh_scout, fleet.zenoh_config
+            )
+            zenoh_session = zenoh_io.open_session(settings)
             stack.callback(zenoh_session.close)  # after every robot's summary went out on it
         switch_interval = sys.getswitchinterval()
         # A robot's thread that wakes at its deadline while another computes waits for the GIL up to

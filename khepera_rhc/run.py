@@ -22,7 +22,14 @@ from khepera_rhc.observers import DEFAULT_NAME, Observers, RunInfo, RunObserver,
 from khepera_rhc.params import Config, load_config
 from khepera_rhc.reference import Reference, StreamedReference
 from khepera_rhc.results import EXIT_FAILED, RunExit, RunMode, RunSummary, exit_code
-from khepera_rhc.runlog import RunLog, check_log_target, default_log_path, summary_path_of
+from khepera_rhc.runlog import (
+    RunLog,
+    check_log_target,
+    default_log_path,
+    same_file,
+    summary_path_of,
+    summary_reserve_of,
+)
 from khepera_rhc.trajectories import DEFAULT_WORKSPACE, Trajectory, check_reachable, load_trajectory, parse_pose
 
 if TYPE_CHECKING:
@@ -61,6 +68,8 @@ class RunOptions:
     zenoh_connect: tuple[str, ...] = ()
     zenoh_listen: tuple[str, ...] = ()
     reference_timeout: float = 0.5  # s without a fresh streamed point before the robot is held stopped
+    zenoh_scout: bool = False  # join the lab's network by multicast scouting (default: loopback only)
+    zenoh_config: Path | None = None  # a Zenoh JSON5 configuration file (TLS, authentication, access control)
 
 
 STREAMED = "zenoh"  # the trajectory argument of a reference streamed on khepera/NAME/reference
@@ -153,11 +162,10 @@ def _log_path(options: RunOptions, trajectory: Trajectory) -> Path:
         raise UsageError(
             f"--log {log_path}: the JSON summary is written beside the log as <stem>.json; give a .csv path"
         )
-    inputs = [Path(options.trajectory)] if options.trajectory not in ("eight", "circle", STREAMED) else []
-    inputs += [options.config] if options.config is not None else []
+    inputs = run_inputs(options)
     for output in _outputs(log_path, options):
-        for given in inputs:
-            if _same_file(output, given):
+        for _, given in inputs:
+            if same_file(output, given):
                 raise UsageError(f"--log {log_path} would write {output}, which is an input of this run ({given})")
     check_log_target(log_path, options.overwrite)
     if options.mock:
@@ -171,11 +179,26 @@ def _outputs(log_path: Path, options: RunOptions) -> list[Path]:
     return [log_path, summary_path_of(log_path), *([log_path.with_suffix(".mock.jsonl")] if options.mock else [])]
 
 
-def _same_file(a: Path, b: Path) -> bool:
-    try:
-        return a.resolve() == b.resolve() or (a.exists() and b.exists() and os.path.samefile(a, b))
-    except OSError:
-        return False
+def run_inputs(options: RunOptions) -> list[tuple[str, Path]]:
+    """The files a run reads: its trajectory file and its --config."""
+    inputs = []
+    if options.trajectory not in ("eight", "circle", STREAMED):
+        inputs.append(("the trajectory", Path(options.trajectory)))
+    if options.config is not None:
+        inputs.append(("the --config file", Path(options.config)))
+    return inputs
+
+
+def run_files(options: RunOptions, log_path: Path) -> list[tuple[str, Path]]:
+    """Every file a run reads or writes, (what, path): no other output (an MCAP) may be one of them."""
+    outputs = [
+        ("the run log", log_path),
+        ("the run's JSON summary", summary_path_of(log_path)),
+        ("the summary's reserve", summary_reserve_of(log_path)),
+    ]
+    if options.mock:
+        outputs.append(("the mock robot's log", log_path.with_suffix(".mock.jsonl")))
+    return [*run_inputs(options), *outputs]
 
 
 def _streamed_trajectory(options: RunOptions) -> Trajectory:
@@ -192,8 +215,13 @@ def _streamed_trajectory(options: RunOptions) -> Trajectory:
 def _check_zenoh(options: RunOptions) -> None:
     if not (math.isfinite(options.reference_timeout) and options.reference_timeout > 0):
         raise UsageError(f"--reference-timeout must be a positive number of seconds, got {options.reference_timeout}")
-    if (options.zenoh_connect or options.zenoh_listen) and not (options.zenoh or options.trajectory == STREAMED):
-        raise UsageError("--zenoh-connect and --zenoh-listen need --zenoh (or the trajectory zenoh)")
+    networked = options.zenoh_connect or options.zenoh_listen or options.zenoh_scout or options.zenoh_config
+    if networked and not (options.zenoh or options.trajectory == STREAMED):
+        raise UsageError(
+            "--zenoh-connect, --zenoh-listen, --zenoh-scout and --zenoh-config need --zenoh (or the trajectory zenoh)"
+        )
+    if options.zenoh_config is not None and not Path(options.zenoh_config).is_file():
+        raise UsageError(f"--zenoh-config {options.zenoh_config}: no such file")
     if options.zenoh or options.trajectory == STREAMED:
         from khepera_rhc.observers.zenoh_io import check_endpoint, check_name
 
@@ -209,7 +237,15 @@ def make_source(prepared: Prepared) -> Reference:
 
     robot = prepared.config.robot
     if prepared.streamed:
-        return StreamedReference(prepared.start_pose, robot.sample_time, prepared.options.reference_timeout)
+        # Every point is checked as a file trajectory is before the start: within the workspace, and
+        # no faster than both wheels at the motors' ceiling.
+        return StreamedReference(
+            prepared.start_pose,
+            robot.sample_time,
+            prepared.options.reference_timeout,
+            max_range=prepared.options.workspace,
+            max_speed=FIRMWARE_MAX_SPEED * robot.speed_unit,
+        )
     return ReferenceSource(prepared.trajectory, robot.sample_time, prepared.options.experiment)
 
 
@@ -251,8 +287,11 @@ def run_context(prepared: Prepared, controller: Controller, log_path: Path) -> d
     return context
 
 
-def run_info(prepared: Prepared) -> RunInfo:
+def run_info(prepared: Prepared, source: Reference | None = None) -> RunInfo:
+    """What observers are told at the start; `source` (the run's reference) gives a streamed run's
+    count of refused points to the live display."""
     options, robot = prepared.options, prepared.config.robot
+    streamed = source if isinstance(source, StreamedReference) else None
     return RunInfo(
         name=options.name,
         trajectory=prepared.trajectory.name,
@@ -261,6 +300,7 @@ def run_info(prepared: Prepared) -> RunInfo:
         max_speed=robot.max_speed,
         total_steps=prepared.steps,
         reference_path=None if prepared.streamed else prepared.trajectory.path_xy(),
+        rejected_points=None if streamed is None else (lambda: streamed.rejected),
     )
 
 
@@ -378,7 +418,9 @@ class RunSession:
             from khepera_rhc.observers import zenoh_io
 
             if zenoh_session is None:
-                settings = zenoh_io.ZenohSettings(options.zenoh_connect, options.zenoh_listen)
+                settings = zenoh_io.ZenohSettings(
+                    options.zenoh_connect, options.zenoh_listen, options.zenoh_scout, options.zenoh_config
+                )
                 zenoh_session = zenoh_io.open_session(settings)
                 self._zenoh.callback(zenoh_session.close)
             reference = self.source if isinstance(self.source, StreamedReference) else None
@@ -393,7 +435,7 @@ class RunSession:
             raise
         self.context = run_context(self.prepared, self.controller, self.log.path)
         self.watchers = Observers(self.observers)
-        self.watchers.on_start(run_info(self.prepared))
+        self.watchers.on_start(run_info(self.prepared, self.source))
         self._cpu_start = time.process_time()
 
     def connect(self) -> bool:

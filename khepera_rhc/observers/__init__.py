@@ -4,14 +4,18 @@ the Zenoh state publisher (`zenoh_io`). Each is a `RunObserver`: told what the r
 run's counts so far), and the summary at the end. An observer never sees the loop's own state.
 
 The control comes first: an observer that raises is switched off for the rest of the run and the
-loop goes on; nothing here may block for long (publish, enqueue, return).
+loop goes on; nothing here may block for long (publish, enqueue, return). One exception: an output of
+the run (the MCAP recording) that cannot be written raises LogWriteError, and the run stops as it does
+when its log cannot be written.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
+
+from khepera_rhc.runlog import LogWriteError
 
 if TYPE_CHECKING:
     import numpy as np
@@ -34,6 +38,7 @@ class RunInfo:
     max_speed: int  # speed units, the policy limit of the run
     total_steps: int
     reference_path: np.ndarray | None = None  # (N, 2) m, the whole reference when known ahead; None if streamed
+    rejected_points: Callable[[], int] | None = None  # a streamed reference: how many points it refused so far
 
 
 @dataclass(frozen=True)
@@ -91,6 +96,8 @@ class Observers(RunObserver):
         for observer in list(self._active):
             try:
                 getattr(observer, method)(arg)
+            except LogWriteError:  # an output of the run (its recording) failed: the run stops, as for its log
+                raise
             except Exception as exc:  # noqa: BLE001 - whatever an observer did, the robot comes first
                 self._active.remove(observer)
                 self.errors.append(f"{type(observer).__name__}: {type(exc).__name__}: {exc}")

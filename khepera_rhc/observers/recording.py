@@ -14,18 +14,21 @@ the travelled path is sent in chunks so that cost does not grow with the run's l
 
 from __future__ import annotations
 
+import contextlib
 import math
+import os
+import threading
 import time
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import TYPE_CHECKING, Any  # Any: the Foxglove SDK's objects and JSON values of the summary and the rows
 
 import numpy as np
 
-from khepera_rhc.errors import UsageError
+from khepera_rhc.errors import RunFailed, UsageError, install_hint
 from khepera_rhc.observers import RunInfo, RunObserver, StepEvent
-from khepera_rhc.runlog import StepRow
+from khepera_rhc.runlog import OutputWriteError, StepRow, check_output_is_its_own
 
 if TYPE_CHECKING:
     from khepera_rhc.results import RunSummary
@@ -34,10 +37,11 @@ FRAME = "world"
 FOOTPRINT_DIAMETER = 0.140  # m, the Khepera IV's body
 FOOTPRINT_HEIGHT = 0.058  # m
 PATH_CHUNK = 64  # travelled-path points per scene entity: a step resends only the newest chunk
+FLUSH_EVERY_S = 1.0  # s of run time per MCAP chunk: a file cut short (a full disk, a kill) loses at most this
 DEFAULT_PORT = 8765
 DEFAULT_HOST = "127.0.0.1"
 
-INSTALL_HINT = "needs the foxglove extra: pip install 'khepera-rhc[foxglove]'"
+INSTALL_HINT = f"needs the foxglove extra: {install_hint('foxglove')}"
 
 
 def parse_address(text: str) -> tuple[str, int]:
@@ -53,18 +57,37 @@ def parse_address(text: str) -> tuple[str, int]:
     return host, port
 
 
-def check_mcap_path(path: Path, overwrite: bool) -> Path:
-    """Refuse, before anything moves, an MCAP path that exists (unless overwrite) or cannot be created."""
+def check_mcap_path(path: Path, overwrite: bool, taken: Sequence[tuple[str, Path]] = ()) -> Path:
+    """Refuse, before anything moves, an MCAP path that is one of the run's own files or inputs (`taken`:
+    (what, path) pairs), that exists (unless overwrite), or that cannot be created or written."""
     path = Path(path)
+    check_output_is_its_own("--mcap", path, list(taken))
     if path.is_dir():
         raise UsageError(f"--mcap {path} is a directory; give a file path such as run.mcap")
-    if path.exists() and not overwrite:
+    if os.path.lexists(path) and not overwrite:
         raise UsageError(f"--mcap {path} exists; pass --overwrite to replace it")
+    if os.path.lexists(path) and not path.is_file():
+        raise UsageError(f"--mcap {path} exists and is not a regular file; give a file path such as run.mcap")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise UsageError(f"--mcap {path}: cannot create its directory: {exc.strerror or exc}") from None
+    _probe_writable(path)
     return path
+
+
+def _probe_writable(path: Path) -> None:
+    """Open the file for writing now (created and removed again when it is new; an existing one is left as
+    it is): a read-only filesystem or a forbidden directory is bad input, not a run without its recording."""
+    existed = path.exists()
+    try:
+        fd = os.open(path, os.O_WRONLY | os.O_CLOEXEC | (0 if existed else os.O_CREAT | os.O_EXCL), 0o644)
+    except OSError as exc:
+        raise UsageError(f"--mcap {path} cannot be written: {exc.strerror or exc}") from None
+    os.close(fd)
+    if not existed:
+        with contextlib.suppress(OSError):
+            path.unlink()
 
 
 def _foxglove() -> Any:
@@ -128,13 +151,17 @@ class Sink:
         mcap_path: Path | None = None,
         server: tuple[str, int] | None = None,
         overwrite: bool = False,
+        taken: Sequence[tuple[str, Path]] = (),
     ):
         self._fg = _foxglove()
         self.context = self._fg.Context()
-        self.mcap_path = None if mcap_path is None else check_mcap_path(mcap_path, overwrite)
+        self.mcap_path = None if mcap_path is None else check_mcap_path(mcap_path, overwrite, taken)
         self.overwrite = overwrite
         self.address = server
         self._writer: Any = None
+        self._flush_lock = threading.Lock()
+        self._flushed_at = 0.0  # the run time (s) of the last chunk written
+        self.failed: str | None = None  # why the recording stopped taking messages
         self.server: Any = None
         self.host: str | None = None
         self._resend: set[str] = set()  # robots whose reference path a newly subscribed client has not seen
@@ -163,7 +190,38 @@ class Sink:
     def open_recording(self) -> None:
         if self.mcap_path is None or self._writer is not None:
             return
-        self._writer = _foxglove().open_mcap(self.mcap_path, allow_overwrite=self.overwrite, context=self.context)
+        try:
+            self._writer = _foxglove().open_mcap(self.mcap_path, allow_overwrite=self.overwrite, context=self.context)
+        except Exception as exc:  # the SDK's own error type: the file went away or filled since the check
+            # Before the first step (it was checked before anything moved): dropped as an observer, in
+            # the summary's observer_errors.
+            raise RuntimeError(self._failure("cannot create", exc).args[0]) from None
+
+    def flush_due(self, t: float) -> None:
+        """At run time `t` (s): end the MCAP chunk once FLUSH_EVERY_S has passed since the last, so what is
+        on disk is whole chunks. Raises OutputWriteError when the file cannot take it (the run then stops
+        as it does when its log cannot be written); the chunks already written stay readable."""
+        if self._writer is None:
+            return
+        with self._flush_lock:
+            if self.failed is not None:
+                raise OutputWriteError(self.failed)
+            if t - self._flushed_at < FLUSH_EVERY_S:
+                return
+            self._flushed_at = t
+            try:
+                self._writer.flush()
+            except Exception as exc:  # the SDK's error type, e.g. "MCAP error: I/O error from writing"
+                raise self._failure("cannot write", exc) from None
+
+    def _failure(self, doing: str, exc: BaseException) -> OutputWriteError:
+        reason = " ".join(str(exc).split())[:160]
+        with contextlib.suppress(OSError):
+            room = os.statvfs(Path(self.mcap_path or ".").parent)
+            if room.f_bavail * room.f_frsize < 64 * 1024:
+                reason = f"its disk is full ({reason})"
+        self.failed = f"{doing} the recording {self.mcap_path}: {reason}"
+        return OutputWriteError(self.failed)
 
     def take_resend(self, name: str) -> bool:
         if name in self._resend:
@@ -171,19 +229,29 @@ class Sink:
             return True
         return False
 
-    def close(self) -> None:
+    def close(self) -> str | None:
+        """Finish the file (its summary section) and stop the server; never raises. Returns why the file
+        could not be finished, when that is news (a recording that failed during the run said so then)."""
+        problem = None
         if self._writer is not None:
-            self._writer.close()
-            self._writer = None
+            writer, self._writer = self._writer, None
+            try:
+                writer.close()
+            except Exception as exc:  # the SDK's error type; the chunks written before stay readable
+                if self.failed is None:
+                    problem = self._failure("cannot finish", exc).args[0]
         if self.server is not None:
             self.server.stop()
             self.server = None
+        return problem
 
     def __enter__(self) -> Sink:
         return self
 
     def __exit__(self, *exc: object) -> None:
-        self.close()
+        problem = self.close()
+        if problem is not None and exc[0] is None:  # a run that failed already said why: one line
+            raise RunFailed(f"{problem}; the messages written before that are readable")
 
 
 def _listener(sink: Sink) -> Any:
@@ -265,9 +333,14 @@ class RobotChannels(RunObserver):
         self._reference_sent = False  # a known path goes out with the first step, at that step's time
 
     def on_step(self, event: StepEvent) -> None:
+        if self.sink.failed is not None:  # the run is stopping for it: nothing more goes to the file
+            return
         self.publish(event.row, time.time_ns(), event.ellipsoid_q, event.ellipsoid_centre)
+        self.sink.flush_due(event.row.t)
 
     def on_end(self, summary: RunSummary) -> None:
+        if self.sink.failed is not None:
+            return
         self.publish_summary(summary.as_dict(), time.time_ns())
 
     # -- the channels --------------------------------------------------------------------------------
@@ -433,10 +506,11 @@ class RecordingOptions:
     def wanted(self) -> bool:
         return self.mcap is not None or self.foxglove is not None
 
-    def open(self, names: Iterable[str]) -> tuple[Sink, list[RobotChannels]]:
-        """The sink, one observer per robot name, and the server started once their channels exist."""
+    def open(self, names: Iterable[str], taken: Sequence[tuple[str, Path]] = ()) -> tuple[Sink, list[RobotChannels]]:
+        """The sink, one observer per robot name, and the server started once their channels exist.
+        `taken`: the run's own files and inputs, (what, path), which the MCAP may not be."""
         server = None if self.foxglove is None else parse_address(self.foxglove)
-        sink = Sink(self.mcap, server, self.overwrite)
+        sink = Sink(self.mcap, server, self.overwrite, taken)
         try:
             channels = [RobotChannels(sink, name) for name in names]
             sink.serve()
