@@ -160,7 +160,45 @@ def measure(steps: int, seed: int = 0) -> dict[str, Any]:
     }
 
 
-def run_bench(steps: int, as_json: bool, seed: int) -> dict[str, Any]:
+PLUGIN_SPREAD = 0.1  # m: a controller other than rhc is timed at poses this far around r(0), at most
+
+
+def measure_controller(name: str, steps: int, seed: int = 0) -> dict[str, Any]:
+    """Time `step()` of any controller (built-in or plugin) over `steps` random poses around the eight's
+    r(0) (within PLUGIN_SPREAD, any heading), with the khepera4 preset: no baseline to compare with."""
+    if steps < 1:
+        raise UsageError(f"--steps must be at least 1, got {steps}")
+    from khepera_rhc.controllers import make_controller
+    from khepera_rhc.params import robot_preset
+    from khepera_rhc.reference import ReferenceSource
+    from khepera_rhc.trajectories import EIGHT
+
+    robot = robot_preset("khepera4")
+    controller = make_controller(name, robot, {})
+    window = ReferenceSource(EIGHT, robot.sample_time).window(0, controller.horizon)
+    controller.start(np.asarray(EIGHT.start_pose, dtype=float), window)
+    theta, xi = admissible_states(PLUGIN_SPREAD**2 * np.eye(2), WARMUP_STEPS + steps, seed)
+    times: list[float] = []
+    for k in range(WARMUP_STEPS + steps):
+        pose = np.array([*(window.current - xi[k]), theta[k]])
+        tick = time.perf_counter()
+        controller.step(pose, window)
+        if k >= WARMUP_STEPS:
+            times.append((time.perf_counter() - tick) * 1000)
+    median, p99, worst = percentiles(times, 50, 99, 100)
+    return {"controller": name, "median_ms": median, "p99_ms": p99, "max_ms": worst, "steps": steps, "seed": seed}
+
+
+def run_bench(steps: int, as_json: bool, seed: int, controller: str = "rhc") -> dict[str, Any]:
+    if controller != "rhc":
+        timed = measure_controller(controller, steps, seed)
+        print(
+            json.dumps(timed)
+            if as_json
+            else f"{controller}: step median {timed['median_ms']:.3f} ms, p99 {timed['p99_ms']:.3f} ms, "
+            f"max {timed['max_ms']:.3f} ms over {steps} random poses within {PLUGIN_SPREAD:g} m of r(0) (seed {seed})"
+        )
+        return timed
     result = measure(steps, seed)
     if as_json:
         print(json.dumps(result))

@@ -151,7 +151,10 @@ TRAJECTORY_HELP = (
     "'eight', 'circle' (the paper's, with their start poses), a CSV file with header t,x,y (s, m), "
     "or 'zenoh': points streamed on khepera/NAME/reference (needs --start)"
 )
-CONTROLLER_HELP = "rhc (the paper's online law), rhc-offline, fl-pd, blazic, kuhne-mpc, klancar-mpc"
+CONTROLLER_HELP = (
+    "rhc (the paper's online law), rhc-offline, fl-pd, blazic, kuhne-mpc, klancar-mpc, an installed plugin's "
+    "name, module:factory or path/file.py:factory (`khepera-rhc controllers` lists them)"
+)
 
 # The options track and simulate share, declared once.
 TrajectoryArg = Annotated[str, typer.Argument(help=TRAJECTORY_HELP)]
@@ -549,7 +552,10 @@ def compare(
     json_path: Path | None = typer.Option(None, "--json", help="write one JSON object per run to this file"),
     markdown: Path | None = typer.Option(None, help="write the tables as Markdown to this file"),
     plots: Path | None = typer.Option(None, help="directory for one four-panel PNG per run (needs matplotlib)"),
-    controllers: str | None = typer.Option(None, help="comma-separated subset of controllers; default all six"),
+    controllers: str | None = typer.Option(
+        None,
+        help="comma-separated controllers (names, module:factory, path/file.py:factory); default the paper's six",
+    ),
 ) -> None:
     """Every controller on both paper trajectories in both experiments, simulated with the paper preset;
     prints Tables I-V beside the paper's figures."""
@@ -582,11 +588,59 @@ def bench(
     steps: int = typer.Option(500, help="number of random admissible states to time"),
     json_output: bool = typer.Option(False, "--json", help="print one JSON object instead of a table"),
     seed: int = typer.Option(0, help="random seed for the states"),
+    controller: str = typer.Option(
+        "rhc",
+        help="the controller to time (as track's --controller); rhc is timed against the plain cvxpy path, "
+        "any other alone",
+    ),
 ) -> None:
-    """Time the default controller's per-step computation against the plain cvxpy path."""
+    """Time a controller's per-step computation (the default, rhc, against the plain cvxpy path)."""
     from khepera_rhc.bench import run_bench
 
-    _guarded(lambda: run_bench(steps=steps, as_json=json_output, seed=seed))
+    _guarded(lambda: run_bench(steps=steps, as_json=json_output, seed=seed, controller=controller))
+
+
+@app.command("controllers")
+def list_controllers(
+    json_output: bool = typer.Option(False, "--json", help="print one JSON object per controller instead"),
+) -> None:
+    """Every controller: the built-ins and the installed plugins (entry point group khepera_rhc.controllers),
+    where each comes from, its description and its \\[controller.NAME] tunables with their defaults.
+    Any module:factory or path/file.py:factory is accepted too, wherever a controller is named."""
+
+    def action() -> None:
+        import json
+
+        from khepera_rhc.controllers.plugins import listing, shadowed
+
+        found = listing()
+        if json_output:
+            for item in found:
+                _say(json.dumps(dataclasses.asdict(item), default=str))
+            return
+        width = max(len(item.name) for item in found)
+        for item in found:
+            _say(f"{item.name:<{width}}  {item.origin}: {item.target}")
+            _say(f"{'':<{width}}  {item.problem or item.description or '(no description)'}")
+            if item.tunables:
+                values = ", ".join(f"{key} = {_toml_value(value)}" for key, value in item.tunables.items())
+                _say(f"{'':<{width}}  [controller.{item.name}] {values}")
+        for name, target in shadowed():
+            _say(f"khepera-rhc: entry point {name} = {target} is hidden by the controller of the same name", err=True)
+
+    import dataclasses
+
+    _guarded(action)
+
+
+def _toml_value(value: Any) -> str:
+    """A default as it is written in a config file (a matrix as nested lists, a string quoted)."""
+    import json
+
+    def plain(v: Any) -> Any:
+        return [plain(x) for x in v] if isinstance(v, (tuple, list)) else v
+
+    return json.dumps(plain(value), default=str)
 
 
 def with_default_foxglove_address(argv: list[str]) -> list[str]:

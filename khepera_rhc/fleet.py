@@ -269,8 +269,7 @@ def run_fleet(
         options = p.options
         params = p.config.controllers.get(options.controller, {})
         controller = make_controller(options.controller, p.config.robot, params)
-        start_controller(controller, start_source(p), p.start_pose)
-        controllers.append(controller)
+        controllers.append(start_controller(controller, start_source(p), p.start_pose))
     robots: list[FleetRobot] = []
     with contextlib.ExitStack() as stack:
         session = None

@@ -116,8 +116,11 @@ def _invalid_reason(exc: Exception) -> str:
     return f"numeric overflow or invalid value upstream of the command ({exc})"
 
 
-def start_controller(controller: Controller, source: ReferenceSource, start_pose) -> None:
-    """The controller's offline stage at the start pose and r(0); a failure here is bad input."""
+def start_controller(controller: Controller, source: ReferenceSource, start_pose) -> Controller:
+    """The controller's offline stage at the start pose and r(0), returning the controller to run; a
+    non-finite value there is bad input. Any other exception (a plugin's bug) is a failed run like one in
+    `step`: the controller returned raises it at step 0, so the run logs it, stops the robot and ends
+    `exit: error` with the traceback in its summary."""
     from khepera_rhc.errors import UsageError
 
     try:
@@ -126,6 +129,34 @@ def start_controller(controller: Controller, source: ReferenceSource, start_pose
             controller.start(np.array(start_pose, dtype=float), window)
     except (InvalidCommand, FloatingPointError, OverflowError) as exc:
         raise UsageError(f"cannot start controller {controller.name}: {_invalid_reason(exc)}") from None
+    except (UsageError, KeyboardInterrupt):
+        raise
+    except Exception as exc:  # noqa: BLE001 - reported by the run, with the robot stopped
+        return FailedStart(controller, exc)
+    return controller
+
+
+class ControllerFailed(Exception):
+    """A controller's start raised: the run ends `error`, the original exception as its cause."""
+
+
+class FailedStart:
+    """Stands in for a controller whose `start` raised; its `step` raises that, so the run ends as a
+    failing step does."""
+
+    def __init__(self, controller: Controller, exc: Exception):
+        self.controller, self.exc = controller, exc
+        self.name, self.horizon = controller.name, controller.horizon
+
+    def __getattr__(self, attribute: str) -> Any:  # params and the like, for the summary
+        return getattr(self.controller, attribute)
+
+    def start(self, pose: np.ndarray, reference: ReferenceWindow) -> None:
+        pass
+
+    def step(self, pose: np.ndarray, reference: ReferenceWindow) -> Command:
+        exc = self.exc
+        raise ControllerFailed(f"controller {self.name} failed in start: {type(exc).__name__}: {exc}") from exc
 
 
 def to_wheel_units(robot: RobotParams, wheels_rad_s: np.ndarray) -> tuple[float, float]:

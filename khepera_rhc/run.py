@@ -50,6 +50,7 @@ class RunOptions:
     zenoh_connect: tuple[str, ...] = ()
     zenoh_listen: tuple[str, ...] = ()
     reference_timeout: float = 0.5  # s without a fresh streamed point before the robot is held stopped
+    controller_object: Any = None  # the Python API's Controller instance (then `controller` is its name)
 
 
 STREAMED = "zenoh"  # the trajectory argument of a reference streamed on khepera/NAME/reference
@@ -86,9 +87,10 @@ def prepare(options: RunOptions) -> Prepared:
         trajectory = _streamed_trajectory(options)
     else:
         trajectory = load_trajectory(options.trajectory)
-    from khepera_rhc.controllers import REGISTRY  # the registry imports no controller module
+    from khepera_rhc.controllers.plugins import config_sections  # imports a plugin, no built-in module
 
-    config = load_config(options.robot, options.config, options.max_speed, known_controllers=REGISTRY)
+    sections = config_sections(options.controller, resolve=options.controller_object is None)
+    config = load_config(options.robot, options.config, options.max_speed, known_controllers=sections)
     if options.start is not None:
         start_pose = parse_pose(options.start)
     elif trajectory.start_pose is not None:
@@ -131,7 +133,9 @@ def _log_path(options: RunOptions, trajectory: Trajectory) -> Path:
     """The log's path, checked: a .csv path, never one of the run's inputs, never an existing file
     unless --overwrite; the default path is made unique instead."""
     if options.log is None:
-        log_path = default_log_path(trajectory.name, options.controller)
+        from khepera_rhc.controllers.plugins import log_name
+
+        log_path = default_log_path(trajectory.name, log_name(options.controller))
         stem, number = log_path.stem, 1
         while any(p.exists() for p in _outputs(log_path, options)):
             number += 1
@@ -293,10 +297,12 @@ def execute(
 
     options = prepared.options
     robot = prepared.config.robot
-    controller = make_controller(options.controller, robot, prepared.config.controllers.get(options.controller, {}))
+    controller = options.controller_object
+    if controller is None:
+        controller = make_controller(options.controller, robot, prepared.config.controllers.get(options.controller, {}))
     # The offline stage (the RHC's SDP (20)) before connecting: a problem there is bad input, and
     # nothing has moved.
-    start_controller(controller, start_source(prepared), prepared.start_pose)
+    controller = start_controller(controller, start_source(prepared), prepared.start_pose)
     source = make_source(prepared)
     zenoh_stack = contextlib.ExitStack()
     endpoints = None

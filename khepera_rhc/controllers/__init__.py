@@ -1,15 +1,21 @@
-"""The controller registry. Modules are imported on demand so that `--help`, `ping` and `report`
-never pay for cvxpy."""
+"""The controllers, and the public API a controller from outside the package is written against.
+
+Stable (docs/controllers.md): `Controller`, `Command`, `ReferenceWindow`, `RobotParams`, `saturated_command`,
+`wheels_from_unicycle`, `clip_wheels`, and the factory contract `make(robot, overrides) -> Controller`.
+
+The built-ins' modules are imported on demand, so that `--help`, `ping` and `report` never pay for cvxpy;
+the plugins (entry points, `module:factory`, `path/file.py:factory`) are looked for only when a command
+names or lists a controller (`khepera_rhc.controllers.plugins`).
+"""
 
 from __future__ import annotations
 
-import importlib
 from collections.abc import Mapping
 from typing import Any
 
-from khepera_rhc.controllers.base import Command, Controller
-from khepera_rhc.errors import UsageError
+from khepera_rhc.controllers.base import Command, Controller, clip_wheels, saturated_command, wheels_from_unicycle
 from khepera_rhc.params import RobotParams
+from khepera_rhc.reference import ReferenceWindow
 
 # name -> "module:factory"; a factory is make(robot: RobotParams, overrides: Mapping) -> Controller
 REGISTRY: dict[str, str] = {
@@ -30,23 +36,40 @@ DESCRIPTIONS: dict[str, str] = {
     "klancar-mpc": "[12] closed-form MPC with desired error decay Ar, saturated",
 }
 
+# name -> "module:Dataclass" of the [controller.NAME] keys, for `khepera-rhc controllers`
+TUNABLES: dict[str, str] = {
+    "rhc": "khepera_rhc.controllers.rhc:RHCParams",
+    "rhc-offline": "khepera_rhc.controllers.rhc:RHCParams",
+    "fl-pd": "khepera_rhc.controllers.fl_pd:Params",
+    "blazic": "khepera_rhc.controllers.blazic:Params",
+    "kuhne-mpc": "khepera_rhc.controllers.kuhne_mpc:Params",
+    "klancar-mpc": "khepera_rhc.controllers.klancar_mpc:Params",
+}
+
 
 def available() -> list[str]:
+    """The built-ins' names (`plugins.known()` adds the installed controllers)."""
     return list(REGISTRY)
 
 
 def make_controller(name: str, robot: RobotParams, overrides: Mapping[str, Any] | None = None) -> Controller:
-    if name not in REGISTRY:
-        raise UsageError(f"unknown controller {name!r}; choose one of: {', '.join(REGISTRY)}")
-    module_name, factory = REGISTRY[name].split(":")
-    try:
-        module = importlib.import_module(module_name)
-    except ModuleNotFoundError as exc:
-        if exc.name == module_name:
-            raise UsageError(f"controller {name!r} is not implemented yet") from None
-        raise
-    controller: Controller = getattr(module, factory)(robot, dict(overrides or {}))
-    return controller
+    """The controller NAME (a built-in, an installed entry point, `module:factory` or `path/file.py:factory`)."""
+    from khepera_rhc.controllers.plugins import build
+
+    return build(name, robot, overrides)
 
 
-__all__ = ["Command", "Controller", "make_controller", "available", "REGISTRY", "DESCRIPTIONS"]
+__all__ = [
+    "Command",
+    "Controller",
+    "ReferenceWindow",
+    "RobotParams",
+    "clip_wheels",
+    "saturated_command",
+    "wheels_from_unicycle",
+    "make_controller",
+    "available",
+    "REGISTRY",
+    "DESCRIPTIONS",
+    "TUNABLES",
+]

@@ -203,4 +203,13 @@ def evaluate_claims(runs: Mapping[Case, RunResult], controllers: list[str]) -> l
         claim_identical(paper),
     )
     add("(for information) in Experiment 2 blazic beats rhc on some index", claim_blazic(ours), claim_blazic(paper))
+    # A controller the paper did not have (a plugin): the paper's main claim, rhc ahead, checked against it
+    # in each experiment; the paper's tables have nothing to check.
+    for other in (c for c in controllers if c not in PAPER_ORDER):
+        for e in EXPERIMENTS:
+            add(
+                f"in Experiment {e} rhc beats {other} (not in the paper) on every index",
+                beats(ours, "rhc", [other], (e,)),
+                ("not evaluated", f"{other} is not in the paper"),
+            )
     return claims

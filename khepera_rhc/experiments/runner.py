@@ -55,16 +55,24 @@ class RunResult:
 
 
 def parse_controllers(spec: str | None) -> list[str]:
-    from khepera_rhc.controllers import REGISTRY
+    """The --controllers set: names (built-in or installed), module:factory or path/file.py:factory; each
+    one is found (a plugin imported) here, so that a missing one is bad input before any run."""
+    from khepera_rhc.controllers.plugins import find, known, load_factory
 
     if spec is None:
         return list(PAPER_ORDER)
     names = [n.strip() for n in spec.split(",") if n.strip()]
     if not names:
         raise UsageError("--controllers needs at least one name, e.g. --controllers rhc,rhc-offline")
-    unknown = [n for n in names if n not in REGISTRY]
+    named = known()
+    unknown = [n for n in names if n not in named and ":" not in n]
     if unknown:
-        raise UsageError(f"unknown controller(s) {', '.join(unknown)}; choose from: {', '.join(REGISTRY)}")
+        raise UsageError(
+            f"unknown controller(s) {', '.join(unknown)}; choose from: {', '.join(named)} "
+            "(or module:factory, path/file.py:factory)"
+        )
+    for name in names:
+        load_factory(find(name))
     return list(dict.fromkeys(names))
 
 
@@ -73,7 +81,7 @@ def check_available(name: str) -> str | None:
     from khepera_rhc.controllers import REGISTRY, make_controller
     from khepera_rhc.params import load_config
 
-    config = load_config(PRESET, None, known_controllers=REGISTRY)
+    config = load_config(PRESET, None, known_controllers=[*REGISTRY, name])
     try:
         make_controller(name, config.robot, config.controllers.get(name, {}))
     except UsageError as exc:
@@ -127,12 +135,14 @@ def run_all(
     on_start: Callable[[str], None] | None = None,
     on_done: Callable[[RunResult], None] | None = None,
 ) -> list[RunResult]:
+    from khepera_rhc.controllers.plugins import log_name
+
     results: list[RunResult] = []
     unavailable = {name: check_available(name) for name in controllers}
     for controller in controllers:
         for trajectory in TRAJECTORIES:
             for experiment in EXPERIMENTS:
-                stem = f"{trajectory}-exp{experiment}-{controller}"
+                stem = f"{trajectory}-exp{experiment}-{log_name(controller)}"
                 if on_start:
                     on_start(f"{trajectory} · exp {experiment} · {controller}")
                 if unavailable[controller]:
