@@ -1,11 +1,13 @@
-"""The example controller tracks the paper's circle within the wheel limits, on the ideal robot."""
+"""pointb drives point B onto the paper's circle, within the wheel limit (on the ideal robot: fast)."""
+
+import numpy as np
 
 import khepera_rhc
 
 
-def test_pointb_tracks_the_circle_within_the_limit(tmp_path):
+def test_point_b_settles_on_the_circle_within_the_wheel_limit(tmp_path):
     run = khepera_rhc.simulate("circle", controller="pointb", robot="paper", log=tmp_path / "circle.csv")
-    assert run.summary.exit == "completed"
-    assert abs(run.cmd_left).max() <= run.summary.robot["max_speed"]
-    settled = run.t > 10.0  # s: after the start's transient the error stays small
-    assert run.error[settled].max() < 0.02  # m
+    b = run.summary.controller_params["b"]  # m: B is b ahead of the axle centre
+    error_b = np.hypot(run.x_ref - run.x - b * np.cos(run.theta), run.y_ref - run.y - b * np.sin(run.theta))
+    assert run.summary.exit == "completed" and run.summary.max_abs_cmd <= run.summary.robot["max_speed"]
+    assert error_b[run.t > 10].max() < 0.01  # m, once the start's transient is over
