@@ -556,12 +556,19 @@ def compare(
         None,
         help="comma-separated controllers (names, module:factory, path/file.py:factory); default the paper's six",
     ),
+    config: Path | None = typer.Option(
+        None, help="TOML file of \\[controller.NAME] sections for the compared controllers (the preset stays paper)"
+    ),
 ) -> None:
     """Every controller on both paper trajectories in both experiments, simulated with the paper preset;
     prints Tables I-V beside the paper's figures."""
     from khepera_rhc.compare import run_compare
 
-    _guarded(lambda: run_compare(json_path=json_path, markdown_path=markdown, plots_dir=plots, controllers=controllers))
+    _guarded(
+        lambda: run_compare(
+            json_path=json_path, markdown_path=markdown, plots_dir=plots, controllers=controllers, config=config
+        )
+    )
 
 
 @app.command()

@@ -21,15 +21,20 @@ from khepera_rhc.errors import UsageError
 from khepera_rhc.experiments.claims import evaluate_claims
 from khepera_rhc.experiments.paper import CASE_TABLES, EXPERIMENTS, TRAJECTORIES
 from khepera_rhc.experiments.render import console, json_default, markdown_report, rich_table, table_rows
-from khepera_rhc.experiments.runner import RunResult, parse_controllers, run_all
+from khepera_rhc.experiments.runner import RunResult, check_config, parse_controllers, run_all
 
 
 def run_compare(
-    json_path: Path | None, markdown_path: Path | None, plots_dir: Path | None, controllers: str | None
+    json_path: Path | None,
+    markdown_path: Path | None,
+    plots_dir: Path | None,
+    controllers: str | None,
+    config: Path | None = None,
 ) -> list[dict[str, Any]]:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     names = parse_controllers(controllers)
+    check_config(config, names)
     out = console()
     err = console(stderr=True)
     for path in (json_path, markdown_path):  # fail before the runs, not after
@@ -72,6 +77,7 @@ def run_compare(
                 Path(plots_dir) if plots_dir is not None else None,
                 on_start=lambda d: progress.update(task, description=d),
                 on_done=done,
+                config=config,
             )
             progress.update(task, description="done")
     elapsed = time.perf_counter() - tick
@@ -110,7 +116,9 @@ def run_compare(
     if markdown_path is not None:
         _write(
             Path(markdown_path),
-            markdown_report(runs, names, claims, problems, elapsed, Path(plots_dir) if plots_dir is not None else None),
+            markdown_report(
+                runs, names, claims, problems, elapsed, Path(plots_dir) if plots_dir is not None else None, config
+            ),
         )
     return records
 

@@ -192,8 +192,15 @@ def test_the_example_runs_in_a_fleet_beside_a_built_in(pointb, tmp_path):
 
 def test_compare_puts_the_example_in_every_table_beside_rhc(pointb, tmp_path):
     out = tmp_path / "compare.json"
-    done = cli("compare", "--controllers", f"rhc,{pointb}", "--json", str(out), "--markdown", str(tmp_path / "c.md"))
+    config = tmp_path / "lab.toml"
+    config.write_text(f"[controller.{pointb}]\nb = 0.02\n")
+    done = cli(
+        "compare",
+        *("--controllers", f"rhc,{pointb}", "--config", str(config)),
+        *("--json", str(out), "--markdown", str(tmp_path / "c.md")),
+    )
     assert done.returncode == 0, done.stderr
+    assert f"Controller settings from `{config}`" in (tmp_path / "c.md").read_text()
     records = json.loads(out.read_text())
     assert sorted((r["controller"], r["trajectory"], r["experiment"]) for r in records) == sorted(
         (c, t, e) for c in ("rhc", pointb) for t in ("eight", "circle") for e in (1, 2)
@@ -207,6 +214,22 @@ def test_compare_puts_the_example_in_every_table_beside_rhc(pointb, tmp_path):
         assert ours[1::2] == ["—"] * 4  # no paper figure
         assert all(float(cell) > 0 for cell in ours[0::2])
     assert f"in Experiment 2 rhc beats {pointb} (not in the paper) on every index" in done.stdout
+
+
+def test_compare_refuses_a_robot_section_and_an_unknown_controller_before_any_run(pointb, tmp_path):
+    config = tmp_path / "robot.toml"
+    config.write_text("[robot]\nmax_speed = 100\n")
+    done = cli("compare", "--controllers", pointb, "--config", str(config))
+    assert done.returncode == 2 and "takes [controller.NAME] only" in one_line(done)
+    done = cli("compare", "--controllers", "rhc,nosuch")
+    assert done.returncode == 2 and "unknown controller(s) nosuch" in one_line(done)
+
+
+def test_the_tutorial_shows_the_example_as_it_is():
+    """docs/controllers.md's listing is the example's file, character for character."""
+    tutorial = (ROOT / "docs" / "controllers.md").read_text()
+    block = tutorial.split("```python\n", 1)[1].split("```", 1)[0]
+    assert block == EXAMPLE_FILE.read_text()
 
 
 # --- what a plugin gets: the built-ins' safety ------------------------------------------------------

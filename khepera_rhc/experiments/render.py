@@ -136,6 +136,7 @@ def markdown_report(
     problems: list[RunResult],
     elapsed: float,
     plots_dir: Path | None,
+    config: Path | None = None,
 ) -> str:
     robot = robot_preset(PRESET)
     parts = [
@@ -144,7 +145,8 @@ def markdown_report(
         f"Simulated with the `{PRESET}` preset (R = {robot.wheel_radius:g} m, D = {robot.wheel_distance:g} m, "
         f"Ts = {robot.sample_time:g} s, limit {robot.max_speed} speed units) "
         "on the ideal kinematic robot; the paper's figures are from the real Khepera IV. "
-        f"{len(runs)} runs in {elapsed:.1f} s.",
+        + (f"Controller settings from `{config}`. " if config is not None else "")
+        + f"{len(runs)} runs in {elapsed:.1f} s.",
         "",
     ]
     for table in (*CASE_TABLES, "V"):

@@ -76,12 +76,26 @@ def parse_controllers(spec: str | None) -> list[str]:
     return list(dict.fromkeys(names))
 
 
-def check_available(name: str) -> str | None:
-    """None when the controller can be built with the paper preset, else why not."""
+def check_config(path: Path | None, names: list[str]) -> None:
+    """compare's --config: [controller.NAME] sections only (the runs are the paper preset's), checked
+    before any run as a run's would be."""
+    if path is None:
+        return
+    from khepera_rhc.controllers.plugins import config_sections
+    from khepera_rhc.params import load_config, load_toml
+
+    if "robot" in load_toml(path):
+        raise UsageError(f"{path}: compare simulates the {PRESET} preset; its --config takes [controller.NAME] only")
+    load_config(PRESET, path, known_controllers=[s for n in names for s in config_sections(n, resolve=False)])
+
+
+def check_available(name: str, config_path: Path | None = None) -> str | None:
+    """None when the controller can be built with the paper preset (and --config), else why not."""
     from khepera_rhc.controllers import REGISTRY, make_controller
+    from khepera_rhc.controllers.plugins import config_sections
     from khepera_rhc.params import load_config
 
-    config = load_config(PRESET, None, known_controllers=[*REGISTRY, name])
+    config = load_config(PRESET, config_path, known_controllers=[*REGISTRY, *config_sections(name, resolve=False)])
     try:
         make_controller(name, config.robot, config.controllers.get(name, {}))
     except UsageError as exc:
@@ -91,7 +105,9 @@ def check_available(name: str) -> str | None:
     return None
 
 
-def simulate_case(controller: str, trajectory: str, experiment: int, log_path: Path) -> RunResult:
+def simulate_case(
+    controller: str, trajectory: str, experiment: int, log_path: Path, config: Path | None = None
+) -> RunResult:
     from khepera_rhc.results import RunMode
     from khepera_rhc.run import RunOptions, execute, prepare
 
@@ -104,6 +120,7 @@ def simulate_case(controller: str, trajectory: str, experiment: int, log_path: P
                 trajectory=trajectory,
                 controller=controller,
                 robot=PRESET,
+                config=config,
                 experiment=experiment,
                 log=log_path,
             )
@@ -134,11 +151,12 @@ def run_all(
     plots_dir: Path | None,
     on_start: Callable[[str], None] | None = None,
     on_done: Callable[[RunResult], None] | None = None,
+    config: Path | None = None,
 ) -> list[RunResult]:
     from khepera_rhc.controllers.plugins import log_name
 
     results: list[RunResult] = []
-    unavailable = {name: check_available(name) for name in controllers}
+    unavailable = {name: check_available(name, config) for name in controllers}
     for controller in controllers:
         for trajectory in TRAJECTORIES:
             for experiment in EXPERIMENTS:
@@ -150,7 +168,7 @@ def run_all(
                         controller, trajectory, experiment, "not-available", reason=unavailable[controller]
                     )
                 else:
-                    result = simulate_case(controller, trajectory, experiment, log_dir / f"{stem}.csv")
+                    result = simulate_case(controller, trajectory, experiment, log_dir / f"{stem}.csv", config)
                     if plots_dir is not None and result.status == "completed":
                         from khepera_rhc.plots import draw_log
 
