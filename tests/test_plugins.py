@@ -232,6 +232,16 @@ def test_the_tutorial_shows_the_example_as_it_is():
     assert block == EXAMPLE_FILE.read_text()
 
 
+def test_bench_times_the_example_alone(pointb):
+    done = cli("bench", "--controller", pointb, "--steps", "30", "--json")
+    assert done.returncode == 0, done.stderr
+    timed = json.loads(done.stdout)
+    assert timed["controller"] == pointb and timed["steps"] == 30
+    assert 0 < timed["median_ms"] <= timed["p99_ms"] <= timed["max_ms"]
+    done = cli("bench", "--controller", "nosuch.laws:make")
+    assert done.returncode == 2 and "cannot import nosuch.laws" in one_line(done)
+
+
 # --- what a plugin gets: the built-ins' safety ------------------------------------------------------
 
 BAD_PLUGIN = textwrap.dedent(

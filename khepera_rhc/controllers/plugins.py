@@ -95,6 +95,9 @@ def is_spec(text: str) -> bool:
 def find(spec: str) -> ControllerSource:
     """The controller `--controller SPEC` names; UsageError (exit 2) when there is none."""
     if not is_spec(spec):
+        built_in = builtins()
+        if spec in built_in:  # no need to look through the installed distributions
+            return built_in[spec]
         names = known()
         if spec in names:
             return names[spec]
