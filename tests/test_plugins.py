@@ -445,6 +445,29 @@ def test_every_simulate_option_of_the_cli_has_its_api_argument():
     assert not missing and set(COMMON) <= api
 
 
+def test_the_api_tracks_on_a_port_and_the_robot_is_left_stopped(pointb, tmp_path):
+    mock_log = tmp_path / "robot.jsonl"
+    run = khepera_rhc.track(
+        "circle",
+        controller=pointb,
+        port=f"kh4mock://?clock=virtual&log={mock_log}",
+        duration=2.0,
+        log=tmp_path / "t.csv",
+    )
+    assert run.summary.exit == "completed" and run.summary.mode == "track" and len(run) == 14
+    entries = [json.loads(line) for line in mock_log.read_text().splitlines()]
+    sent = [speeds(e) for e in executed(entries)]  # the set-up's stop, one per step, the final stops
+    assert sent[1 : 1 + len(run)] == list(zip(run.cmd_left.tolist(), run.cmd_right.tolist()))
+    assert_left_stopped(entries)
+
+
+def test_a_plugin_that_cannot_be_loaded_is_listed_with_the_reason(monkeypatch):
+    broken = plugins.ControllerSource("broken", "entry point (lab 1.0)", "no_such_lab.laws:make")
+    monkeypatch.setattr(plugins, "installed", lambda: {"broken": broken})
+    (item,) = [i for i in plugins.listing() if i.name == "broken"]
+    assert item.problem is not None and "cannot import no_such_lab.laws" in item.problem and item.tunables is None
+
+
 # --- start-up stays fast --------------------------------------------------------------------------------
 
 
