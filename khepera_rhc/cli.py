@@ -616,6 +616,7 @@ def list_controllers(
     Any module:factory or path/file.py:factory is accepted too, wherever a controller is named."""
 
     def action() -> None:
+        import dataclasses
         import json
 
         from khepera_rhc.controllers.plugins import listing, shadowed
@@ -634,8 +635,6 @@ def list_controllers(
                 _say(f"{'':<{width}}  [controller.{item.name}] {values}")
         for name, target in shadowed():
             _say(f"khepera-rhc: entry point {name} = {target} is hidden by the controller of the same name", err=True)
-
-    import dataclasses
 
     _guarded(action)
 
