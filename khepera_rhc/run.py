@@ -87,7 +87,7 @@ def prepare(options: RunOptions) -> Prepared:
         trajectory = _streamed_trajectory(options)
     else:
         trajectory = load_trajectory(options.trajectory)
-    from khepera_rhc.controllers.plugins import config_sections  # imports a plugin, no built-in module
+    from khepera_rhc.controllers.plugins import config_sections  # finds the controller: a missing one is bad input
 
     sections = config_sections(options.controller, resolve=options.controller_object is None)
     config = load_config(options.robot, options.config, options.max_speed, known_controllers=sections)
