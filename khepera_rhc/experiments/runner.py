@@ -56,7 +56,7 @@ class RunResult:
 
 def parse_controllers(spec: str | None) -> list[str]:
     """The --controllers set: names (built-in or installed), module:factory or path/file.py:factory; each
-    one is found (a plugin imported) here, so that a missing one is bad input before any run."""
+    plugin is imported here, so that a missing one is bad input before any run."""
     from khepera_rhc.controllers.plugins import find, known, load_factory
 
     if spec is None:
@@ -72,7 +72,8 @@ def parse_controllers(spec: str | None) -> list[str]:
             "(or module:factory, path/file.py:factory)"
         )
     for name in names:
-        load_factory(find(name))
+        if find(name).origin != "built-in":  # a built-in not implemented yet is reported as not available
+            load_factory(find(name))
     return list(dict.fromkeys(names))
 
 
