@@ -124,8 +124,11 @@ def smallest_workable_ts(round_trip: float) -> float:
     return (2 * round_trip + COMPUTE_ALLOWANCE) / ACTUATE_SHARE
 
 
-def start_controller(controller: Controller, source: Reference, start_pose: Sequence[float]) -> None:
-    """The controller's offline stage at the start pose and r(0); a failure here is bad input."""
+def start_controller(controller: Controller, source: Reference, start_pose: Sequence[float]) -> Controller:
+    """The controller's offline stage at the start pose and r(0), returning the controller to run; a
+    non-finite value there is bad input. Any other exception (a plugin's bug) is a failed run like one in
+    `step`: the controller returned raises it at step 0, so the run logs it, stops the robot and ends
+    `exit: error` with the traceback in its summary."""
     from khepera_rhc.errors import UsageError
 
     try:
@@ -137,6 +140,34 @@ def start_controller(controller: Controller, source: Reference, start_pose: Sequ
             controller.start(np.array(start_pose, dtype=float), window)
     except (InvalidCommand, FloatingPointError, OverflowError) as exc:
         raise UsageError(f"cannot start controller {controller.name}: {invalid_reason(exc)}") from None
+    except (UsageError, KeyboardInterrupt):
+        raise
+    except Exception as exc:  # noqa: BLE001 - reported by the run, with the robot stopped
+        return FailedStart(controller, exc)
+    return controller
+
+
+class ControllerFailed(Exception):
+    """A controller's start raised: the run ends `error`, the original exception as its cause."""
+
+
+class FailedStart:
+    """Stands in for a controller whose `start` raised; its `step` raises that, so the run ends as a
+    failing step does."""
+
+    def __init__(self, controller: Controller, exc: Exception):
+        self.controller, self.exc = controller, exc
+        self.name, self.horizon = controller.name, controller.horizon
+
+    def __getattr__(self, attribute: str) -> Any:  # params and the like, for the summary
+        return getattr(self.controller, attribute)
+
+    def start(self, pose: np.ndarray, reference: ReferenceWindow) -> None:
+        pass
+
+    def step(self, pose: np.ndarray, reference: ReferenceWindow) -> Command:
+        exc = self.exc
+        raise ControllerFailed(f"controller {self.name} failed in start: {type(exc).__name__}: {exc}") from exc
 
 
 @dataclass

@@ -70,6 +70,7 @@ class RunOptions:
     reference_timeout: float = 0.5  # s without a fresh streamed point before the robot is held stopped
     zenoh_scout: bool = False  # join the lab's network by multicast scouting (default: loopback only)
     zenoh_config: Path | None = None  # a Zenoh JSON5 configuration file (TLS, authentication, access control)
+    controller_object: Controller | None = None  # the Python API's instance (then `controller` is its name)
 
 
 STREAMED = "zenoh"  # the trajectory argument of a reference streamed on khepera/NAME/reference
@@ -106,9 +107,10 @@ def prepare(options: RunOptions) -> Prepared:
         trajectory = _streamed_trajectory(options)
     else:
         trajectory = load_trajectory(options.trajectory)
-    from khepera_rhc.controllers import REGISTRY  # the registry imports no controller module
+    from khepera_rhc.controllers.plugins import config_sections  # finds the controller: a missing one is bad input
 
-    config = load_config(options.robot, options.config, options.max_speed, known_controllers=REGISTRY)
+    sections = config_sections(options.controller, resolve=options.controller_object is None)
+    config = load_config(options.robot, options.config, options.max_speed, known_controllers=sections)
     if options.start is not None:
         start_pose = parse_pose(options.start)
     elif trajectory.start_pose is not None:
@@ -151,7 +153,9 @@ def _log_path(options: RunOptions, trajectory: Trajectory) -> Path:
     """The log's path, checked: a .csv path, never one of the run's inputs, never an existing file
     unless --overwrite; the default path is made unique instead."""
     if options.log is None:
-        log_path = default_log_path(trajectory.name, options.controller)
+        from khepera_rhc.controllers.plugins import log_name
+
+        log_path = default_log_path(trajectory.name, log_name(options.controller))
         stem, number = log_path.stem, 1
         while any(p.exists() for p in _outputs(log_path, options)):
             number += 1
@@ -364,12 +368,14 @@ class RunSession:
         self.prepared = prepared
         options = prepared.options
         robot = prepared.config.robot
-        self.controller = make_controller(
-            options.controller, robot, prepared.config.controllers.get(options.controller, {})
-        )
+        controller: Controller | None = options.controller_object  # the Python API's instance, if given
+        if controller is None:
+            controller = make_controller(
+                options.controller, robot, prepared.config.controllers.get(options.controller, {})
+            )
         # The offline stage (the RHC's SDP (20)) before connecting: a problem there is bad input, and
-        # nothing has moved.
-        start_controller(self.controller, start_source(prepared), prepared.start_pose)
+        # nothing has moved. A plugin whose start raised fails at step 0, with the robot stopped.
+        self.controller = start_controller(controller, start_source(prepared), prepared.start_pose)
         self.source = make_source(prepared)
         self.observers: list[RunObserver] = list(observers)
         self.device_factory = device_factory
