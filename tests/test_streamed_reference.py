@@ -286,7 +286,7 @@ def test_timed_and_untimed_points_do_not_mix_and_each_kind_of_rejection_is_logge
 def test_the_console_shows_the_refused_points_and_no_nan_before_the_first_point():
     import io
 
-    from khepera_rhc.observers import RunInfo
+    from khepera_rhc.observers import RunInfo, StepEvent
     from khepera_rhc.observers.telemetry import PlainTelemetry
     from khepera_rhc.runlog import StepRow
 
@@ -298,7 +298,7 @@ def test_the_console_shows_the_refused_points_and_no_nan_before_the_first_point(
     shown.on_start(RunInfo("k", "zenoh", "rhc", TS, 800, 100, None, rejected_points=lambda: source.rejected))
     nan = float("nan")
     row = StepRow(0, 0.0, 0.6, 0.0, math.pi, nan, nan, nan, 0, 0, 0, 0, None, None, "no-reference")
-    shown(row, type("Stats", (), {"deadline_misses": 0, "fallbacks": 0})())
+    shown.on_step(StepEvent(row))
     line = out.getvalue().splitlines()[-1]
     assert "nan" not in line.lower() and "rejected=3" in line and "ref=(none yet)" in line, line
 
@@ -330,7 +330,7 @@ def test_the_live_panel_shows_the_refused_points_and_waits_for_the_first_point()
 
     from rich.console import Console
 
-    from khepera_rhc.observers import RunInfo
+    from khepera_rhc.observers import RunInfo, StepEvent
     from khepera_rhc.observers.telemetry import LiveTelemetry
     from khepera_rhc.runlog import StepRow
 
@@ -339,8 +339,7 @@ def test_the_live_panel_shows_the_refused_points_and_waits_for_the_first_point()
     panel.on_start(RunInfo("k", "zenoh", "rhc", TS, 800, 100, None, rejected_points=lambda: 4))
     nan = float("nan")
     row = StepRow(0, 0.0, 0.6, 0.0, math.pi, nan, nan, nan, 0, 0, 0, 0, None, None, "no-reference")
-    stats = type("Stats", (), {"deadline_misses": 0, "fallbacks": 0, "clamps": 0, "failed_steps": 0})()
-    panel(row, stats)
+    panel.on_step(StepEvent(row))
     console.print(panel._render())
     text = console.file.getvalue()
     assert "rejected points 4" in text and "no point yet" in text and "nan" not in text.lower(), text
