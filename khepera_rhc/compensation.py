@@ -123,6 +123,7 @@ class WheelModel:
             if item[0] <= start:
                 command = item[1]
         metres_per_unit = self.robot.speed_unit
+        rim_scale = np.array(self.robot.rim_scale)  # 1.0 for equal wheels
         for duration, piece_command in self._pieces(start, end, pending, command):
             command = piece_command
             lagging = self.tau > 0 and not np.allclose(speeds, command, rtol=0.0, atol=1e-9)
@@ -133,7 +134,7 @@ class WheelModel:
                 for wheel in range(2):
                     speeds[wheel], travel[wheel] = lag_response(speeds[wheel], command[wheel], self.tau, h)
                 if pose is not None:
-                    left, right = travel * metres_per_unit
+                    left, right = travel * metres_per_unit * rim_scale
                     pose = arc_step(pose, left, right, self.robot.wheel_distance)
         return speeds, command, pose
 

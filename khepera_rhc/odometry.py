@@ -34,9 +34,9 @@ class Odometry:
         self.counts = counts
 
     def update(self, counts: tuple[int, int]) -> np.ndarray:
-        step = self.robot.metres_per_pulse
-        left = encoder_delta(counts[0], self.counts[0]) * step
-        right = encoder_delta(counts[1], self.counts[1]) * step
+        step_left, step_right = self.robot.metres_per_pulse_wheels
+        left = encoder_delta(counts[0], self.counts[0]) * step_left
+        right = encoder_delta(counts[1], self.counts[1]) * step_right
         self.counts = counts
         self.pose = arc_step(self.pose, left, right, self.robot.wheel_distance)
         return self.pose

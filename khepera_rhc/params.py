@@ -30,10 +30,44 @@ class RobotParams:
     max_speed: int = 250  # speed units; the limit the controllers must respect
     sample_time: float = 0.15  # s
     motor_lag: float = 0.0  # s: the motors' first-order lag known to the controller (0: none, no shaping)
+    # m: each wheel's rolling radius when they differ (None: wheel_radius). wheel_radius stays the nominal
+    # radius speed_unit is defined with: the motor controller regulates the pulse rate, so a wheel's
+    # angular speed per speed unit is the same for both, and only the ground per pulse differs.
+    wheel_radius_left: float | None = None
+    wheel_radius_right: float | None = None
 
     @property
     def metres_per_pulse(self) -> float:
         return 2.0 * math.pi * self.wheel_radius / self.pulses_per_rev
+
+    @property
+    def radius_left(self) -> float:
+        return self.wheel_radius if self.wheel_radius_left is None else self.wheel_radius_left
+
+    @property
+    def radius_right(self) -> float:
+        return self.wheel_radius if self.wheel_radius_right is None else self.wheel_radius_right
+
+    @property
+    def metres_per_pulse_wheels(self) -> tuple[float, float]:
+        """(left, right) ground per encoder pulse; both metres_per_pulse when the radii are equal."""
+        return (
+            2.0 * math.pi * self.radius_left / self.pulses_per_rev,
+            2.0 * math.pi * self.radius_right / self.pulses_per_rev,
+        )
+
+    @property
+    def rim_scale(self) -> tuple[float, float]:
+        """(left, right) ground travel per nominal rim travel (speed_unit is the nominal wheel's): 1.0 when equal."""
+        return self.radius_left / self.wheel_radius, self.radius_right / self.wheel_radius
+
+    def as_dict(self) -> dict[str, Any]:
+        """The parameters as the summary shows them: each wheel's radius resolved."""
+        return {
+            **dataclasses.asdict(self),
+            "wheel_radius_left": self.radius_left,
+            "wheel_radius_right": self.radius_right,
+        }
 
     @property
     def rad_s_per_unit(self) -> float:
@@ -70,6 +104,26 @@ class RobotParams:
                     f"robot.{name} = {value:g} {unit} is outside the plausible range {low:g} to {high:g} {unit} "
                     "for a small differential-drive robot"
                 )
+        self._validate_wheel_radii()
+
+    def _validate_wheel_radii(self) -> None:
+        # Each wheel's radius in the wheel_radius range, and within WHEEL_RADIUS_SPREAD of the nominal one:
+        # worn tyres differ by a few percent; more is a typo (0.21 for 0.021) or another robot's value.
+        low, high, unit = ROBOT_BOUNDS["wheel_radius"]
+        for name in ("wheel_radius_left", "wheel_radius_right"):
+            value = getattr(self, name)
+            if value is None:
+                continue
+            if not low <= value <= high:
+                raise UsageError(
+                    f"robot.{name} = {value:g} {unit} is outside the plausible range {low:g} to {high:g} {unit} "
+                    "for a small differential-drive robot"
+                )
+            if abs(value / self.wheel_radius - 1) > WHEEL_RADIUS_SPREAD:
+                raise UsageError(
+                    f"robot.{name} = {value:g} m is more than {WHEEL_RADIUS_SPREAD:.0%} from wheel_radius = "
+                    f"{self.wheel_radius:g} m (the nominal radius speed_unit is defined with); set both consistently"
+                )
 
 
 # Physical plausibility of a small differential-drive robot (the Khepera IV: R = 21 mm, D = 105.4 mm):
@@ -81,6 +135,9 @@ ROBOT_BOUNDS: dict[str, tuple[float, float, str]] = {
     "speed_unit": (1e-5, 1e-2, "m/s per speed unit"),
     "sample_time": (0.01, 2.0, "s"),
 }
+
+
+WHEEL_RADIUS_SPREAD = 0.2  # largest relative difference of wheel_radius_left/right from wheel_radius
 
 
 def check_max_speed(value: object, where: str) -> int:
@@ -141,6 +198,8 @@ def override(instance: Any, values: Mapping[str, Any], section: str) -> Any:
 
 
 def _coerce(value: Any, current: Any, where: str) -> Any:
+    if current is None:  # an optional number (wheel_radius_left/right): unset by default
+        return _coerce(value, 0.0, where)
     if isinstance(current, bool):
         if not isinstance(value, bool):
             raise UsageError(f"{where} must be true or false")

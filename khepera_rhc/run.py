@@ -50,6 +50,7 @@ class RunOptions:
     zenoh_connect: tuple[str, ...] = ()
     zenoh_listen: tuple[str, ...] = ()
     reference_timeout: float = 0.5  # s without a fresh streamed point before the robot is held stopped
+    reference: Trajectory | None = None  # a trajectory built in code (calibrate's squares), named `trajectory`
 
 
 STREAMED = "zenoh"  # the trajectory argument of a reference streamed on khepera/NAME/reference
@@ -82,7 +83,9 @@ def prepare(options: RunOptions) -> Prepared:
         raise UsageError("a simulated run drives the ideal robot: --port and --mock belong to track")
     if options.experiment not in (1, 2):
         raise UsageError(f"--experiment must be 1 or 2, got {options.experiment}")
-    if options.trajectory == STREAMED:
+    if options.reference is not None:
+        trajectory = options.reference
+    elif options.trajectory == STREAMED:
         trajectory = _streamed_trajectory(options)
     else:
         trajectory = load_trajectory(options.trajectory)
@@ -142,7 +145,8 @@ def _log_path(options: RunOptions, trajectory: Trajectory) -> Path:
         raise UsageError(
             f"--log {log_path}: the JSON summary is written beside the log as <stem>.json; give a .csv path"
         )
-    inputs = [Path(options.trajectory)] if options.trajectory not in ("eight", "circle", STREAMED) else []
+    builtin = options.trajectory in ("eight", "circle", STREAMED) or options.reference is not None
+    inputs = [] if builtin else [Path(options.trajectory)]
     inputs += [options.config] if options.config is not None else []
     for output in _outputs(log_path, options):
         for given in inputs:
@@ -220,7 +224,7 @@ def run_context(prepared: Prepared, controller: Any, log: RunLog) -> dict[str, A
         "trajectory": prepared.trajectory.name,
         "controller": options.controller,
         "experiment": 2 if prepared.streamed else options.experiment,
-        "robot": dataclasses.asdict(prepared.config.robot),
+        "robot": prepared.config.robot.as_dict(),  # each wheel's radius resolved
         "controller_params": _controller_params(controller),
         "start_pose": list(prepared.start_pose),
         "port": options.port if not options.mock else "mock",

@@ -121,15 +121,17 @@ class IdealRobot:
         pieces = max(1, math.ceil(dt / LAG_STEP)) if lagging else 1
         h = dt / pieces
         metres_per_unit = self.robot.speed_unit
+        rim_scale = np.array(self.robot.rim_scale)  # each wheel's ground per nominal rim travel (1.0: equal wheels)
+        metres_per_pulse = np.array(self.robot.metres_per_pulse_wheels)
         for _ in range(pieces):
             travel = np.zeros(2)
             for wheel in range(2):
                 self._wheels[wheel], travel[wheel] = lag_response(
                     self._wheels[wheel], command[wheel], self.motor_lag, h
                 )
-            left, right = travel * metres_per_unit
+            left, right = travel * metres_per_unit * rim_scale
             self.pose = arc_step(self.pose, left, right, self.robot.wheel_distance)
-            self._travel += np.array([left, right]) / self.robot.metres_per_pulse
+            self._travel += np.array([left, right]) / metres_per_pulse
 
     def _exchange(self, letter: str, act: Callable[[], T], deadline: float | None) -> T:
         """One request and its reply over the link: `act` runs on the robot when the request arrives."""

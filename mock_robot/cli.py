@@ -10,6 +10,7 @@ import argparse
 import contextlib
 import ctypes
 import dataclasses
+import math
 import os
 import signal
 import socket
@@ -42,6 +43,20 @@ def _host_port(text: str) -> tuple[str, int]:
     if not sep or not port.isdigit() or not 0 <= int(port) < 65536:
         raise argparse.ArgumentTypeError(f"expected HOST:PORT (PORT 0 picks a free one), got {text!r}")
     return host or "127.0.0.1", int(port)
+
+
+def _radius(text: str) -> float:
+    # Checked here, as the option is read: FaultConfig (faults.py) does not carry the per-wheel radii.
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not 0 < value <= MAX_WHEEL_RADIUS:
+        raise argparse.ArgumentTypeError(f"a wheel radius is in metres, in (0, {MAX_WHEEL_RADIUS:g}]; got {text!r}")
+    return value
+
+
+MAX_WHEEL_RADIUS = 0.5  # m, as --wheel-radius
 
 
 def _add_fault_options(f: argparse._ActionsContainer) -> None:
@@ -87,6 +102,18 @@ def _add_fault_options(f: argparse._ActionsContainer) -> None:
         help="the robot's TRUE axle length, m (the controller keeps its own): rehearse a badly calibrated robot",
     )
     f.add_argument("--wheel-radius", type=float, metavar="M", help="the robot's TRUE wheel radius, m (default 0.021)")
+    f.add_argument(
+        "--wheel-radius-left",
+        type=_radius,
+        metavar="M",
+        help="the left wheel's TRUE radius, m (default --wheel-radius)",
+    )
+    f.add_argument(
+        "--wheel-radius-right",
+        type=_radius,
+        metavar="M",
+        help="the right wheel's TRUE radius, m (default --wheel-radius)",
+    )
     f.add_argument(
         "--raw-tty",
         action="store_true",
@@ -175,7 +202,12 @@ def _exit_with_parent() -> None:
 
 def build_robot(args: argparse.Namespace, config: FaultConfig, start: float) -> WheelRobot:
     """The robot the options describe: the preset's geometry with the true distance/radius given."""
-    geometry = GEOMETRIES[args.robot].with_true(config.wheel_distance, config.wheel_radius)
+    geometry = GEOMETRIES[args.robot].with_true(
+        config.wheel_distance,
+        config.wheel_radius,
+        getattr(args, "wheel_radius_left", None),
+        getattr(args, "wheel_radius_right", None),
+    )
     return WheelRobot(geometry, args.start, start, config.motor_lag, config.slip, args.encoders)
 
 

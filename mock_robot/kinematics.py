@@ -28,6 +28,8 @@ class Geometry:
     pulses_per_rev: int
     nominal_speed_unit: float  # m/s of wheel rim per speed unit, with the nominal wheel radius
     nominal_wheel_radius: float = 0.021  # m: the radius the speed unit was defined with
+    wheel_radius_left: float | None = None  # m: the left wheel's TRUE radius when the two differ
+    wheel_radius_right: float | None = None  # m: the right wheel's
 
     @property
     def pulses_per_unit_second(self) -> float:
@@ -39,12 +41,27 @@ class Geometry:
         """Metres of ground under the TRUE wheel per encoder pulse."""
         return 2.0 * math.pi * self.wheel_radius / self.pulses_per_rev
 
-    def with_true(self, wheel_distance: float | None = None, wheel_radius: float | None = None) -> Geometry:
-        """This preset with its true wheel distance and/or radius replaced (a badly calibrated robot)."""
+    @property
+    def ground_per_pulse_wheels(self) -> tuple[float, float]:
+        """(left, right) metres of ground per pulse under each TRUE wheel (unequal tyres)."""
+        left = self.wheel_radius if self.wheel_radius_left is None else self.wheel_radius_left
+        right = self.wheel_radius if self.wheel_radius_right is None else self.wheel_radius_right
+        return 2.0 * math.pi * left / self.pulses_per_rev, 2.0 * math.pi * right / self.pulses_per_rev
+
+    def with_true(
+        self,
+        wheel_distance: float | None = None,
+        wheel_radius: float | None = None,
+        wheel_radius_left: float | None = None,
+        wheel_radius_right: float | None = None,
+    ) -> Geometry:
+        """This preset with its true wheel distance and/or radii replaced (a badly calibrated robot)."""
         return replace(
             self,
             wheel_distance=self.wheel_distance if wheel_distance is None else wheel_distance,
             wheel_radius=self.wheel_radius if wheel_radius is None else wheel_radius,
+            wheel_radius_left=self.wheel_radius_left if wheel_radius_left is None else wheel_radius_left,
+            wheel_radius_right=self.wheel_radius_right if wheel_radius_right is None else wheel_radius_right,
         )
 
 
@@ -126,7 +143,7 @@ class WheelRobot:
         g = self.geometry
         pulses = [t * g.pulses_per_unit_second for t in travel]
         self._counts = [c + p for c, p in zip(self._counts, pulses)]
-        ground = [p * g.ground_per_pulse / (1.0 + self.slip) for p in pulses]  # metres
+        ground = [p * per / (1.0 + self.slip) for p, per in zip(pulses, g.ground_per_pulse_wheels)]  # metres
         self.pose = arc(self.pose, ground[0], ground[1], g.wheel_distance)
 
     def set_command(self, left: int, right: int, now: float) -> None:

@@ -41,24 +41,29 @@ class Controller(Protocol):
 
 
 def unicycle_matrix(robot: RobotParams) -> Array:
-    """T of (4): [v, omega] = T [w_R, w_L]."""
-    r, d = robot.wheel_radius, robot.wheel_distance
-    return np.array([[r / 2, r / 2], [r / d, -r / d]])
+    """T of (4): [v, omega] = T [w_R, w_L], with each wheel's own radius (equal: the paper's T)."""
+    r_r, r_l, d = robot.radius_right, robot.radius_left, robot.wheel_distance
+    return np.array([[r_r / 2, r_l / 2], [r_r / d, -r_l / d]])
 
 
 def wheels_from_unicycle(robot: RobotParams, v: float, omega: float) -> Array:
     """[w_R, w_L] = T^-1 [v, omega]."""
-    r, d = robot.wheel_radius, robot.wheel_distance
-    return np.array([(v + omega * d / 2) / r, (v - omega * d / 2) / r])
+    r_r, r_l, d = robot.radius_right, robot.radius_left, robot.wheel_distance
+    return np.array([(v + omega * d / 2) / r_r, (v - omega * d / 2) / r_l])
 
 
 def saturate_unicycle(robot: RobotParams, v: float, omega: float) -> tuple[float, float]:
-    """Bring (v, omega) into the rhombus |w_R|, |w_L| <= W: omega first, then v (the authors' saturation)."""
-    r, d, w_max = robot.wheel_radius, robot.wheel_distance, robot.max_wheel_rad_s
-    omega_max = 2 * w_max * r / d
+    """Bring (v, omega) into the rhombus |w_R|, |w_L| <= W: omega first, then v (the authors' saturation).
+
+    With unequal radii the rhombus is |v + omega d/2| <= W r_R, |v - omega d/2| <= W r_L; with equal ones
+    these bounds are, to the bit, the paper's omega_max = 2 W r / d and v_max = r W - d/2 |omega|."""
+    r_r, r_l, d, w_max = robot.radius_right, robot.radius_left, robot.wheel_distance, robot.max_wheel_rad_s
+    omega_max = w_max * (r_r + r_l) / d
     omega = float(np.clip(omega, -omega_max, omega_max))
-    v_max = r * w_max - d / 2 * abs(omega)
-    v = float(np.clip(v, -v_max, v_max))
+    turn = d / 2 * omega
+    v_high = min(r_r * w_max - turn, r_l * w_max + turn)
+    v_low = max(-r_r * w_max - turn, -r_l * w_max + turn)
+    v = float(np.clip(v, v_low, v_high))
     return v, omega
 
 

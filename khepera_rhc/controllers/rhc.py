@@ -72,8 +72,9 @@ class RHCParams:
 
 
 def input_ball_radius(robot: RobotParams, b: float) -> float:
-    """r_u of (12)/(15): the largest ball inside the input rhombus for every orientation."""
-    w, r, d = robot.max_wheel_rad_s, robot.wheel_radius, robot.wheel_distance
+    """r_u of (12)/(15): the largest ball inside the input rhombus for every orientation (with unequal
+    wheels, that of the smaller wheel's rhombus, which lies inside the true one)."""
+    w, r, d = robot.max_wheel_rad_s, min(robot.radius_left, robot.radius_right), robot.wheel_distance
     return 2 * w * r * b / math.sqrt(4 * b**2 + d**2)
 
 
