@@ -589,6 +589,90 @@ def bench(
     _guarded(lambda: run_bench(steps=steps, as_json=json_output, seed=seed))
 
 
+# --- calibrate: measure the robot, write the [robot] profile (khepera_rhc/calibrate.py) ----------------
+
+calibrate_app = typer.Typer(
+    help="Measure the robot and write the \\[robot] profile every run then uses with --config "
+    "(docs/calibration.md): umbmark (wheel distance, wheel radii), motors (motor_lag, the link).",
+    no_args_is_help=True,
+)
+app.add_typer(calibrate_app, name="calibrate")
+CALIBRATE_PORT_HELP = "serial device path or pyserial URL; a kh4mock:// port's true pose is the measurement"
+CALIBRATE_MOCK_HELP = "the bundled mock robot on a pseudo-terminal; its true pose is the measurement"
+CALIBRATE_MOCK_ARGS_HELP = (
+    "with --mock: mock-robot options, quoted as one argument, e.g. "
+    "--mock-args '--wheel-distance 0.1054 --wheel-radius-left 0.0210 --wheel-radius-right 0.0212'"
+)
+
+
+@calibrate_app.command("umbmark")
+def calibrate_umbmark(
+    side: float = typer.Option(0.5, metavar="M", help="side of the squares, m"),
+    runs: int = typer.Option(3, metavar="N", help="squares each way (N clockwise, then N counter-clockwise)"),
+    speed: float = typer.Option(0.08, metavar="M/S", help="speed along the square, m/s (slow: no slip)"),
+    port: str | None = typer.Option(None, help=CALIBRATE_PORT_HELP),
+    mock: bool = typer.Option(False, "--mock", help=CALIBRATE_MOCK_HELP),
+    robot: RobotOpt = Robot.khepera4,
+    config: ConfigOpt = None,
+    controller: str = typer.Option(
+        "klancar-mpc",
+        help="the law that drives the squares; klancar-mpc stops on the end point with the heading restored, "
+        "as UMBmark's squares do (" + CONTROLLER_HELP + ")",
+    ),
+    mock_args: str | None = typer.Option(None, "--mock-args", metavar="OPTIONS", help=CALIBRATE_MOCK_ARGS_HELP),
+    measured: Path | None = typer.Option(
+        None,
+        metavar="FILE",
+        help="the measured ends instead of prompts: one 'x, y' line (m, x along the start heading, y to the left) "
+        "per run in the order driven (clockwise first; then the --verify runs)",
+    ),
+    out: Path | None = typer.Option(
+        None, metavar="FILE", help="write the profile (a TOML \\[robot] table, the --config's other lines kept)"
+    ),
+    overwrite: bool = typer.Option(False, "--overwrite", help="allow replacing --out, --plot and --log-dir files"),
+    verify: bool = typer.Option(False, "--verify", help="drive the squares again with the new profile"),
+    plot: Path | None = typer.Option(None, metavar="PNG", help="draw the end errors before and after"),
+    log_dir: Path | None = typer.Option(None, help="folder for every run's log; default runs/<time>-umbmark"),
+    live: bool | None = typer.Option(None, "--live/--no-live", help="live telemetry of each run"),
+) -> None:
+    """UMBmark (Borenstein and Feng): squares clockwise and counter-clockwise under the tracking controller;
+    from the ends' errors the wheel distance and the right/left radii ratio (the mean radius is kept)."""
+    from khepera_rhc.calibrate import UmbmarkOptions, run_umbmark, stdin_terminal
+    from khepera_rhc.interrupts import interrupts
+    from khepera_rhc.run import split_mock_args
+
+    def action() -> None:
+        interrupts.install(raising=True)
+        options = UmbmarkOptions(
+            side=side,
+            runs=runs,
+            speed=speed,
+            robot=robot.value,
+            config=config,
+            port=None if mock else port,
+            mock=mock,
+            mock_args=split_mock_args(mock_args),
+            controller=controller,
+            measured=measured,
+            out=out,
+            overwrite=overwrite,
+            verify=verify,
+            plot=plot,
+            log_dir=log_dir,
+            live=live,
+        )
+        run_umbmark(options, _say, _ask, stdin_terminal())
+
+    _guarded(action)
+
+
+def _ask(prompt: str) -> str:
+    try:
+        return input(prompt)
+    except EOFError:
+        raise RunFailed("no answer to the prompt (end of input); the robot is stopped") from None
+
+
 def with_default_foxglove_address(argv: list[str]) -> list[str]:
     """A bare `--foxglove` (no [HOST:]PORT after it) means the Foxglove app's default address: typer has no
     option with an optional value, so the default is filled in here."""

@@ -1,0 +1,566 @@
+"""`khepera-rhc calibrate`: measure a robot and write the `[robot]` profile every run then uses.
+
+- `umbmark`: UMBmark squares, clockwise and counter-clockwise, each a normal `track` run (the same safety,
+  logs and stop); the ends measured by the operator, read from `--measured FILE`, or, on the mock, its
+  true pose; the paper's formulas and a least-squares fit of the wheel distance and the radii ratio.
+- `motors`: step tests on the spot and timed round trips (khepera_rhc.motors).
+
+docs/calibration.md has the formulas, their derivation and measured results.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import math
+import os
+import re
+import sys
+import tempfile
+import time
+import tomllib
+import urllib.parse
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from khepera_rhc import umbmark
+from khepera_rhc.errors import Interrupted, RunFailed, UsageError
+from khepera_rhc.link import MOCK_URL_SCHEME
+from khepera_rhc.params import RobotParams, load_config
+from khepera_rhc.results import RunMode
+
+# The squares' controller: the closed-form MPC with the reference's feedforward stops on the end point
+# with the heading restored, as UMBmark's squares do; the paper's rhc is a regulator with no feedforward
+# and turns on the spot beside an end it lags.
+CALIBRATION_CONTROLLER = "klancar-mpc"
+MAX_SIDE = 5.0  # m: a larger square is a unit mistake (mm for m) or no lab floor
+MAX_RUNS = 20
+WILD_FACTOR = 4.0  # a measured end farther than this many sides from the odometry's end is a typo
+
+Say = Callable[[str], None]
+Ask = Callable[[str], str]
+
+
+@dataclass
+class UmbmarkOptions:
+    side: float = 0.5
+    runs: int = 3
+    speed: float = 0.08  # m/s along the path
+    robot: str = "khepera4"
+    config: Path | None = None
+    port: str | None = None
+    mock: bool = False
+    mock_args: tuple[str, ...] = ()
+    controller: str = CALIBRATION_CONTROLLER
+    measured: Path | None = None
+    out: Path | None = None
+    overwrite: bool = False
+    verify: bool = False
+    plot: Path | None = None
+    log_dir: Path | None = None
+    live: bool | None = None
+
+
+@dataclass
+class RunResult:
+    label: str  # e.g. "cw 2"
+    clockwise: bool
+    log: str
+    odometry_end: tuple[float, float]
+    measured_end: tuple[float, float]
+    counts: np.ndarray = field(repr=False)
+
+    @property
+    def error(self) -> tuple[float, float]:
+        """Measured (true) end minus the odometry's end, m."""
+        return self.measured_end[0] - self.odometry_end[0], self.measured_end[1] - self.odometry_end[1]
+
+
+# --- the measured ends ---------------------------------------------------------------------------------
+
+
+def parse_point(text: str) -> tuple[float, float]:
+    """`x, y` (or `x y`) in metres -> (x, y); ValueError with the reason."""
+    parts = [p for p in re.split(r"[,\s;]+", text.strip()) if p]
+    if len(parts) != 2:
+        raise ValueError(f"expected two numbers x, y (m), got {text.strip()!r}")
+    try:
+        x, y = float(parts[0]), float(parts[1])
+    except ValueError:
+        raise ValueError(f"expected two numbers x, y (m), got {text.strip()!r}") from None
+    if not (math.isfinite(x) and math.isfinite(y)):
+        raise ValueError(f"x and y must be finite numbers, got {text.strip()!r}")
+    return x, y
+
+
+def read_measured(path: Path, expected: int) -> list[tuple[float, float]]:
+    """The measured ends of --measured FILE: one `x, y` line (m, start frame) per run in the order they
+    are driven; `#` starts a comment. UsageError (before anything moves) if it cannot give `expected`."""
+    try:
+        text = Path(path).read_text(encoding="utf-8-sig")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise UsageError(f"--measured {path} cannot be read: {exc}") from None
+    points = []
+    for number, line in enumerate(text.splitlines(), 1):
+        body = line.split("#", 1)[0].strip()
+        if not body:
+            continue
+        try:
+            points.append(parse_point(body))
+        except ValueError as exc:
+            raise UsageError(f"--measured {path}, line {number}: {exc}") from None
+    if len(points) != expected:
+        raise UsageError(
+            f"--measured {path} holds {len(points)} end point(s); this calibration drives {expected} runs "
+            "(clockwise ones first, then counter-clockwise, then the --verify runs in the same order)"
+        )
+    return points
+
+
+def wild(measured: tuple[float, float], odometry: tuple[float, float], side: float) -> bool:
+    """A measured end no square of this side could explain: a typo (millimetres typed for metres)."""
+    return math.hypot(measured[0] - odometry[0], measured[1] - odometry[1]) > WILD_FACTOR * side
+
+
+def ask_end(label: str, odometry: tuple[float, float], side: float, ask: Ask, say: Say) -> tuple[float, float]:
+    """Ask the operator for a run's end until the answer parses and is plausible."""
+    while True:
+        answer = ask(
+            f"{label}: measure the robot's axle centre from the start mark, in metres, x forward along the "
+            f"start heading, y to its left (the odometry says {odometry[0]:+.3f}, {odometry[1]:+.3f}): x, y = "
+        )
+        try:
+            point = parse_point(answer)
+        except ValueError as exc:
+            say(f"  {exc}; try again")
+            continue
+        if wild(point, odometry, side):
+            say(
+                f"  ({point[0]:g}, {point[1]:g}) m is more than {WILD_FACTOR * side:g} m from where the odometry "
+                "ends: millimetres typed for metres? try again"
+            )
+            continue
+        return point
+
+
+# --- the profile -----------------------------------------------------------------------------------------
+
+TABLE = re.compile(r"^\s*\[\[?\s*([^\]]+?)\s*\]\]?\s*(#.*)?$")
+
+
+def update_robot_table(text: str, values: dict[str, float], comments: dict[str, list[str]] | None = None) -> str:
+    """The TOML text with `values` set in its `[robot]` table (a table added if missing); every other line
+    kept. `comments[key]` lines (without '# ') go just above the key, replacing the ones written before."""
+    comments = comments or {}
+    lines = text.splitlines()
+    start = next((i for i, line in enumerate(lines) if (m := TABLE.match(line)) and m.group(1) == "robot"), None)
+    if start is None:
+        lines = ["[robot]", *([""] if lines else []), *lines]
+        start = 0
+        end = 1
+    else:
+        end = next((i for i in range(start + 1, len(lines)) if TABLE.match(lines[i])), len(lines))
+    body = lines[start + 1 : end]
+    for key, value in values.items():
+        marker = f"# {key}:"
+        body = [line for line in body if not line.strip().startswith(marker)]
+        entry = f"{key} = {value!r}"
+        new = [f"{marker} {c}" for c in comments.get(key, [])] + [entry]
+        at = next((i for i, line in enumerate(body) if re.match(rf"^\s*{re.escape(key)}\s*=", line)), None)
+        if at is None:
+            while body and not body[-1].strip():  # after the table's last value, before its blank lines
+                body.pop()
+            body += new
+        else:
+            body[at : at + 1] = new
+    rest = lines[end:]
+    out = lines[: start + 1] + body + ([""] if rest and body and body[-1].strip() else []) + rest
+    result = "\n".join(out).rstrip("\n") + "\n"
+    parsed = tomllib.loads(result)["robot"]  # the edit must leave valid TOML holding exactly these values
+    assert all(parsed[k] == v for k, v in values.items()), "profile edit did not round-trip"
+    return result
+
+
+def write_atomically(path: Path, text: str) -> None:
+    """Write a file whole or not at all: a temporary file beside it, flushed, renamed over it."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent or Path("."))
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+
+
+def check_output(path: Path | None, overwrite: bool, what: str, suffix: str | None = None) -> None:
+    """An output file: its folder exists, and it is new unless --overwrite; a regular file if it exists."""
+    if path is None:
+        return
+    path = Path(path)
+    if suffix and path.suffix.lower() != suffix:
+        raise UsageError(f"{what} {path}: expected a {suffix} file")
+    if not (path.parent if str(path.parent) else Path(".")).is_dir():
+        raise UsageError(f"{what} {path}: the folder {path.parent} does not exist")
+    if os.path.lexists(path):
+        if not path.is_file():
+            raise UsageError(f"{what} {path} exists and is not a regular file")
+        if not overwrite:
+            raise UsageError(f"{what} {path} exists; pass --overwrite to replace it")
+
+
+def read_text_or_empty(path: Path | None) -> str:
+    if path is None:
+        return ""
+    try:
+        return Path(path).read_text(encoding="utf-8")
+    except OSError as exc:
+        raise UsageError(f"config file {path} cannot be read: {exc.strerror}") from None
+
+
+# --- the runs -------------------------------------------------------------------------------------------
+
+
+def port_with_log(port: str, mock_log: Path) -> str:
+    """A kh4mock:// port that writes its request log (the true pose) to `mock_log`."""
+    head, _, query_text = port.partition("?")
+    query = [(k, v) for k, v in urllib.parse.parse_qsl(query_text, keep_blank_values=True) if k != "log"]
+    query.append(("log", str(mock_log)))
+    return f"{head}?{urllib.parse.urlencode(query)}"
+
+
+def _cell(row: dict[str, str], name: str) -> float:
+    text = (row.get(name) or "").strip()
+    return float(text) if text else math.nan
+
+
+def run_end(
+    log_path: Path, mock_log: Path | None
+) -> tuple[tuple[float, float], tuple[float, float] | None, np.ndarray]:
+    """(odometry end, true end in the start frame or None, the encoder counts up to that end) of a run."""
+    from khepera_rhc.runlog import read_log
+    from khepera_rhc.truth import match_readings, read_mock_log
+
+    rows = read_log(Path(log_path))
+    read = [r for r in rows if (r.get("enc_left") or "").strip() and (r.get("enc_right") or "").strip()]
+    if not read:
+        raise RunFailed(f"run {log_path} has no encoder reading: nothing to measure")
+    true_end = None
+    last = read[-1]
+    if mock_log is not None:
+        matched = match_readings(read, read_mock_log(mock_log))
+        if not matched:
+            raise RunFailed(f"no encoder reading of {log_path} is found in the mock's log {mock_log}")
+        (last, end_pose), first_pose = matched[-1], matched[0][1]
+        read = read[: read.index(last) + 1]
+        # The true end in the frame of the true start (the pose at the first reading, the robot at rest).
+        c, s = math.cos(first_pose[2]), math.sin(first_pose[2])
+        dx, dy = end_pose[0] - first_pose[0], end_pose[1] - first_pose[1]
+        true_end = (c * dx + s * dy, -s * dx + c * dy)
+    counts = np.array([[int(r["enc_left"]), int(r["enc_right"])] for r in read], dtype=np.int64)
+    return (_cell(last, "x"), _cell(last, "y")), true_end, counts
+
+
+@dataclass
+class Plan:
+    """Everything checked before anything moves."""
+
+    options: UmbmarkOptions
+    robot: RobotParams
+    log_dir: Path
+    measured: list[tuple[float, float]] | None
+    base_text: str  # the --config's text: the profile is it with [robot] updated
+
+    @property
+    def on_mock(self) -> bool:
+        """The mock robot (--mock or a kh4mock:// port): it starts every run afresh on its start pose."""
+        return self.options.mock or (self.options.port or "").startswith(MOCK_URL_SCHEME)
+
+    @property
+    def truth(self) -> bool:
+        """The mock's true pose is the measurement (unless --measured gives the ends)."""
+        return self.measured is None and self.on_mock
+
+
+def plan(options: UmbmarkOptions, stdin_is_terminal: bool) -> Plan:
+    if not (math.isfinite(options.side) and umbmark.MIN_SIDE <= options.side <= MAX_SIDE):
+        raise UsageError(
+            f"--side must be a length in metres from {umbmark.MIN_SIDE:g} (the rounded corners need "
+            f"{2 * umbmark.CORNER_RADIUS:g} m) to {MAX_SIDE:g}, got {options.side:g}"
+        )
+    if not 1 <= options.runs <= MAX_RUNS:
+        raise UsageError(f"--runs must be from 1 to {MAX_RUNS} (each way), got {options.runs}")
+    if not (math.isfinite(options.speed) and options.speed > 0):
+        raise UsageError(f"--speed must be a positive speed in m/s, got {options.speed:g}")
+    if options.port is None and not options.mock:
+        raise UsageError("calibrate needs --port or --mock")
+    from khepera_rhc.controllers import REGISTRY
+
+    config = load_config(options.robot, options.config, known_controllers=REGISTRY)
+    top = config.robot.max_speed * config.robot.speed_unit  # m/s: both wheels at the policy limit
+    if options.speed > 0.8 * top:
+        raise UsageError(
+            f"--speed {options.speed:g} m/s leaves the controller no room under the wheel limit "
+            f"({top:.3g} m/s at max_speed {config.robot.max_speed}); use at most {0.8 * top:.3g}"
+        )
+    check_output(options.out, options.overwrite, "--out", ".toml")
+    check_output(options.plot, options.overwrite, "--plot", ".png")
+    if options.plot is not None:
+        import importlib.util
+
+        from khepera_rhc.plots import MATPLOTLIB_MISSING
+
+        if importlib.util.find_spec("matplotlib") is None:
+            raise UsageError(f"--plot: {MATPLOTLIB_MISSING}")
+    total = 2 * options.runs * (2 if options.verify else 1)
+    measured = read_measured(options.measured, total) if options.measured is not None else None
+    log_dir = _log_dir(options)
+    result = Plan(options, config.robot, log_dir, measured, read_text_or_empty(options.config))
+    if not result.on_mock and not stdin_is_terminal:
+        raise UsageError(
+            "a real robot is put back on its start mark by hand between the runs: run at a terminal "
+            "(the ends typed at the prompts, or given with --measured FILE)"
+        )
+    return result
+
+
+def _log_dir(options: UmbmarkOptions) -> Path:
+    if options.log_dir is not None:
+        path = Path(options.log_dir)
+        if path.exists() and (not path.is_dir() or (any(path.iterdir()) and not options.overwrite)):
+            raise UsageError(f"--log-dir {path} exists and is not empty; pass --overwrite to reuse it")
+        return path
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    path, number = Path("runs") / f"{stamp}-umbmark", 1
+    while path.exists():
+        number += 1
+        path = Path("runs") / f"{stamp}-umbmark-{number}"
+    return path
+
+
+def drive_squares(
+    the_plan: Plan,
+    robot_config: Path | None,
+    stage: str,
+    first_index: int,
+    total_runs: int,
+    say: Say,
+    ask: Ask,
+) -> list[RunResult]:
+    """2N squares (CW first) as track runs; each end measured as the plan says."""
+    from khepera_rhc.run import RunOptions, execute, prepare
+    from khepera_rhc.telemetry import make_telemetry
+
+    options = the_plan.options
+    results: list[RunResult] = []
+
+    def asked(prompt: str) -> str:
+        # Between runs the robot stands (every run ends with D,0,0): Ctrl-C at a prompt says so.
+        try:
+            return ask(prompt)
+        except KeyboardInterrupt:
+            raise Interrupted(stopped=True, commanded=bool(first_index or results)) from None
+
+    order = [(True, i + 1) for i in range(options.runs)] + [(False, i + 1) for i in range(options.runs)]
+    for position, (clockwise, number) in enumerate(order):
+        index = first_index + position
+        label = f"{stage} {'cw' if clockwise else 'ccw'} {number}"
+        log = the_plan.log_dir / f"{index + 1:02d}-{stage}-{'cw' if clockwise else 'ccw'}{number}.csv"
+        mock_log = log.with_suffix(".mock.jsonl")
+        port = options.port
+        if port is not None and port.startswith(MOCK_URL_SCHEME) and not options.mock:
+            port = port_with_log(port, mock_log)
+        trajectory = umbmark.square(options.side, clockwise, options.speed)
+        run_options = RunOptions(
+            mode=RunMode.track,
+            trajectory=trajectory.name,
+            reference=trajectory,
+            controller=options.controller,
+            robot=options.robot,
+            config=robot_config,
+            log=log,
+            port=port,
+            mock=options.mock,
+            mock_args=options.mock_args,
+            overwrite=options.overwrite,
+        )
+        prepared = prepare(run_options)
+        left = total_runs - index - 1
+        if not the_plan.on_mock:
+            asked(
+                f"run {index + 1}/{total_runs} ({label}): put the robot on its start mark, facing the start "
+                "heading, and press Enter "
+            )
+        say(
+            f"run {index + 1}/{total_runs}: {label}, a {options.side:g} m square "
+            f"({trajectory.duration:.0f} s), {left} run(s) left after it; log {log}"
+        )
+        robot = prepared.config.robot
+        telemetry = make_telemetry(options.live, label, prepared.steps, robot.sample_time, robot.max_speed)
+        with telemetry:
+            execute(prepared, observers=[telemetry])
+        odometry, true_end, counts = run_end(log, mock_log if the_plan.on_mock else None)
+        if the_plan.measured is not None:
+            measured = the_plan.measured[index]
+            if wild(measured, odometry, options.side):
+                raise RunFailed(
+                    f"--measured {options.measured}: run {index + 1} ({label}) ends at {measured[0]:g}, "
+                    f"{measured[1]:g} m, more than {WILD_FACTOR * options.side:g} m from where the odometry ends "
+                    f"({odometry[0]:.3f}, {odometry[1]:.3f}): millimetres for metres? (logs in {the_plan.log_dir})"
+                )
+        elif true_end is not None:
+            measured = true_end
+        else:
+            measured = ask_end(label, odometry, options.side, asked, say)
+        result = RunResult(label, clockwise, str(log), odometry, measured, counts)
+        say(
+            f"  end: odometry {odometry[0]:+.4f}, {odometry[1]:+.4f} m; measured {measured[0]:+.4f}, "
+            f"{measured[1]:+.4f} m; error {math.hypot(*result.error) * 1000:.1f} mm"
+        )
+        results.append(result)
+    if the_plan.on_mock:
+        say("  (the mock restarts at its start pose for every run: the robot put back on its mark)")
+    return results
+
+
+def errors_of(results: Sequence[RunResult], clockwise: bool) -> list[tuple[float, float]]:
+    return [r.error for r in results if r.clockwise == clockwise]
+
+
+def run_umbmark(options: UmbmarkOptions, say: Say, ask: Ask, stdin_is_terminal: bool) -> dict[str, Any]:
+    """The whole calibration; returns what it writes to calibration.json."""
+    the_plan = plan(options, stdin_is_terminal)
+    the_plan.log_dir.mkdir(parents=True, exist_ok=True)
+    total = 2 * options.runs * (2 if options.verify else 1)
+    robot = the_plan.robot
+    say(
+        f"UMBmark: {options.runs} clockwise and {options.runs} counter-clockwise {options.side:g} m squares"
+        f"{' then as many to verify' if options.verify else ''}; believed D = {robot.wheel_distance * 1000:.2f} mm, "
+        f"radii {robot.radius_left * 1000:.3f} / {robot.radius_right * 1000:.3f} mm; logs in {the_plan.log_dir}"
+    )
+    before = drive_squares(the_plan, options.config, "before", 0, total, say, ask)
+    believed = umbmark.Geometry.of(robot)
+    found = umbmark.formulas(options.side, errors_of(before, True), errors_of(before, False), robot.wheel_distance)
+    by_formulas = found.corrected(believed)
+    fitted = umbmark.fit([(r.counts, r.measured_end) for r in before], believed, robot.pulses_per_rev, by_formulas)
+    geometry = fitted.geometry
+    profile_text = update_robot_table(
+        the_plan.base_text,
+        {
+            "wheel_radius": robot.wheel_radius,
+            "wheel_radius_left": round(geometry.radius_left, 8),
+            "wheel_radius_right": round(geometry.radius_right, 8),
+            "wheel_distance": round(geometry.wheel_distance, 8),
+        },
+        {
+            "wheel_distance": [
+                f"UMBmark {time.strftime('%Y-%m-%d %H:%M')}, {options.runs}+{options.runs} squares of "
+                f"{options.side:g} m, preset {options.robot}; E_max,syst {found.e_max_syst * 1000:.1f} mm before",
+                f"the paper's formulas gave D = {by_formulas.wheel_distance:.6f} m, radii "
+                f"{by_formulas.radius_left:.7f} / {by_formulas.radius_right:.7f} m; these are the least-squares fit",
+                "the mean radius is kept: UMBmark cannot see it (a square closes at any scale)",
+            ]
+        },
+    )
+    profile = the_plan.log_dir / "profile.toml"
+    write_atomically(profile, profile_text)
+    report: dict[str, Any] = {
+        "side_m": options.side,
+        "runs_each_way": options.runs,
+        "believed": dataclasses.asdict(believed),
+        "before": [_run_dict(r) for r in before],
+        "e_max_syst_before_m": found.e_max_syst,
+        "formulas": {
+            "centroid_cw_m": found.centroid_cw,
+            "centroid_ccw_m": found.centroid_ccw,
+            "alpha_deg": math.degrees(found.alpha),
+            "beta_deg": math.degrees(found.beta),
+            "E_d": found.e_d,
+            "E_b": found.e_b,
+            "geometry": dataclasses.asdict(by_formulas),
+        },
+        "fit": {
+            "geometry": dataclasses.asdict(geometry),
+            "ratio": geometry.ratio,
+            "residual_rms_m": fitted.residual_rms,
+            "residual_rms_believed_m": fitted.residual_rms_before,
+        },
+        "profile": str(profile),
+    }
+    say(_summary_lines(found, by_formulas, fitted, believed))
+    after: list[RunResult] = []
+    if options.verify:
+        after = drive_squares(the_plan, profile, "after", 2 * options.runs, total, say, ask)
+        e_after = umbmark.e_max_syst(errors_of(after, True), errors_of(after, False))
+        report["after"] = [_run_dict(r) for r in after]
+        report["e_max_syst_after_m"] = e_after
+        report["improvement"] = found.e_max_syst / e_after if e_after > 0 else math.inf
+        say(
+            f"verify: E_max,syst {found.e_max_syst * 1000:.1f} mm before, {e_after * 1000:.2f} mm after: "
+            f"{report['improvement']:.1f} times smaller"
+        )
+    if options.out is not None:
+        write_atomically(Path(options.out), profile_text)
+        say(f"profile: {options.out} (use it with --config {options.out})")
+    else:
+        say(f"profile: {profile} (not copied anywhere: give --out FILE)")
+    if options.plot is not None:
+        from khepera_rhc.plots import draw_umbmark
+
+        draw_umbmark(
+            Path(options.plot),
+            [r.error for r in before],
+            [r.clockwise for r in before],
+            [r.error for r in after],
+            [r.clockwise for r in after],
+            options.side,
+        )
+        say(f"plot: {options.plot}")
+    write_atomically(the_plan.log_dir / "calibration.json", json.dumps(report, indent=2) + "\n")
+    return report
+
+
+def _run_dict(result: RunResult) -> dict[str, Any]:
+    return {
+        "label": result.label,
+        "log": result.log,
+        "odometry_end_m": result.odometry_end,
+        "measured_end_m": result.measured_end,
+        "error_m": result.error,
+    }
+
+
+def _summary_lines(found: umbmark.Formulas, by_formulas: umbmark.Geometry, fitted: umbmark.Fit, believed) -> str:
+    g = fitted.geometry
+    return "\n".join(
+        [
+            f"E_max,syst before: {found.e_max_syst * 1000:.1f} mm (centroids cw {found.centroid_cw[0] * 1000:+.1f}, "
+            f"{found.centroid_cw[1] * 1000:+.1f} mm; ccw {found.centroid_ccw[0] * 1000:+.1f}, "
+            f"{found.centroid_ccw[1] * 1000:+.1f} mm)",
+            f"formulas: alpha {math.degrees(found.alpha):+.3f} deg, beta {math.degrees(found.beta):+.3f} deg, "
+            f"E_d {found.e_d:.5f}, E_b {found.e_b:.5f} -> D {by_formulas.wheel_distance * 1000:.2f} mm, radii "
+            f"{by_formulas.radius_left * 1000:.4f} / {by_formulas.radius_right * 1000:.4f} mm",
+            f"least squares (counts and measured ends): D {g.wheel_distance * 1000:.2f} mm, radii "
+            f"{g.radius_left * 1000:.4f} / {g.radius_right * 1000:.4f} mm (ratio {g.ratio:.5f}); ends explained "
+            f"to {fitted.residual_rms * 1000:.2f} mm rms ({fitted.residual_rms_before * 1000:.1f} mm with the "
+            "believed geometry)",
+            f"mean radius kept at {believed.mean_radius * 1000:.4f} mm: UMBmark cannot see it (a square closes at "
+            "any scale); a straight run of known length measures it",
+        ]
+    )
+
+
+def stdin_terminal() -> bool:
+    try:
+        return sys.stdin.isatty()
+    except (AttributeError, ValueError):
+        return False
