@@ -333,17 +333,17 @@ def plan(options: UmbmarkOptions, stdin_is_terminal: bool) -> Plan:
     return result
 
 
-def _log_dir(options: UmbmarkOptions) -> Path:
+def _log_dir(options: UmbmarkOptions, what: str = "umbmark") -> Path:
     if options.log_dir is not None:
         path = Path(options.log_dir)
         if path.exists() and (not path.is_dir() or (any(path.iterdir()) and not options.overwrite)):
             raise UsageError(f"--log-dir {path} exists and is not empty; pass --overwrite to reuse it")
         return path
     stamp = time.strftime("%Y%m%d-%H%M%S")
-    path, number = Path("runs") / f"{stamp}-umbmark", 1
+    path, number = Path("runs") / f"{stamp}-{what}", 1
     while path.exists():
         number += 1
-        path = Path("runs") / f"{stamp}-umbmark-{number}"
+        path = Path("runs") / f"{stamp}-{what}-{number}"
     return path
 
 
@@ -564,3 +564,174 @@ def stdin_terminal() -> bool:
         return sys.stdin.isatty()
     except (AttributeError, ValueError):
         return False
+
+
+# --- motors: step tests on the spot, the link's round trips ----------------------------------------------
+
+ROUND_TRIPS = 200
+MIN_SAMPLE_PERIOD = 0.002  # s: at most one reading per 2 ms (the motor controller updates every 10 ms)
+MAX_TRAVEL = 0.1  # m: the axle must stay this close to where it stood; farther, the test stops
+
+
+@dataclass
+class MotorsOptions:
+    robot: str = "khepera4"
+    config: Path | None = None
+    port: str | None = None
+    mock: bool = False
+    mock_args: tuple[str, ...] = ()
+    out: Path | None = None
+    log_dir: Path | None = None
+    overwrite: bool = False
+
+
+def _check_mock_args(mock: bool, mock_args: Sequence[str]) -> None:
+    if not mock_args:
+        return
+    if not mock:
+        raise UsageError("--mock-args needs --mock: it configures the bundled mock robot")
+    from mock_robot.cli import parse_fault_args
+
+    try:
+        parse_fault_args(mock_args)
+    except ValueError as exc:
+        raise UsageError(f"--mock-args: {exc}") from None
+
+
+@contextlib.contextmanager
+def _connected(options: MotorsOptions, robot: RobotParams, log_dir: Path):
+    """The device, stopped and with its encoders reset; D,0,0 on every way out while the link answers."""
+    from khepera_rhc import link
+
+    with contextlib.ExitStack() as stack:
+        port = options.port
+        if options.mock:
+            port = stack.enter_context(
+                link.start_mock(options.robot, (0.0, 0.0, 0.0), log_dir / "motors.mock.jsonl", options.mock_args)
+            )
+        assert port is not None
+        device = link.open_device(port, robot.max_speed)
+        stack.callback(device.close)  # close() sends D,0,0 first
+        device.stop(deadline=device.clock.monotonic() + 1.0)
+        device.reset_encoders(deadline=device.clock.monotonic() + 1.0)
+        yield device
+
+
+def run_motors(options: MotorsOptions, say: Say) -> dict[str, Any]:
+    """Time the link, step the motors on the spot, fit each wheel's lag; write motor_lag into --out."""
+    from khepera_rhc import motors
+    from khepera_rhc.controllers import REGISTRY
+    from khepera_rhc.interrupts import interrupts
+    from khepera_rhc.loop import smallest_workable_ts
+    from khepera_rhc.odometry import Odometry
+
+    if options.port is None and not options.mock:
+        raise UsageError("calibrate needs --port or --mock")
+    _check_mock_args(options.mock, options.mock_args)
+    robot = load_config(options.robot, options.config, known_controllers=REGISTRY).robot
+    if options.out is not None:  # an existing profile is updated (its other lines kept): read it now
+        check_output(options.out, True, "--out", ".toml")
+    base = read_text_or_empty(options.out if options.out is not None and Path(options.out).exists() else None)
+    if base:
+        try:
+            tomllib.loads(base)
+        except tomllib.TOMLDecodeError as exc:
+            raise UsageError(f"--out {options.out} is not valid TOML: {' '.join(str(exc).split())}") from None
+    log_dir = _log_dir(UmbmarkOptions(log_dir=options.log_dir, overwrite=options.overwrite), "motors")
+    log_dir.mkdir(parents=True, exist_ok=True)
+    sequence = motors.step_sequence()
+    samples: list[tuple[float, int, int]] = []  # (t, left, right counts)
+    switches: list[tuple[float, int, int]] = []  # (effect time, left, right command)
+    trips: list[float] = []
+    odometry = Odometry(robot, (0.0, 0.0, 0.0), (0, 0))
+    with interrupts.installed(), _connected(options, robot, log_dir) as device:
+        interrupts.poll()
+        clock = device.clock
+        say(f"link: timing {ROUND_TRIPS} round trips (B requests) ...")
+        for _ in range(ROUND_TRIPS):
+            sent = clock.monotonic()
+            device.version(deadline=sent + 1.0)
+            trips.append(clock.monotonic() - sent)
+            if interrupts.stop_requested():
+                raise Interrupted(stopped=True, commanded=False)
+        say(
+            f"motors: {len(sequence)} speed levels of {motors.HOLD_TIME:g} s, turning on the spot "
+            f"(+-{motors.STEP_UNITS} and +-{2 * motors.STEP_UNITS} units), encoders read as fast as the link allows"
+        )
+        start = clock.monotonic()
+        ends = [t for t, _, _ in sequence[1:]] + [sequence[-1][0] + motors.HOLD_TIME]
+        for (_, left, right), until in zip(sequence, ends):
+            sent = clock.monotonic()
+            device.set_speeds(left, right, deadline=sent + 1.0)
+            switches.append(((sent + clock.monotonic()) / 2 - start, left, right))
+            say(f"  level {len(switches)}/{len(sequence)}: left {left:+d}, right {right:+d} units")
+            while clock.monotonic() - start < until:
+                asked = clock.monotonic()
+                if samples and asked - start < samples[-1][0] + MIN_SAMPLE_PERIOD:  # a link with no delay
+                    clock.sleep_until(start + samples[-1][0] + MIN_SAMPLE_PERIOD)
+                    asked = clock.monotonic()
+                counts = device.read_encoders(deadline=asked + 1.0)
+                samples.append(((asked + clock.monotonic()) / 2 - start, *counts))
+                pose = odometry.update(counts)
+                if interrupts.stop_requested():
+                    device.stop(deadline=clock.monotonic() + 1.0)
+                    raise Interrupted(stopped=True, commanded=True)
+                if math.hypot(pose[0], pose[1]) > MAX_TRAVEL:
+                    device.stop(deadline=clock.monotonic() + 1.0)
+                    raise RunFailed(
+                        f"the robot moved {math.hypot(pose[0], pose[1]):.2f} m while turning on the spot: "
+                        f"a wheel slips or is blocked; stopped (logs in {log_dir})"
+                    )
+        device.stop(deadline=clock.monotonic() + 1.0)
+    data = np.array(samples, dtype=float)
+    with open(log_dir / "motors.csv", "w", encoding="utf-8") as f:
+        f.write("t,enc_left,enc_right\n")
+        f.writelines(f"{t!r},{int(a)},{int(b)}\n" for t, a, b in samples)
+    times = np.array([s[0] for s in switches])
+    fits = [
+        motors.fit_wheel(data[:, 0], data[:, 1 + wheel], times, np.array([s[1 + wheel] for s in switches]))
+        for wheel in (0, 1)
+    ]
+    expected_gain = robot.rad_s_per_unit * robot.pulses_per_rev / (2 * math.pi)
+    for name, wheel in zip(("left", "right"), fits):
+        if not 0.5 * expected_gain < abs(wheel.gain) < 2 * expected_gain:
+            raise RunFailed(
+                f"the {name} wheel's counts do not follow its commands ({wheel.gain:.1f} pulses per unit-second, "
+                f"expected about {expected_gain:.1f}): is it blocked or its encoder unplugged? (logs in {log_dir})"
+            )
+    median, p99 = motors.percentile(trips, 50), motors.percentile(trips, 99)
+    workable = math.ceil(smallest_workable_ts(median) * 1000) / 1000
+    lag = round(sum(w.tau for w in fits) / 2, 4)
+    period = float(np.median(np.diff(data[:, 0]))) if len(data) > 1 else math.nan
+    report = {
+        "round_trip_ms": {"median": median * 1000, "p99": p99 * 1000, "count": len(trips)},
+        "smallest_workable_ts_s": workable,
+        "sample_period_ms": period * 1000,
+        "samples": len(samples),
+        "wheels": {name: dataclasses.asdict(w) for name, w in zip(("left", "right"), fits)},
+        "motor_lag": lag,
+    }
+    say(
+        f"link: round trip median {median * 1000:.1f} ms, p99 {p99 * 1000:.1f} ms over {len(trips)}; smallest "
+        f"workable Ts {workable:.3f} s; encoders read every {period * 1000:.1f} ms ({len(samples)} readings)"
+    )
+    for name, w in zip(("left", "right"), fits):
+        say(
+            f"{name} wheel: tau {w.tau * 1000:.1f} ms, dead time {w.dead * 1000:.1f} ms, "
+            f"{w.gain:.2f} pulses per unit-second, fit {w.residual_rms:.1f} pulses rms"
+        )
+    comments = [
+        f"calibrate motors {time.strftime('%Y-%m-%d %H:%M')}: tau left {fits[0].tau * 1000:.1f} ms, right "
+        f"{fits[1].tau * 1000:.1f} ms (dead time {fits[0].dead * 1000:.1f} / {fits[1].dead * 1000:.1f} ms); motor_lag is their mean",
+        f"link: round trip median {median * 1000:.1f} ms, p99 {p99 * 1000:.1f} ms ({len(trips)} B requests); "
+        f"smallest workable sample_time {workable:.3f} s",
+    ]
+    text = update_robot_table(base, {"motor_lag": lag}, {"motor_lag": comments})
+    write_atomically(log_dir / "profile.toml", text)
+    if options.out is not None:
+        write_atomically(Path(options.out), text)
+        say(f"motor_lag = {lag:g} s written to {options.out}{' (its other values kept)' if base else ''}")
+    else:
+        say(f"motor_lag = {lag:g} s; profile {log_dir / 'profile.toml'} (give --out FILE to update yours)")
+    write_atomically(log_dir / "motors.json", json.dumps(report, indent=2) + "\n")
+    return report

@@ -638,20 +638,13 @@ def calibrate_umbmark(
     """UMBmark (Borenstein and Feng): squares clockwise and counter-clockwise under the tracking controller;
     from the ends' errors the wheel distance and the right/left radii ratio (the mean radius is kept)."""
     from khepera_rhc.calibrate import UmbmarkOptions, run_umbmark, stdin_terminal
-    from khepera_rhc.interrupts import interrupts
-    from khepera_rhc.run import split_mock_args
 
     def action() -> None:
-        interrupts.install(raising=True)
         options = UmbmarkOptions(
             side=side,
             runs=runs,
             speed=speed,
-            robot=robot.value,
-            config=config,
-            port=None if mock else port,
-            mock=mock,
-            mock_args=split_mock_args(mock_args),
+            **_calibrate_connection(robot, config, port, mock, mock_args),
             controller=controller,
             measured=measured,
             out=out,
@@ -664,6 +657,57 @@ def calibrate_umbmark(
         run_umbmark(options, _say, _ask, stdin_terminal())
 
     _guarded(action)
+
+
+@calibrate_app.command("motors")
+def calibrate_motors(
+    port: str | None = typer.Option(None, help="serial device path or pyserial URL"),
+    mock: bool = typer.Option(False, "--mock", help="the bundled mock robot on a pseudo-terminal"),
+    robot: RobotOpt = Robot.khepera4,
+    config: ConfigOpt = None,
+    mock_args: str | None = typer.Option(
+        None, "--mock-args", metavar="OPTIONS", help="with --mock: mock-robot options, e.g. '--motor-lag 0.05'"
+    ),
+    out: Path | None = typer.Option(
+        None,
+        metavar="FILE",
+        help="the profile to write motor_lag (and the link's figures, as comments) into; an existing one keeps "
+        "every other line",
+    ),
+    log_dir: Path | None = typer.Option(None, help="folder for the readings and the fit; default runs/<time>-motors"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="allow reusing a non-empty --log-dir"),
+) -> None:
+    """Time 200 round trips (median, p99, the smallest workable Ts), then step the wheels' speeds while the
+    robot turns on the spot (its axle stays within 10 cm) and fit each wheel's first-order lag and dead time."""
+    from khepera_rhc.calibrate import MotorsOptions, run_motors
+
+    def action() -> None:
+        options = MotorsOptions(
+            **_calibrate_connection(robot, config, port, mock, mock_args),
+            out=out,
+            log_dir=log_dir,
+            overwrite=overwrite,
+        )
+        run_motors(options, _say)
+
+    _guarded(action)
+
+
+def _calibrate_connection(
+    robot: Robot, config: Path | None, port: str | None, mock: bool, mock_args: str | None
+) -> dict[str, Any]:
+    """The options every calibration shares; from here on a Ctrl-C stops it cleanly (exit 130)."""
+    from khepera_rhc.interrupts import interrupts
+    from khepera_rhc.run import split_mock_args
+
+    interrupts.install(raising=True)
+    return {
+        "robot": robot.value,
+        "config": config,
+        "port": None if mock else port,
+        "mock": mock,
+        "mock_args": split_mock_args(mock_args),
+    }
 
 
 def _ask(prompt: str) -> str:

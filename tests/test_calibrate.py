@@ -247,3 +247,74 @@ def test_a_measured_end_in_millimetres_stops_the_calibration(tmp_path: Path) -> 
     assert result.exit_code == 1, result.output
     assert "millimetres for metres" in result.output and not out.exists()
     assert (tmp_path / "l" / "01-before-cw1.csv").exists()  # the run's log is kept
+
+
+# --- calibrate motors ---------------------------------------------------------------------------------
+
+
+def euler_counts(times: np.ndarray, switches, commands, tau: float, dead: float, gain: float) -> np.ndarray:
+    """Counts of a lagging wheel by fine Euler steps: written apart from motors.travel's closed form."""
+    h = 1e-4
+    grid = np.arange(0.0, times[-1] + h, h)
+    command = np.zeros_like(grid)
+    for at, u in zip(switches, commands):
+        command[grid >= at + dead] = u
+    speed = np.zeros_like(grid)
+    step = h / tau
+    for i in range(1, len(grid)):  # explicit Euler
+        speed[i] = speed[i - 1] + step * (command[i - 1] - speed[i - 1])
+    travelled = np.concatenate([[0.0], np.cumsum((speed[1:] + speed[:-1]) / 2 * h)])
+    return np.floor(gain * np.interp(times, grid, travelled))
+
+
+@pytest.mark.parametrize(("tau", "dead"), [(0.05, 0.0), (0.12, 0.02)])
+def test_the_step_fit_recovers_lag_and_dead_time(tau: float, dead: float) -> None:
+    from khepera_rhc import motors
+
+    sequence = motors.step_sequence()
+    switches = np.array([s[0] for s in sequence]) + 0.003
+    commands = np.array([s[1] for s in sequence], dtype=float)
+    times = np.arange(0.0, len(sequence) * motors.HOLD_TIME, 0.011)
+    counts = euler_counts(times, switches, commands, tau, dead, 100.0)
+    fitted = motors.fit_wheel(times, counts, switches, commands)
+    assert fitted.tau == pytest.approx(tau, abs=0.003)
+    assert fitted.dead == pytest.approx(dead, abs=0.003)
+    assert fitted.gain == pytest.approx(100.0, rel=0.01)
+
+
+def test_motors_writes_the_lag_into_an_existing_profile(tmp_path: Path) -> None:
+    profile = tmp_path / "robot.toml"
+    profile.write_text("# lab robot 3\n[robot]\nwheel_distance = 0.105\nmotor_lag = 0.2\n\n[controller.rhc]\nb = 0.1\n")
+    mock_log = tmp_path / "mock.jsonl"
+    url = kh4mock_url(log=mock_log, motor_lag=0.05, latency=5)
+    result = CliRunner().invoke(
+        app, ["calibrate", "motors", "--port", url, "--out", str(profile), "--log-dir", str(tmp_path / "logs")]
+    )
+    assert result.exit_code == 0, result.output
+    written = tomllib.loads(profile.read_text())
+    assert 0.045 <= written["robot"]["motor_lag"] <= 0.055
+    assert written["robot"]["wheel_distance"] == 0.105 and written["controller"] == {"rhc": {"b": 0.1}}
+    assert profile.read_text().startswith("# lab robot 3\n") and "round trip median" in profile.read_text()
+    report = json.loads((tmp_path / "logs" / "motors.json").read_text())
+    assert report["round_trip_ms"]["count"] == 200 and report["round_trip_ms"]["median"] >= 10.0  # 5 ms each way
+    entries = [json.loads(line) for line in mock_log.read_text().splitlines()]
+    assert entries[-1]["rx"] == "D,0,0"
+    assert max(math.hypot(*e["pose"][:2]) for e in entries) < 0.1  # turned on the spot
+
+
+@pytest.mark.parametrize(
+    ("args", "words"),
+    [
+        (["--mock-args", "--motor-lag 0.05"], "needs --mock"),
+        (["--out", "robot.txt"], "expected a .toml file"),
+        (["--out", "broken.toml"], "not valid TOML"),
+    ],
+)
+def test_motors_refuses_bad_input_before_moving(tmp_path: Path, monkeypatch, args: list[str], words: str) -> None:
+    monkeypatch.chdir(tmp_path)
+    Path("broken.toml").write_text("[robot\n")
+    url = kh4mock_url(log=tmp_path / "mock.jsonl")
+    result = CliRunner().invoke(app, ["calibrate", "motors", "--port", url, *args])
+    assert result.exit_code == 2, result.output
+    assert words in result.output and not (tmp_path / "mock.jsonl").exists()
+    assert Path("broken.toml").read_text() == "[robot\n"
