@@ -569,6 +569,7 @@ def stdin_terminal() -> bool:
 # --- motors: step tests on the spot, the link's round trips ----------------------------------------------
 
 ROUND_TRIPS = 200
+WELL_TIMED_SLACK = 0.002  # s added to 1.5 median round trips: a reading slower than that is not used
 MIN_SAMPLE_PERIOD = 0.002  # s: at most one reading per 2 ms (the motor controller updates every 10 ms)
 MAX_TRAVEL = 0.1  # m: the axle must stay this close to where it stood; farther, the test stops
 
@@ -641,7 +642,7 @@ def run_motors(options: MotorsOptions, say: Say) -> dict[str, Any]:
     log_dir.mkdir(parents=True, exist_ok=True)
     sequence = motors.step_sequence()
     samples: list[tuple[float, int, int]] = []  # (t, left, right counts)
-    switches: list[tuple[float, int, int]] = []  # (effect time, left, right command)
+    switches: list[tuple[float, float, int, int]] = []  # (written, acknowledged, left, right command)
     trips: list[float] = []
     odometry = Odometry(robot, (0.0, 0.0, 0.0), (0, 0))
     with interrupts.installed(), _connected(options, robot, log_dir) as device:
@@ -658,20 +659,26 @@ def run_motors(options: MotorsOptions, say: Say) -> dict[str, Any]:
             f"motors: {len(sequence)} speed levels of {motors.HOLD_TIME:g} s, turning on the spot "
             f"(+-{motors.STEP_UNITS} and +-{2 * motors.STEP_UNITS} units), encoders read as fast as the link allows"
         )
-        start = clock.monotonic()
+        # A reading is used only if its round trip was typical: one that a loaded PC (or robot) stretched
+        # leaves its sampling instant uncertain by half of it.
+        well_timed = 1.5 * motors.percentile(trips, 50) + WELL_TIMED_SLACK
+        start = last_read = clock.monotonic()
         ends = [t for t, _, _ in sequence[1:]] + [sequence[-1][0] + motors.HOLD_TIME]
         for (_, left, right), until in zip(sequence, ends):
             sent = clock.monotonic()
             device.set_speeds(left, right, deadline=sent + 1.0)
-            switches.append(((sent + clock.monotonic()) / 2 - start, left, right))
+            switches.append((sent - start, clock.monotonic() - start, left, right))
             say(f"  level {len(switches)}/{len(sequence)}: left {left:+d}, right {right:+d} units")
             while clock.monotonic() - start < until:
                 asked = clock.monotonic()
-                if samples and asked - start < samples[-1][0] + MIN_SAMPLE_PERIOD:  # a link with no delay
-                    clock.sleep_until(start + samples[-1][0] + MIN_SAMPLE_PERIOD)
+                if asked < last_read + MIN_SAMPLE_PERIOD:  # a link with no delay
+                    clock.sleep_until(last_read + MIN_SAMPLE_PERIOD)
                     asked = clock.monotonic()
+                last_read = asked
                 counts = device.read_encoders(deadline=asked + 1.0)
-                samples.append(((asked + clock.monotonic()) / 2 - start, *counts))
+                replied = clock.monotonic()
+                if replied - asked <= well_timed:  # the sampling instant is known to half this round trip
+                    samples.append(((asked + replied) / 2 - start, *counts))
                 pose = odometry.update(counts)
                 if interrupts.stop_requested():
                     device.stop(deadline=clock.monotonic() + 1.0)
@@ -687,9 +694,9 @@ def run_motors(options: MotorsOptions, say: Say) -> dict[str, Any]:
     with open(log_dir / "motors.csv", "w", encoding="utf-8") as f:
         f.write("t,enc_left,enc_right\n")
         f.writelines(f"{t!r},{int(a)},{int(b)}\n" for t, a, b in samples)
-    times = np.array([s[0] for s in switches])
+    sent, acknowledged = np.array([s[0] for s in switches]), np.array([s[1] for s in switches])
     fits = [
-        motors.fit_wheel(data[:, 0], data[:, 1 + wheel], times, np.array([s[1 + wheel] for s in switches]))
+        motors.fit_wheel(data[:, 0], data[:, 1 + wheel], sent, acknowledged, np.array([s[2 + wheel] for s in switches]))
         for wheel in (0, 1)
     ]
     expected_gain = robot.rad_s_per_unit * robot.pulses_per_rev / (2 * math.pi)
@@ -710,6 +717,7 @@ def run_motors(options: MotorsOptions, say: Say) -> dict[str, Any]:
         "samples": len(samples),
         "wheels": {name: dataclasses.asdict(w) for name, w in zip(("left", "right"), fits)},
         "motor_lag": lag,
+        "commands": [{"sent": a, "acknowledged": b, "left": left, "right": right} for a, b, left, right in switches],
     }
     say(
         f"link: round trip median {median * 1000:.1f} ms, p99 {p99 * 1000:.1f} ms over {len(trips)}; smallest "

@@ -19,6 +19,7 @@ Array = np.ndarray
 STEP_UNITS = 40  # speed units of one step: 27 mm/s of rim on the Khepera IV, turning on the spot
 HOLD_TIME = 0.6  # s each level is held: many time constants of any plausible lag
 LEVELS = (0, 1, 2, 1, 0, -1, -2, -1, 0)  # in steps; as much turning back as forth
+ROBUST_SCALE = 5.0  # pulses: residuals beyond this count less than squared (soft L1)
 
 
 def step_sequence(step_units: int = STEP_UNITS, hold: float = HOLD_TIME) -> list[tuple[float, int, int]]:
@@ -29,31 +30,24 @@ def step_sequence(step_units: int = STEP_UNITS, hold: float = HOLD_TIME) -> list
 
 def travel(times: Array, switches: Array, commands: Array, tau: float, dead: float) -> Array:
     """Integral of the wheel speed from times[0] (at rest) to each time, in unit-seconds, for commands
-    switching at `switches` (effect instants) plus the dead time."""
+    switching at `switches` (effect instants, in order) plus the dead time."""
     times = np.asarray(times, dtype=float)
-    edges = np.asarray(switches, dtype=float) + dead
-    out = np.zeros_like(times)
-    t, v, done = times[0], 0.0, 0.0  # where the integration stands: time, speed, travel so far
-    u = 0.0
-    order = np.argsort(times)
-    pending = list(zip(edges, np.asarray(commands, dtype=float)))
-    index = 0
-    for i in order:
-        target = times[i]
-        while index < len(pending) and pending[index][0] <= target:
-            edge, command = pending[index]
-            if edge > t:
-                v, part = _lag(v, u, tau, edge - t)
-                done += part
-                t = edge
-            u = command
-            index += 1
-        if target > t:
-            v, part = _lag(v, u, tau, target - t)
-            done += part
-            t = target
-        out[i] = done
-    return out
+    t0 = float(times.min())
+    edges = np.maximum(np.asarray(switches, dtype=float) + dead, t0)
+    # The state at each edge, in order: few edges, so a plain loop; then every sample in one go.
+    starts, speeds, travelled, inputs = [t0], [0.0], [0.0], [0.0]
+    for edge, command in zip(edges, np.asarray(commands, dtype=float)):
+        v, part = _lag(speeds[-1], inputs[-1], tau, edge - starts[-1])
+        starts.append(float(edge))
+        speeds.append(v)
+        travelled.append(travelled[-1] + part)
+        inputs.append(float(command))
+    index = np.searchsorted(np.array(starts), times, side="right") - 1
+    dt = times - np.array(starts)[index]
+    v0, u, done = np.array(speeds)[index], np.array(inputs)[index], np.array(travelled)[index]
+    if tau <= 1e-6:
+        return done + u * dt
+    return done + u * dt + (v0 - u) * tau * (1 - np.exp(-dt / tau))
 
 
 def _lag(v0: float, u: float, tau: float, dt: float) -> tuple[float, float]:
@@ -72,29 +66,35 @@ class WheelFit:
     residual_rms: float  # pulses
 
 
-def fit_wheel(times: Array, counts: Array, switches: Array, commands: Array) -> WheelFit:
+def fit_wheel(times: Array, counts: Array, sent: Array, acknowledged: Array, commands: Array) -> WheelFit:
     """tau and the dead time by least squares (the gain solved linearly at each trial), from a coarse
-    grid's best start."""
+    grid's best start. Each command took effect somewhere between its request's writing (`sent`) and its
+    reply (`acknowledged`), strict request/reply: where, is fitted too, within those bounds, so that a
+    command whose round trip a loaded PC stretched does not bias the lag."""
     from scipy.optimize import least_squares
 
     times = np.asarray(times, dtype=float)
     counts = np.asarray(counts, dtype=float) - float(counts[0])
+    sent, width = np.asarray(sent, dtype=float), np.asarray(acknowledged, dtype=float) - np.asarray(sent, dtype=float)
 
-    def gain_and_residuals(tau: float, dead: float) -> tuple[float, Array]:
-        x = travel(times, switches, commands, tau, dead)
+    def gain_and_residuals(tau: float, dead: float, where: Array) -> tuple[float, Array]:
+        x = travel(times, sent + where * width, commands, tau, dead)
         gain = float(x @ counts / (x @ x)) if x @ x > 0 else 0.0
         return gain, gain * x - counts
 
+    middle = np.full(len(sent), 0.5)
     grid = [(tau, dead) for tau in (0.005, 0.02, 0.05, 0.1, 0.2, 0.4) for dead in (0.0, 0.01, 0.03)]
-    start = min(grid, key=lambda p: float(np.sum(gain_and_residuals(*p)[1] ** 2)))
+    best = min(grid, key=lambda p: float(np.sum(gain_and_residuals(*p, middle)[1] ** 2)))
     result = least_squares(
-        lambda p: gain_and_residuals(float(p[0]), float(p[1]))[1],
-        np.array(start),
-        bounds=([0.0, 0.0], [2.0, 0.5]),
-        x_scale=[0.01, 0.01],
+        lambda p: gain_and_residuals(float(p[0]), float(p[1]), p[2:])[1],
+        np.concatenate([best, middle]),
+        bounds=([0.0, 0.0, *np.zeros(len(sent))], [2.0, 0.5, *np.ones(len(sent))]),
+        x_scale=[0.01, 0.01, *np.full(len(sent), 0.1)],
+        loss="soft_l1",  # a reading timed late by a loaded PC must not pull the fit
+        f_scale=ROBUST_SCALE,
     )
-    tau, dead = (float(v) for v in result.x)
-    gain, residuals = gain_and_residuals(tau, dead)
+    tau, dead = float(result.x[0]), float(result.x[1])
+    gain, residuals = gain_and_residuals(tau, dead, result.x[2:])
     return WheelFit(tau, dead, gain, float(np.sqrt(np.mean(residuals**2))))
 
 

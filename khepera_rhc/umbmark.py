@@ -162,11 +162,14 @@ def formulas(
     errors_ccw: Sequence[tuple[float, float]],
     wheel_distance: float,
 ) -> Formulas:
-    """alpha and beta from the centroids (x- and y-based forms averaged), then R, E_d and E_b."""
+    """alpha and beta from the centroids' x (the paper's x-based forms), then R, E_d and E_b.
+
+    The x-based forms, not the y-based ones: with the corners rounded to radius rho, x_cw + x_ccw is still
+    -4 L alpha to first order, while the y errors' lever shrinks to 2 L - 4 rho (docs/calibration.md)."""
     x_cw, y_cw = centroid(errors_cw)
     x_ccw, y_ccw = centroid(errors_ccw)
-    alpha = ((x_cw + x_ccw) / (-4 * side) + (y_cw - y_ccw) / (-4 * side)) / 2
-    beta = ((x_cw - x_ccw) / (-4 * side) + (y_cw + y_ccw) / (-4 * side)) / 2
+    alpha = (x_cw + x_ccw) / (-4 * side)
+    beta = (x_cw - x_ccw) / (-4 * side)
     if abs(beta) < 1e-12:
         e_d = 1.0  # straight sides: R is infinite
     else:

@@ -272,11 +272,15 @@ def test_the_step_fit_recovers_lag_and_dead_time(tau: float, dead: float) -> Non
     from khepera_rhc import motors
 
     sequence = motors.step_sequence()
-    switches = np.array([s[0] for s in sequence]) + 0.003
+    sent = np.array([s[0] for s in sequence]) + 0.003
+    rng = np.random.default_rng(5)
+    # each command acts somewhere in its round trip; one trip stretched to 40 ms by a loaded PC
+    trips = np.where(np.arange(len(sent)) == 3, 0.04, 0.004)
+    acted = sent + rng.uniform(0.0, 1.0, len(sent)) * trips
     commands = np.array([s[1] for s in sequence], dtype=float)
     times = np.arange(0.0, len(sequence) * motors.HOLD_TIME, 0.011)
-    counts = euler_counts(times, switches, commands, tau, dead, 100.0)
-    fitted = motors.fit_wheel(times, counts, switches, commands)
+    counts = euler_counts(times, acted, commands, tau, dead, 100.0)
+    fitted = motors.fit_wheel(times, counts, sent, sent + trips, commands)
     assert fitted.tau == pytest.approx(tau, abs=0.003)
     assert fitted.dead == pytest.approx(dead, abs=0.003)
     assert fitted.gain == pytest.approx(100.0, rel=0.01)
