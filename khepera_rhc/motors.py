@@ -84,7 +84,7 @@ def fit_wheel(times: Array, counts: Array, sent: Array, acknowledged: Array, com
 
     middle = np.full(len(sent), 0.5)
     grid = [(tau, dead) for tau in (0.005, 0.02, 0.05, 0.1, 0.2, 0.4) for dead in (0.0, 0.01, 0.03)]
-    best = min(grid, key=lambda p: float(np.sum(gain_and_residuals(*p, middle)[1] ** 2)))
+    best = min(grid, key=lambda p: float(np.sum(gain_and_residuals(p[0], p[1], middle)[1] ** 2)))
     result = least_squares(
         lambda p: gain_and_residuals(float(p[0]), float(p[1]), p[2:])[1],
         np.concatenate([best, middle]),
