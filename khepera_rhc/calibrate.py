@@ -33,6 +33,7 @@ from khepera_rhc.errors import Interrupted, RunFailed, UsageError
 from khepera_rhc.link import MOCK_URL_SCHEME
 from khepera_rhc.params import RobotParams, load_config
 from khepera_rhc.results import RunMode
+from khepera_rhc.trajectories import Trajectory
 
 # The squares' controller: the closed-form MPC with the reference's feedforward stops on the end point
 # with the heading restored, as UMBmark's squares do; the paper's rhc is a regulator with no feedforward
@@ -168,7 +169,8 @@ def update_robot_table(text: str, values: dict[str, float], comments: dict[str, 
     body = lines[start + 1 : end]
     for key, value in values.items():
         marker = f"# {key}:"
-        body = [line for line in body if not line.strip().startswith(marker)]
+        if key in comments:  # new notes replace the old ones; a value set without notes keeps them
+            body = [line for line in body if not line.strip().startswith(marker)]
         entry = f"{key} = {value!r}"
         new = [f"{marker} {c}" for c in comments.get(key, [])] + [entry]
         at = next((i for i, line in enumerate(body) if re.match(rf"^\s*{re.escape(key)}\s*=", line)), None)
@@ -291,7 +293,8 @@ class Plan:
         return self.measured is None and self.on_mock
 
 
-def plan(options: UmbmarkOptions, stdin_is_terminal: bool) -> Plan:
+def plan(options: UmbmarkOptions, stdin_is_terminal: bool, total: int | None = None, what: str = "umbmark") -> Plan:
+    """Every input checked, before anything moves; `total` runs (default: the squares, with --verify's)."""
     if not (math.isfinite(options.side) and umbmark.MIN_SIDE <= options.side <= MAX_SIDE):
         raise UsageError(
             f"--side must be a length in metres from {umbmark.MIN_SIDE:g} (the rounded corners need "
@@ -321,9 +324,9 @@ def plan(options: UmbmarkOptions, stdin_is_terminal: bool) -> Plan:
 
         if importlib.util.find_spec("matplotlib") is None:
             raise UsageError(f"--plot: {MATPLOTLIB_MISSING}")
-    total = 2 * options.runs * (2 if options.verify else 1)
+    total = 2 * options.runs * (2 if options.verify else 1) if total is None else total
     measured = read_measured(options.measured, total) if options.measured is not None else None
-    log_dir = _log_dir(options)
+    log_dir = _log_dir(options, what)
     result = Plan(options, config.robot, log_dir, measured, read_text_or_empty(options.config))
     if not result.on_mock and not stdin_is_terminal:
         raise UsageError(
@@ -347,6 +350,17 @@ def _log_dir(options: UmbmarkOptions, what: str = "umbmark") -> Path:
     return path
 
 
+@dataclass(frozen=True)
+class Leg:
+    """One run to drive: its label, log name, reference and what it is (for the progress line)."""
+
+    label: str
+    stem: str
+    trajectory: Trajectory
+    clockwise: bool
+    what: str
+
+
 def drive_squares(
     the_plan: Plan,
     robot_config: Path | None,
@@ -357,6 +371,31 @@ def drive_squares(
     ask: Ask,
 ) -> list[RunResult]:
     """2N squares (CW first) as track runs; each end measured as the plan says."""
+    options = the_plan.options
+    legs = [
+        Leg(
+            f"{stage} {'cw' if clockwise else 'ccw'} {number}",
+            f"{stage}-{'cw' if clockwise else 'ccw'}{number}",
+            umbmark.square(options.side, clockwise, options.speed),
+            clockwise,
+            f"a {options.side:g} m square",
+        )
+        for clockwise in (True, False)
+        for number in range(1, options.runs + 1)
+    ]
+    return drive(the_plan, robot_config, legs, first_index, total_runs, say, ask)
+
+
+def drive(
+    the_plan: Plan,
+    robot_config: Path | None,
+    legs: Sequence[Leg],
+    first_index: int,
+    total_runs: int,
+    say: Say,
+    ask: Ask,
+) -> list[RunResult]:
+    """Each leg as a track run; each end measured as the plan says."""
     from khepera_rhc.run import RunOptions, execute, prepare
     from khepera_rhc.telemetry import make_telemetry
 
@@ -370,16 +409,14 @@ def drive_squares(
         except KeyboardInterrupt:
             raise Interrupted(stopped=True, commanded=bool(first_index or results)) from None
 
-    order = [(True, i + 1) for i in range(options.runs)] + [(False, i + 1) for i in range(options.runs)]
-    for position, (clockwise, number) in enumerate(order):
+    for position, leg in enumerate(legs):
         index = first_index + position
-        label = f"{stage} {'cw' if clockwise else 'ccw'} {number}"
-        log = the_plan.log_dir / f"{index + 1:02d}-{stage}-{'cw' if clockwise else 'ccw'}{number}.csv"
+        label, trajectory = leg.label, leg.trajectory
+        log = the_plan.log_dir / f"{index + 1:02d}-{leg.stem}.csv"
         mock_log = log.with_suffix(".mock.jsonl")
         port = options.port
         if port is not None and port.startswith(MOCK_URL_SCHEME) and not options.mock:
             port = port_with_log(port, mock_log)
-        trajectory = umbmark.square(options.side, clockwise, options.speed)
         run_options = RunOptions(
             mode=RunMode.track,
             trajectory=trajectory.name,
@@ -401,7 +438,7 @@ def drive_squares(
                 "heading, and press Enter "
             )
         say(
-            f"run {index + 1}/{total_runs}: {label}, a {options.side:g} m square "
+            f"run {index + 1}/{total_runs}: {label}, {leg.what} "
             f"({trajectory.duration:.0f} s), {left} run(s) left after it; log {log}"
         )
         robot = prepared.config.robot
@@ -421,7 +458,7 @@ def drive_squares(
             measured = true_end
         else:
             measured = ask_end(label, odometry, options.side, asked, say)
-        result = RunResult(label, clockwise, str(log), odometry, measured, counts)
+        result = RunResult(label, leg.clockwise, str(log), odometry, measured, counts)
         say(
             f"  end: odometry {odometry[0]:+.4f}, {odometry[1]:+.4f} m; measured {measured[0]:+.4f}, "
             f"{measured[1]:+.4f} m; error {math.hypot(*result.error) * 1000:.1f} mm"
@@ -526,6 +563,75 @@ def run_umbmark(options: UmbmarkOptions, say: Say, ask: Ask, stdin_is_terminal: 
         )
         say(f"plot: {options.plot}")
     write_atomically(the_plan.log_dir / "calibration.json", json.dumps(report, indent=2) + "\n")
+    return report
+
+
+def run_straight(options: UmbmarkOptions, say: Say, ask: Ask, stdin_is_terminal: bool) -> dict[str, Any]:
+    """What UMBmark cannot see: straight runs of a known length (options.side) give the scale of every
+    length, k = measured distance / odometry's distance; both radii and the wheel distance are multiplied
+    by k (so that a profile's squares still close) and written into the profile."""
+    if not (math.isfinite(options.side) and umbmark.MIN_SIDE <= options.side <= MAX_SIDE):
+        raise UsageError(f"--length must be in metres, from {umbmark.MIN_SIDE:g} to {MAX_SIDE:g}, got {options.side:g}")
+    the_plan = plan(dataclasses.replace(options, verify=False), stdin_is_terminal, options.runs, "straight")
+    the_plan.log_dir.mkdir(parents=True, exist_ok=True)
+    robot = the_plan.robot
+    say(
+        f"straight: {options.runs} run(s) of {options.side:g} m along the start heading; believed radii "
+        f"{robot.radius_left * 1000:.4f} / {robot.radius_right * 1000:.4f} mm, D {robot.wheel_distance * 1000:.2f} mm"
+    )
+    legs = [
+        Leg(
+            f"straight {n}",
+            f"straight{n}",
+            umbmark.straight(options.side, options.speed),
+            False,
+            f"{options.side:g} m straight",
+        )
+        for n in range(1, options.runs + 1)
+    ]
+    runs = drive(the_plan, options.config, legs, 0, options.runs, say, ask)
+    scales = [math.hypot(*r.measured_end) / math.hypot(*r.odometry_end) for r in runs]
+    scale = float(np.mean(scales))
+    scaled = umbmark.Geometry(robot.wheel_distance * scale, robot.radius_left * scale, robot.radius_right * scale)
+    try:
+        scaled.applied(robot).validate()
+    except UsageError as exc:
+        raise RunFailed(f"the straight runs give a scale of {scale:.4f}, an implausible robot: {exc}") from None
+    text = update_robot_table(
+        the_plan.base_text,
+        {
+            "wheel_radius": robot.wheel_radius,
+            "wheel_radius_left": round(scaled.radius_left, 8),
+            "wheel_radius_right": round(scaled.radius_right, 8),
+            "wheel_distance": round(scaled.wheel_distance, 8),
+        },
+        {
+            "wheel_radius": [
+                f"calibrate straight {time.strftime('%Y-%m-%d %H:%M')}: {options.runs} run(s) of {options.side:g} m, "
+                f"every length scaled by {scale:.5f} (measured over odometry distance)"
+            ]
+        },
+    )
+    profile = the_plan.log_dir / "profile.toml"
+    write_atomically(profile, text)
+    say(
+        f"scale {scale:.5f} (runs: {', '.join(f'{k:.5f}' for k in scales)}): radii "
+        f"{scaled.radius_left * 1000:.4f} / {scaled.radius_right * 1000:.4f} mm, D {scaled.wheel_distance * 1000:.2f} mm"
+    )
+    if options.out is not None:
+        write_atomically(Path(options.out), text)
+        say(f"profile: {options.out} (use it with --config {options.out})")
+    else:
+        say(f"profile: {profile} (not copied anywhere: give --out FILE)")
+    report = {
+        "length_m": options.side,
+        "runs": [_run_dict(r) for r in runs],
+        "scales": scales,
+        "scale": scale,
+        "geometry": dataclasses.asdict(scaled),
+        "profile": str(profile),
+    }
+    write_atomically(the_plan.log_dir / "straight.json", json.dumps(report, indent=2) + "\n")
     return report
 
 

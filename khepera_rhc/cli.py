@@ -659,6 +659,47 @@ def calibrate_umbmark(
     _guarded(action)
 
 
+@calibrate_app.command("straight")
+def calibrate_straight(
+    length: float = typer.Option(1.0, metavar="M", help="length of each straight run, m (measure it well)"),
+    runs: int = typer.Option(2, metavar="N", help="straight runs"),
+    speed: float = typer.Option(0.08, metavar="M/S", help="speed along the line, m/s"),
+    port: str | None = typer.Option(None, help=CALIBRATE_PORT_HELP),
+    mock: bool = typer.Option(False, "--mock", help=CALIBRATE_MOCK_HELP),
+    robot: RobotOpt = Robot.khepera4,
+    config: ConfigOpt = None,
+    controller: str = typer.Option("klancar-mpc", help="the law that drives the runs (" + CONTROLLER_HELP + ")"),
+    mock_args: str | None = typer.Option(None, "--mock-args", metavar="OPTIONS", help=CALIBRATE_MOCK_ARGS_HELP),
+    measured: Path | None = typer.Option(
+        None, metavar="FILE", help="the measured ends instead of prompts: one 'x, y' line (m) per run"
+    ),
+    out: Path | None = typer.Option(None, metavar="FILE", help="write the profile (the --config's other lines kept)"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="allow replacing --out and --log-dir files"),
+    log_dir: Path | None = typer.Option(None, help="folder for every run's log; default runs/<time>-straight"),
+    live: bool | None = typer.Option(None, "--live/--no-live", help="live telemetry of each run"),
+) -> None:
+    """What UMBmark cannot see, the scale: straight runs of a known length; both radii and the wheel
+    distance of the --config (e.g. UMBmark's profile) are multiplied by measured over odometry distance."""
+    from khepera_rhc.calibrate import UmbmarkOptions, run_straight, stdin_terminal
+
+    def action() -> None:
+        options = UmbmarkOptions(
+            side=length,
+            runs=runs,
+            speed=speed,
+            **_calibrate_connection(robot, config, port, mock, mock_args),
+            controller=controller,
+            measured=measured,
+            out=out,
+            overwrite=overwrite,
+            log_dir=log_dir,
+            live=live,
+        )
+        run_straight(options, _say, _ask, stdin_terminal())
+
+    _guarded(action)
+
+
 @calibrate_app.command("motors")
 def calibrate_motors(
     port: str | None = typer.Option(None, help="serial device path or pyserial URL"),

@@ -36,6 +36,16 @@ def square(side: float, clockwise: bool, speed: float, corner: float = CORNER_RA
     the fourth turn; `speed` m/s along the path, reached and left over RAMP_TIME."""
     turn = -1.0 if clockwise else 1.0
     pieces = [(side - 2 * corner, 0.0), (math.pi / 2 * corner, turn / corner)] * 4  # (length, curvature)
+    return _path(f"umbmark-{'cw' if clockwise else 'ccw'}", pieces, speed)
+
+
+def straight(length: float, speed: float) -> Trajectory:
+    """The axle's reference for a straight run of `length` along the start heading, from rest to rest."""
+    return _path("straight", [(length, 0.0)], speed)
+
+
+def _path(name: str, pieces: list[tuple[float, float]], speed: float) -> Trajectory:
+    """Lines and arcs (length, curvature) from the pose (0, 0, 0), driven at `speed` with ramps, then held."""
     starts = [(0.0, 0.0, 0.0)]  # pose at the start of each piece
     for length, curvature in pieces:
         starts.append(_along(starts[-1], length, curvature))
@@ -67,16 +77,13 @@ def square(side: float, clockwise: bool, speed: float, corner: float = CORNER_RA
         for i, (distance, piece) in enumerate(zip(s, index)):
             length, curvature = pieces[piece]
             x, y, heading = _along(starts[piece], distance - edges[piece], curvature)
-            tangent, normal = (
-                np.array([math.cos(heading), math.sin(heading)]),
-                np.array([-math.sin(heading), math.cos(heading)]),
-            )
+            tangent = np.array([math.cos(heading), math.sin(heading)])
+            normal = np.array([-math.sin(heading), math.cos(heading)])
             pos[i] = (x, y)
             vel[i] = rate[i] * tangent
             acc[i] = accel[i] * tangent + curvature * rate[i] ** 2 * normal
         return pos, vel, acc
 
-    name = f"umbmark-{'cw' if clockwise else 'ccw'}"
     return Trajectory(name, moving + SETTLE_TIME, (0.0, 0.0, 0.0), sample)
 
 

@@ -188,9 +188,9 @@ def test_a_wild_or_unparsable_answer_is_asked_again() -> None:
 # --- the whole calibration on the mock ------------------------------------------------------------------
 
 
-def umbmark_cli(tmp_path: Path, *args: str, port: str | None = None):
+def umbmark_cli(tmp_path: Path, *args: str, port: str | None = None, command: str = "umbmark"):
     url = port or kh4mock_url(**MOCK_TRUTH)  # type: ignore[arg-type]
-    argv = ["calibrate", "umbmark", "--port", url, "--robot", "paper", "--no-live", *args]
+    argv = ["calibrate", command, "--port", url, "--robot", "paper", "--no-live", *args]
     return CliRunner().invoke(app, argv)
 
 
@@ -213,6 +213,16 @@ def test_umbmark_recovers_the_geometry_and_cuts_the_error_tenfold(tmp_path: Path
     # The profile is a --config every run takes; the summary shows each wheel.
     config = load_config("paper", out, known_controllers=())
     assert config.robot.wheel_radius_left == robot["wheel_radius_left"]
+    # What UMBmark cannot see, the straight runs measure: the scale of every length.
+    full = tmp_path / "full.toml"
+    result = umbmark_cli(
+        tmp_path, "--config", str(out), "--out", str(full), "--log-dir", str(tmp_path / "s"), command="straight"
+    )
+    assert result.exit_code == 0, result.output
+    robot = tomllib.loads(full.read_text())["robot"]
+    assert robot["wheel_distance"] == pytest.approx(TRUE_D, rel=0.002)
+    assert (robot["wheel_radius_left"], robot["wheel_radius_right"]) == pytest.approx((TRUE_LEFT, TRUE_RIGHT), abs=5e-6)
+    assert "UMBmark" in full.read_text() and "calibrate straight" in full.read_text()  # both kept
 
 
 @pytest.mark.parametrize(
