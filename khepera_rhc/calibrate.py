@@ -490,26 +490,18 @@ def run_umbmark(options: UmbmarkOptions, say: Say, ask: Ask, stdin_is_terminal: 
     by_formulas = found.corrected(believed)
     fitted = umbmark.fit([(r.counts, r.measured_end) for r in before], believed, robot.pulses_per_rev, by_formulas)
     geometry = fitted.geometry
-    profile_text = update_robot_table(
-        the_plan.base_text,
-        {
-            "wheel_radius": robot.wheel_radius,
-            "wheel_radius_left": round(geometry.radius_left, 8),
-            "wheel_radius_right": round(geometry.radius_right, 8),
-            "wheel_distance": round(geometry.wheel_distance, 8),
-        },
-        {
-            "wheel_distance": [
-                f"UMBmark {time.strftime('%Y-%m-%d %H:%M')}, {options.runs}+{options.runs} squares of "
-                f"{options.side:g} m, preset {options.robot}; E_max,syst {found.e_max_syst * 1000:.1f} mm before",
-                f"the paper's formulas gave D = {by_formulas.wheel_distance:.6f} m, radii "
-                f"{by_formulas.radius_left:.7f} / {by_formulas.radius_right:.7f} m; these are the least-squares fit",
-                "the mean radius is kept: UMBmark cannot see it (a square closes at any scale)",
-            ]
-        },
+    profile_text, profile = geometry_profile(
+        the_plan,
+        geometry,
+        "wheel_distance",
+        [
+            f"UMBmark {time.strftime('%Y-%m-%d %H:%M')}, {options.runs}+{options.runs} squares of "
+            f"{options.side:g} m, preset {options.robot}; E_max,syst {found.e_max_syst * 1000:.1f} mm before",
+            f"the paper's formulas gave D = {by_formulas.wheel_distance:.6f} m, radii "
+            f"{by_formulas.radius_left:.7f} / {by_formulas.radius_right:.7f} m; these are the least-squares fit",
+            "the mean radius is kept: UMBmark cannot see it (a square closes at any scale)",
+        ],
     )
-    profile = the_plan.log_dir / "profile.toml"
-    write_atomically(profile, profile_text)
     report: dict[str, Any] = {
         "side_m": options.side,
         "runs_each_way": options.runs,
@@ -545,11 +537,7 @@ def run_umbmark(options: UmbmarkOptions, say: Say, ask: Ask, stdin_is_terminal: 
             f"verify: E_max,syst {found.e_max_syst * 1000:.1f} mm before, {e_after * 1000:.2f} mm after: "
             f"{report['improvement']:.1f} times smaller"
         )
-    if options.out is not None:
-        write_atomically(Path(options.out), profile_text)
-        say(f"profile: {options.out} (use it with --config {options.out})")
-    else:
-        say(f"profile: {profile} (not copied anywhere: give --out FILE)")
+    publish_profile(options.out, profile, profile_text, say)
     if options.plot is not None:
         from khepera_rhc.plots import draw_umbmark
 
@@ -597,32 +585,20 @@ def run_straight(options: UmbmarkOptions, say: Say, ask: Ask, stdin_is_terminal:
         scaled.applied(robot).validate()
     except UsageError as exc:
         raise RunFailed(f"the straight runs give a scale of {scale:.4f}, an implausible robot: {exc}") from None
-    text = update_robot_table(
-        the_plan.base_text,
-        {
-            "wheel_radius": robot.wheel_radius,
-            "wheel_radius_left": round(scaled.radius_left, 8),
-            "wheel_radius_right": round(scaled.radius_right, 8),
-            "wheel_distance": round(scaled.wheel_distance, 8),
-        },
-        {
-            "wheel_radius": [
-                f"calibrate straight {time.strftime('%Y-%m-%d %H:%M')}: {options.runs} run(s) of {options.side:g} m, "
-                f"every length scaled by {scale:.5f} (measured over odometry distance)"
-            ]
-        },
+    text, profile = geometry_profile(
+        the_plan,
+        scaled,
+        "wheel_radius",
+        [
+            f"calibrate straight {time.strftime('%Y-%m-%d %H:%M')}: {options.runs} run(s) of {options.side:g} m, "
+            f"every length scaled by {scale:.5f} (measured over odometry distance)"
+        ],
     )
-    profile = the_plan.log_dir / "profile.toml"
-    write_atomically(profile, text)
     say(
         f"scale {scale:.5f} (runs: {', '.join(f'{k:.5f}' for k in scales)}): radii "
         f"{scaled.radius_left * 1000:.4f} / {scaled.radius_right * 1000:.4f} mm, D {scaled.wheel_distance * 1000:.2f} mm"
     )
-    if options.out is not None:
-        write_atomically(Path(options.out), text)
-        say(f"profile: {options.out} (use it with --config {options.out})")
-    else:
-        say(f"profile: {profile} (not copied anywhere: give --out FILE)")
+    publish_profile(options.out, profile, text, say)
     report = {
         "length_m": options.side,
         "runs": [_run_dict(r) for r in runs],
@@ -633,6 +609,32 @@ def run_straight(options: UmbmarkOptions, say: Say, ask: Ask, stdin_is_terminal:
     }
     write_atomically(the_plan.log_dir / "straight.json", json.dumps(report, indent=2) + "\n")
     return report
+
+
+def geometry_profile(the_plan: Plan, geometry: umbmark.Geometry, key: str, notes: list[str]) -> tuple[str, Path]:
+    """The --config's text with the calibrated geometry in [robot] (wheel_radius, the nominal one, kept),
+    `notes` as comments above `key`; written to the log folder's profile.toml."""
+    text = update_robot_table(
+        the_plan.base_text,
+        {
+            "wheel_radius": the_plan.robot.wheel_radius,
+            "wheel_radius_left": round(geometry.radius_left, 8),
+            "wheel_radius_right": round(geometry.radius_right, 8),
+            "wheel_distance": round(geometry.wheel_distance, 8),
+        },
+        {key: notes},
+    )
+    profile = the_plan.log_dir / "profile.toml"
+    write_atomically(profile, text)
+    return text, profile
+
+
+def publish_profile(out: Path | None, profile: Path, text: str, say: Say) -> None:
+    if out is not None:
+        write_atomically(Path(out), text)
+        say(f"profile: {out} (use it with --config {out})")
+    else:
+        say(f"profile: {profile} (not copied anywhere: give --out FILE)")
 
 
 def _run_dict(result: RunResult) -> dict[str, Any]:
@@ -660,7 +662,7 @@ def _summary_lines(found: umbmark.Formulas, by_formulas: umbmark.Geometry, fitte
             f"to {fitted.residual_rms * 1000:.2f} mm rms ({fitted.residual_rms_before * 1000:.1f} mm with the "
             "believed geometry)",
             f"mean radius kept at {believed.mean_radius * 1000:.4f} mm: UMBmark cannot see it (a square closes at "
-            "any scale); a straight run of known length measures it",
+            "any scale); `calibrate straight` measures it with runs of a known length",
         ]
     )
 

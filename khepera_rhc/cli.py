@@ -603,6 +603,34 @@ CALIBRATE_MOCK_ARGS_HELP = (
     "with --mock: mock-robot options, quoted as one argument, e.g. "
     "--mock-args '--wheel-distance 0.1054 --wheel-radius-left 0.0210 --wheel-radius-right 0.0212'"
 )
+# The options umbmark and straight share, declared once.
+CalPortOpt = Annotated[str | None, typer.Option(help=CALIBRATE_PORT_HELP)]
+CalMockOpt = Annotated[bool, typer.Option("--mock", help=CALIBRATE_MOCK_HELP)]
+CalControllerOpt = Annotated[
+    str,
+    typer.Option(
+        help="the law that drives the runs; klancar-mpc stops on the end point with the heading restored, "
+        "as UMBmark's squares do (" + CONTROLLER_HELP + ")"
+    ),
+]
+CalMockArgsOpt = Annotated[str | None, typer.Option("--mock-args", metavar="OPTIONS", help=CALIBRATE_MOCK_ARGS_HELP)]
+CalMeasuredOpt = Annotated[
+    Path | None,
+    typer.Option(
+        metavar="FILE",
+        help="the measured ends instead of prompts: one 'x, y' line (m, x along the start heading, y to the left) "
+        "per run in the order driven (umbmark: clockwise first; then the --verify runs)",
+    ),
+]
+CalOutOpt = Annotated[
+    Path | None,
+    typer.Option(metavar="FILE", help="write the profile (a TOML \\[robot] table, the --config's other lines kept)"),
+]
+CalOverwriteOpt = Annotated[
+    bool, typer.Option("--overwrite", help="allow replacing --out, --plot and a non-empty --log-dir")
+]
+CalLogDirOpt = Annotated[Path | None, typer.Option(help="folder for every run's log; default runs/<time>-COMMAND")]
+CalLiveOpt = Annotated[bool | None, typer.Option("--live/--no-live", help="live telemetry of each run")]
 
 
 @calibrate_app.command("umbmark")
@@ -610,30 +638,19 @@ def calibrate_umbmark(
     side: float = typer.Option(0.5, metavar="M", help="side of the squares, m"),
     runs: int = typer.Option(3, metavar="N", help="squares each way (N clockwise, then N counter-clockwise)"),
     speed: float = typer.Option(0.08, metavar="M/S", help="speed along the square, m/s (slow: no slip)"),
-    port: str | None = typer.Option(None, help=CALIBRATE_PORT_HELP),
-    mock: bool = typer.Option(False, "--mock", help=CALIBRATE_MOCK_HELP),
+    port: CalPortOpt = None,
+    mock: CalMockOpt = False,
     robot: RobotOpt = Robot.khepera4,
     config: ConfigOpt = None,
-    controller: str = typer.Option(
-        "klancar-mpc",
-        help="the law that drives the squares; klancar-mpc stops on the end point with the heading restored, "
-        "as UMBmark's squares do (" + CONTROLLER_HELP + ")",
-    ),
-    mock_args: str | None = typer.Option(None, "--mock-args", metavar="OPTIONS", help=CALIBRATE_MOCK_ARGS_HELP),
-    measured: Path | None = typer.Option(
-        None,
-        metavar="FILE",
-        help="the measured ends instead of prompts: one 'x, y' line (m, x along the start heading, y to the left) "
-        "per run in the order driven (clockwise first; then the --verify runs)",
-    ),
-    out: Path | None = typer.Option(
-        None, metavar="FILE", help="write the profile (a TOML \\[robot] table, the --config's other lines kept)"
-    ),
-    overwrite: bool = typer.Option(False, "--overwrite", help="allow replacing --out, --plot and --log-dir files"),
+    controller: CalControllerOpt = "klancar-mpc",
+    mock_args: CalMockArgsOpt = None,
+    measured: CalMeasuredOpt = None,
+    out: CalOutOpt = None,
+    overwrite: CalOverwriteOpt = False,
     verify: bool = typer.Option(False, "--verify", help="drive the squares again with the new profile"),
     plot: Path | None = typer.Option(None, metavar="PNG", help="draw the end errors before and after"),
-    log_dir: Path | None = typer.Option(None, help="folder for every run's log; default runs/<time>-umbmark"),
-    live: bool | None = typer.Option(None, "--live/--no-live", help="live telemetry of each run"),
+    log_dir: CalLogDirOpt = None,
+    live: CalLiveOpt = None,
 ) -> None:
     """UMBmark (Borenstein and Feng): squares clockwise and counter-clockwise under the tracking controller;
     from the ends' errors the wheel distance and the right/left radii ratio (the mean radius is kept)."""
@@ -664,19 +681,17 @@ def calibrate_straight(
     length: float = typer.Option(1.0, metavar="M", help="length of each straight run, m (measure it well)"),
     runs: int = typer.Option(2, metavar="N", help="straight runs"),
     speed: float = typer.Option(0.08, metavar="M/S", help="speed along the line, m/s"),
-    port: str | None = typer.Option(None, help=CALIBRATE_PORT_HELP),
-    mock: bool = typer.Option(False, "--mock", help=CALIBRATE_MOCK_HELP),
+    port: CalPortOpt = None,
+    mock: CalMockOpt = False,
     robot: RobotOpt = Robot.khepera4,
     config: ConfigOpt = None,
-    controller: str = typer.Option("klancar-mpc", help="the law that drives the runs (" + CONTROLLER_HELP + ")"),
-    mock_args: str | None = typer.Option(None, "--mock-args", metavar="OPTIONS", help=CALIBRATE_MOCK_ARGS_HELP),
-    measured: Path | None = typer.Option(
-        None, metavar="FILE", help="the measured ends instead of prompts: one 'x, y' line (m) per run"
-    ),
-    out: Path | None = typer.Option(None, metavar="FILE", help="write the profile (the --config's other lines kept)"),
-    overwrite: bool = typer.Option(False, "--overwrite", help="allow replacing --out and --log-dir files"),
-    log_dir: Path | None = typer.Option(None, help="folder for every run's log; default runs/<time>-straight"),
-    live: bool | None = typer.Option(None, "--live/--no-live", help="live telemetry of each run"),
+    controller: CalControllerOpt = "klancar-mpc",
+    mock_args: CalMockArgsOpt = None,
+    measured: CalMeasuredOpt = None,
+    out: CalOutOpt = None,
+    overwrite: CalOverwriteOpt = False,
+    log_dir: CalLogDirOpt = None,
+    live: CalLiveOpt = None,
 ) -> None:
     """What UMBmark cannot see, the scale: straight runs of a known length; both radii and the wheel
     distance of the --config (e.g. UMBmark's profile) are multiplied by measured over odometry distance."""
