@@ -19,6 +19,7 @@ Array = np.ndarray
 STEP_UNITS = 40  # speed units of one step: 27 mm/s of rim on the Khepera IV, turning on the spot
 HOLD_TIME = 0.6  # s each level is held: many time constants of any plausible lag
 LEVELS = (0, 1, 2, 1, 0, -1, -2, -1, 0)  # in steps; as much turning back as forth
+FREE_INSTANT = 0.002  # s: a command's round trip beyond which its effect instant is fitted
 ROBUST_SCALE = 5.0  # pulses: residuals beyond this count less than squared (soft L1)
 
 
@@ -82,19 +83,30 @@ def fit_wheel(times: Array, counts: Array, sent: Array, acknowledged: Array, com
         gain = float(x @ counts / (x @ x)) if x @ x > 0 else 0.0
         return gain, gain * x - counts
 
-    middle = np.full(len(sent), 0.5)
+    # Only a command whose round trip was long enough to matter gets its instant fitted; the others act
+    # in the middle of theirs (a free parameter with no effect only slows the solver down).
+    free = width > FREE_INSTANT
+    where = np.full(len(sent), 0.5)
+
+    def instants(params: Array) -> Array:
+        placed = where.copy()
+        placed[free] = params[2:]
+        return placed
+
     grid = [(tau, dead) for tau in (0.005, 0.02, 0.05, 0.1, 0.2, 0.4) for dead in (0.0, 0.01, 0.03)]
-    best = min(grid, key=lambda p: float(np.sum(gain_and_residuals(p[0], p[1], middle)[1] ** 2)))
+    best = min(grid, key=lambda p: float(np.sum(gain_and_residuals(p[0], p[1], where)[1] ** 2)))
+    count = int(free.sum())
     result = least_squares(
-        lambda p: gain_and_residuals(float(p[0]), float(p[1]), p[2:])[1],
-        np.concatenate([best, middle]),
-        bounds=([0.0, 0.0, *np.zeros(len(sent))], [2.0, 0.5, *np.ones(len(sent))]),
-        x_scale=[0.01, 0.01, *np.full(len(sent), 0.1)],
+        lambda p: gain_and_residuals(float(p[0]), float(p[1]), instants(p))[1],
+        np.concatenate([best, where[free]]),
+        bounds=([0.0, 0.0, *np.zeros(count)], [2.0, 0.5, *np.ones(count)]),
+        x_scale=[0.01, 0.01, *np.full(count, 0.1)],
         loss="soft_l1",  # a reading timed late by a loaded PC must not pull the fit
         f_scale=ROBUST_SCALE,
+        tr_solver="lsmr",  # no dense SVD per iteration: fast even where BLAS threads fight for the cores
     )
     tau, dead = float(result.x[0]), float(result.x[1])
-    gain, residuals = gain_and_residuals(tau, dead, result.x[2:])
+    gain, residuals = gain_and_residuals(tau, dead, instants(result.x))
     return WheelFit(tau, dead, gain, float(np.sqrt(np.mean(residuals**2))))
 
 
