@@ -332,3 +332,34 @@ def test_motors_refuses_bad_input_before_moving(tmp_path: Path, monkeypatch, arg
     assert result.exit_code == 2, result.output
     assert words in result.output and not (tmp_path / "mock.jsonl").exists()
     assert Path("broken.toml").read_text() == "[robot\n"
+
+
+@pytest.mark.realtime
+def test_ctrl_c_during_the_motor_test_stops_the_robot(tmp_path: Path) -> None:
+    import signal
+    import subprocess
+    import time
+
+    from cli_runs import KHEPERA
+
+    mock_log = tmp_path / "mock.jsonl"
+    url = f"kh4mock://?log={mock_log}"  # wall clock: the step levels take their real 0.6 s each
+    process = subprocess.Popen(
+        [*KHEPERA, "calibrate", "motors", "--port", url, "--log-dir", str(tmp_path / "logs")],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        until = time.monotonic() + 60
+        while time.monotonic() < until and not (mock_log.exists() and '"rx": "D,80,-80"' in mock_log.read_text()):
+            time.sleep(0.05)  # wait until the wheels turn at the second level
+        process.send_signal(signal.SIGINT)
+        _, err = process.communicate(timeout=30)
+    finally:
+        if process.poll() is None:
+            process.kill()
+    assert process.returncode == 130, err
+    assert err.count("khepera-rhc:") == 1 and "D,0,0" in err
+    entries = [json.loads(line) for line in mock_log.read_text().splitlines()]
+    assert entries[-1]["rx"] == "D,0,0" and entries[-1]["tx"] == "d"
