@@ -301,7 +301,7 @@ def plan(options: UmbmarkOptions, stdin_is_terminal: bool, total: int | None = N
             f"{2 * umbmark.CORNER_RADIUS:g} m) to {MAX_SIDE:g}, got {options.side:g}"
         )
     if not 1 <= options.runs <= MAX_RUNS:
-        raise UsageError(f"--runs must be from 1 to {MAX_RUNS} (each way), got {options.runs}")
+        raise UsageError(f"--runs must be from 1 to {MAX_RUNS}, got {options.runs}")
     if not (math.isfinite(options.speed) and options.speed > 0):
         raise UsageError(f"--speed must be a positive speed in m/s, got {options.speed:g}")
     if options.port is None and not options.mock:

@@ -593,7 +593,8 @@ def bench(
 
 calibrate_app = typer.Typer(
     help="Measure the robot and write the \\[robot] profile every run then uses with --config "
-    "(docs/calibration.md): umbmark (wheel distance, wheel radii), motors (motor_lag, the link).",
+    "(docs/calibration.md): umbmark (wheel distance, wheel radii), straight (their scale), motors "
+    "(motor_lag, the link).",
     no_args_is_help=True,
 )
 app.add_typer(calibrate_app, name="calibrate")
