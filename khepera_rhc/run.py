@@ -71,6 +71,7 @@ class RunOptions:
     zenoh_scout: bool = False  # join the lab's network by multicast scouting (default: loopback only)
     zenoh_config: Path | None = None  # a Zenoh JSON5 configuration file (TLS, authentication, access control)
     controller_object: Controller | None = None  # the Python API's instance (then `controller` is its name)
+    reference: Trajectory | None = None  # a trajectory built in code (calibrate's squares), named `trajectory`
 
 
 STREAMED = "zenoh"  # the trajectory argument of a reference streamed on khepera/NAME/reference
@@ -103,7 +104,9 @@ def prepare(options: RunOptions) -> Prepared:
         raise UsageError("a simulated run drives the ideal robot: --port and --mock belong to track")
     if options.experiment not in (1, 2):
         raise UsageError(f"--experiment must be 1 or 2, got {options.experiment}")
-    if options.trajectory == STREAMED:
+    if options.reference is not None:
+        trajectory = options.reference
+    elif options.trajectory == STREAMED:
         trajectory = _streamed_trajectory(options)
     else:
         trajectory = load_trajectory(options.trajectory)
@@ -186,7 +189,7 @@ def _outputs(log_path: Path, options: RunOptions) -> list[Path]:
 def run_inputs(options: RunOptions) -> list[tuple[str, Path]]:
     """The files a run reads: its trajectory file and its --config."""
     inputs = []
-    if options.trajectory not in ("eight", "circle", STREAMED):
+    if options.trajectory not in ("eight", "circle", STREAMED) and options.reference is None:
         inputs.append(("the trajectory", Path(options.trajectory)))
     if options.config is not None:
         inputs.append(("the --config file", Path(options.config)))
@@ -271,7 +274,7 @@ def run_context(prepared: Prepared, controller: Controller, log_path: Path) -> d
         "trajectory": prepared.trajectory.name,
         "controller": options.controller,
         "experiment": 2 if prepared.streamed else options.experiment,
-        "robot": dataclasses.asdict(prepared.config.robot),
+        "robot": prepared.config.robot.as_dict(),  # each wheel's radius resolved
         "controller_params": _controller_params(controller),
         "start_pose": list(prepared.start_pose),
         "port": options.port if not options.mock else "mock",

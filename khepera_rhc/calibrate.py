@@ -1,0 +1,860 @@
+"""`khepera-rhc calibrate`: measure a robot and write the `[robot]` profile every run then uses.
+
+- `umbmark`: UMBmark squares, clockwise and counter-clockwise, each a normal `track` run (the same safety,
+  logs and stop); the ends measured by the operator, read from `--measured FILE`, or, on the mock, its
+  true pose; the paper's formulas and a least-squares fit of the wheel distance and the radii ratio.
+- `motors`: step tests on the spot and timed round trips (khepera_rhc.motors).
+
+docs/calibration.md has the formulas, their derivation and measured results.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import math
+import os
+import re
+import sys
+import tempfile
+import time
+import tomllib
+import urllib.parse
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from khepera_rhc import umbmark
+from khepera_rhc.errors import Interrupted, RunFailed, UsageError
+from khepera_rhc.link import MOCK_URL_SCHEME
+from khepera_rhc.params import RobotParams, load_config
+from khepera_rhc.results import RunMode
+from khepera_rhc.trajectories import Trajectory
+
+if TYPE_CHECKING:
+    from drivers.device import Khepera4
+
+# The squares' controller: the closed-form MPC with the reference's feedforward stops on the end point
+# with the heading restored, as UMBmark's squares do; the paper's rhc is a regulator with no feedforward
+# and turns on the spot beside an end it lags.
+CALIBRATION_CONTROLLER = "klancar-mpc"
+MAX_SIDE = 5.0  # m: a larger square is a unit mistake (mm for m) or no lab floor
+MAX_RUNS = 20
+WILD_FACTOR = 4.0  # a measured end farther than this many sides from the odometry's end is a typo
+
+Say = Callable[[str], None]
+Ask = Callable[[str], str]
+
+
+@dataclass
+class UmbmarkOptions:
+    side: float = 0.5
+    runs: int = 3
+    speed: float = 0.08  # m/s along the path
+    robot: str = "khepera4"
+    config: Path | None = None
+    port: str | None = None
+    mock: bool = False
+    mock_args: tuple[str, ...] = ()
+    controller: str = CALIBRATION_CONTROLLER
+    measured: Path | None = None
+    out: Path | None = None
+    overwrite: bool = False
+    verify: bool = False
+    plot: Path | None = None
+    log_dir: Path | None = None
+    live: bool | None = None
+
+
+@dataclass
+class RunResult:
+    label: str  # e.g. "cw 2"
+    clockwise: bool
+    log: str
+    odometry_end: tuple[float, float]
+    measured_end: tuple[float, float]
+    counts: np.ndarray = field(repr=False)
+
+    @property
+    def error(self) -> tuple[float, float]:
+        """Measured (true) end minus the odometry's end, m."""
+        return self.measured_end[0] - self.odometry_end[0], self.measured_end[1] - self.odometry_end[1]
+
+
+# --- the measured ends ---------------------------------------------------------------------------------
+
+
+def parse_point(text: str) -> tuple[float, float]:
+    """`x, y` (or `x y`) in metres -> (x, y); ValueError with the reason."""
+    parts = [p for p in re.split(r"[,\s;]+", text.strip()) if p]
+    if len(parts) != 2:
+        raise ValueError(f"expected two numbers x, y (m), got {text.strip()!r}")
+    try:
+        x, y = float(parts[0]), float(parts[1])
+    except ValueError:
+        raise ValueError(f"expected two numbers x, y (m), got {text.strip()!r}") from None
+    if not (math.isfinite(x) and math.isfinite(y)):
+        raise ValueError(f"x and y must be finite numbers, got {text.strip()!r}")
+    return x, y
+
+
+def read_measured(path: Path, expected: int) -> list[tuple[float, float]]:
+    """The measured ends of --measured FILE: one `x, y` line (m, start frame) per run in the order they
+    are driven; `#` starts a comment. UsageError (before anything moves) if it cannot give `expected`."""
+    try:
+        text = Path(path).read_text(encoding="utf-8-sig")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise UsageError(f"--measured {path} cannot be read: {exc}") from None
+    points = []
+    for number, line in enumerate(text.splitlines(), 1):
+        body = line.split("#", 1)[0].strip()
+        if not body:
+            continue
+        try:
+            points.append(parse_point(body))
+        except ValueError as exc:
+            raise UsageError(f"--measured {path}, line {number}: {exc}") from None
+    if len(points) != expected:
+        raise UsageError(
+            f"--measured {path} holds {len(points)} end point(s); this calibration drives {expected} runs "
+            "(clockwise ones first, then counter-clockwise, then the --verify runs in the same order)"
+        )
+    return points
+
+
+def wild(measured: tuple[float, float], odometry: tuple[float, float], side: float) -> bool:
+    """A measured end no square of this side could explain: a typo (millimetres typed for metres)."""
+    return math.hypot(measured[0] - odometry[0], measured[1] - odometry[1]) > WILD_FACTOR * side
+
+
+def ask_end(label: str, odometry: tuple[float, float], side: float, ask: Ask, say: Say) -> tuple[float, float]:
+    """Ask the operator for a run's end until the answer parses and is plausible."""
+    while True:
+        answer = ask(
+            f"{label}: measure the robot's axle centre from the start mark, in metres, x forward along the "
+            f"start heading, y to its left (the odometry says {odometry[0]:+.3f}, {odometry[1]:+.3f}): x, y = "
+        )
+        try:
+            point = parse_point(answer)
+        except ValueError as exc:
+            say(f"  {exc}; try again")
+            continue
+        if wild(point, odometry, side):
+            say(
+                f"  ({point[0]:g}, {point[1]:g}) m is more than {WILD_FACTOR * side:g} m from where the odometry "
+                "ends: millimetres typed for metres? try again"
+            )
+            continue
+        return point
+
+
+# --- the profile -----------------------------------------------------------------------------------------
+
+TABLE = re.compile(r"^\s*\[\[?\s*([^\]]+?)\s*\]\]?\s*(#.*)?$")
+
+
+def update_robot_table(text: str, values: dict[str, float], comments: dict[str, list[str]] | None = None) -> str:
+    """The TOML text with `values` set in its `[robot]` table (a table added if missing); every other line
+    kept. `comments[key]` lines (without '# ') go just above the key, replacing the ones written before."""
+    comments = comments or {}
+    lines = text.splitlines()
+    start = next((i for i, line in enumerate(lines) if (m := TABLE.match(line)) and m.group(1) == "robot"), None)
+    if start is None:
+        lines = ["[robot]", *([""] if lines else []), *lines]
+        start = 0
+        end = 1
+    else:
+        end = next((i for i in range(start + 1, len(lines)) if TABLE.match(lines[i])), len(lines))
+    body = lines[start + 1 : end]
+    for key, value in values.items():
+        marker = f"# {key}:"
+        if key in comments:  # new notes replace the old ones; a value set without notes keeps them
+            body = [line for line in body if not line.strip().startswith(marker)]
+        entry = f"{key} = {value!r}"
+        new = [f"{marker} {c}" for c in comments.get(key, [])] + [entry]
+        at = next((i for i, line in enumerate(body) if re.match(rf"^\s*{re.escape(key)}\s*=", line)), None)
+        if at is None:
+            while body and not body[-1].strip():  # after the table's last value, before its blank lines
+                body.pop()
+            body += new
+        else:
+            body[at : at + 1] = new
+    rest = lines[end:]
+    out = lines[: start + 1] + body + ([""] if rest and body and body[-1].strip() else []) + rest
+    result = "\n".join(out).rstrip("\n") + "\n"
+    parsed = tomllib.loads(result)["robot"]  # the edit must leave valid TOML holding exactly these values
+    assert all(parsed[k] == v for k, v in values.items()), "profile edit did not round-trip"
+    return result
+
+
+def write_atomically(path: Path, text: str) -> None:
+    """Write a file whole or not at all: a temporary file beside it, flushed, renamed over it."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent or Path("."))
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+
+
+def check_output(path: Path | None, overwrite: bool, what: str, suffix: str | None = None) -> None:
+    """An output file: its folder exists, and it is new unless --overwrite; a regular file if it exists."""
+    if path is None:
+        return
+    path = Path(path)
+    if suffix and path.suffix.lower() != suffix:
+        raise UsageError(f"{what} {path}: expected a {suffix} file")
+    if not (path.parent if str(path.parent) else Path(".")).is_dir():
+        raise UsageError(f"{what} {path}: the folder {path.parent} does not exist")
+    if os.path.lexists(path):
+        if not path.is_file():
+            raise UsageError(f"{what} {path} exists and is not a regular file")
+        if not overwrite:
+            raise UsageError(f"{what} {path} exists; pass --overwrite to replace it")
+
+
+def read_text_or_empty(path: Path | None) -> str:
+    if path is None:
+        return ""
+    try:
+        return Path(path).read_text(encoding="utf-8")
+    except OSError as exc:
+        raise UsageError(f"config file {path} cannot be read: {exc.strerror}") from None
+
+
+# --- the runs -------------------------------------------------------------------------------------------
+
+
+def port_with_log(port: str, mock_log: Path) -> str:
+    """A kh4mock:// port that writes its request log (the true pose) to `mock_log`."""
+    head, _, query_text = port.partition("?")
+    query = [(k, v) for k, v in urllib.parse.parse_qsl(query_text, keep_blank_values=True) if k != "log"]
+    query.append(("log", str(mock_log)))
+    return f"{head}?{urllib.parse.urlencode(query)}"
+
+
+def _cell(row: dict[str, str], name: str) -> float:
+    text = (row.get(name) or "").strip()
+    return float(text) if text else math.nan
+
+
+def run_end(
+    log_path: Path, mock_log: Path | None
+) -> tuple[tuple[float, float], tuple[float, float] | None, np.ndarray]:
+    """(odometry end, true end in the start frame or None, the encoder counts up to that end) of a run."""
+    from khepera_rhc.runlog import read_log
+    from khepera_rhc.truth import match_readings, read_mock_log
+
+    rows = read_log(Path(log_path))
+    read = [r for r in rows if (r.get("enc_left") or "").strip() and (r.get("enc_right") or "").strip()]
+    if not read:
+        raise RunFailed(f"run {log_path} has no encoder reading: nothing to measure")
+    true_end = None
+    last = read[-1]
+    if mock_log is not None:
+        matched = match_readings(read, read_mock_log(mock_log))
+        if not matched:
+            raise RunFailed(f"no encoder reading of {log_path} is found in the mock's log {mock_log}")
+        (last, end_pose), first_pose = matched[-1], matched[0][1]
+        read = read[: read.index(last) + 1]
+        # The true end in the frame of the true start (the pose at the first reading, the robot at rest).
+        c, s = math.cos(first_pose[2]), math.sin(first_pose[2])
+        dx, dy = end_pose[0] - first_pose[0], end_pose[1] - first_pose[1]
+        true_end = (c * dx + s * dy, -s * dx + c * dy)
+    counts = np.array([[int(r["enc_left"]), int(r["enc_right"])] for r in read], dtype=np.int64)
+    return (_cell(last, "x"), _cell(last, "y")), true_end, counts
+
+
+@dataclass
+class Plan:
+    """Everything checked before anything moves."""
+
+    options: UmbmarkOptions
+    robot: RobotParams
+    log_dir: Path
+    measured: list[tuple[float, float]] | None
+    base_text: str  # the --config's text: the profile is it with [robot] updated
+
+    @property
+    def on_mock(self) -> bool:
+        """The mock robot (--mock or a kh4mock:// port): it starts every run afresh on its start pose."""
+        return self.options.mock or (self.options.port or "").startswith(MOCK_URL_SCHEME)
+
+    @property
+    def truth(self) -> bool:
+        """The mock's true pose is the measurement (unless --measured gives the ends)."""
+        return self.measured is None and self.on_mock
+
+
+def plan(options: UmbmarkOptions, stdin_is_terminal: bool, total: int | None = None, what: str = "umbmark") -> Plan:
+    """Every input checked, before anything moves; `total` runs (default: the squares, with --verify's)."""
+    if not (math.isfinite(options.side) and umbmark.MIN_SIDE <= options.side <= MAX_SIDE):
+        raise UsageError(
+            f"--side must be a length in metres from {umbmark.MIN_SIDE:g} (the rounded corners need "
+            f"{2 * umbmark.CORNER_RADIUS:g} m) to {MAX_SIDE:g}, got {options.side:g}"
+        )
+    if not 1 <= options.runs <= MAX_RUNS:
+        raise UsageError(f"--runs must be from 1 to {MAX_RUNS}, got {options.runs}")
+    if not (math.isfinite(options.speed) and options.speed > 0):
+        raise UsageError(f"--speed must be a positive speed in m/s, got {options.speed:g}")
+    if options.port is None and not options.mock:
+        raise UsageError("calibrate needs --port or --mock")
+    from khepera_rhc.controllers import REGISTRY
+
+    config = load_config(options.robot, options.config, known_controllers=REGISTRY)
+    top = config.robot.max_speed * config.robot.speed_unit  # m/s: both wheels at the policy limit
+    if options.speed > 0.8 * top:
+        raise UsageError(
+            f"--speed {options.speed:g} m/s leaves the controller no room under the wheel limit "
+            f"({top:.3g} m/s at max_speed {config.robot.max_speed}); use at most {0.8 * top:.3g}"
+        )
+    check_output(options.out, options.overwrite, "--out", ".toml")
+    check_output(options.plot, options.overwrite, "--plot", ".png")
+    if options.plot is not None:
+        import importlib.util
+
+        from khepera_rhc.plots import MATPLOTLIB_MISSING
+
+        if importlib.util.find_spec("matplotlib") is None:
+            raise UsageError(f"--plot: {MATPLOTLIB_MISSING}")
+    total = 2 * options.runs * (2 if options.verify else 1) if total is None else total
+    measured = read_measured(options.measured, total) if options.measured is not None else None
+    log_dir = _log_dir(options, what)
+    result = Plan(options, config.robot, log_dir, measured, read_text_or_empty(options.config))
+    if not result.on_mock and not stdin_is_terminal:
+        raise UsageError(
+            "a real robot is put back on its start mark by hand between the runs: run at a terminal "
+            "(the ends typed at the prompts, or given with --measured FILE)"
+        )
+    return result
+
+
+def _log_dir(options: UmbmarkOptions, what: str = "umbmark") -> Path:
+    if options.log_dir is not None:
+        path = Path(options.log_dir)
+        if path.exists() and (not path.is_dir() or (any(path.iterdir()) and not options.overwrite)):
+            raise UsageError(f"--log-dir {path} exists and is not empty; pass --overwrite to reuse it")
+        return path
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    path, number = Path("runs") / f"{stamp}-{what}", 1
+    while path.exists():
+        number += 1
+        path = Path("runs") / f"{stamp}-{what}-{number}"
+    return path
+
+
+@dataclass(frozen=True)
+class Leg:
+    """One run to drive: its label, log name, reference and what it is (for the progress line)."""
+
+    label: str
+    stem: str
+    trajectory: Trajectory
+    clockwise: bool
+    what: str
+
+
+def drive_squares(
+    the_plan: Plan,
+    robot_config: Path | None,
+    stage: str,
+    first_index: int,
+    total_runs: int,
+    say: Say,
+    ask: Ask,
+) -> list[RunResult]:
+    """2N squares (CW first) as track runs; each end measured as the plan says."""
+    options = the_plan.options
+    legs = [
+        Leg(
+            f"{stage} {'cw' if clockwise else 'ccw'} {number}",
+            f"{stage}-{'cw' if clockwise else 'ccw'}{number}",
+            umbmark.square(options.side, clockwise, options.speed),
+            clockwise,
+            f"a {options.side:g} m square",
+        )
+        for clockwise in (True, False)
+        for number in range(1, options.runs + 1)
+    ]
+    return drive(the_plan, robot_config, legs, first_index, total_runs, say, ask)
+
+
+def drive(
+    the_plan: Plan,
+    robot_config: Path | None,
+    legs: Sequence[Leg],
+    first_index: int,
+    total_runs: int,
+    say: Say,
+    ask: Ask,
+) -> list[RunResult]:
+    """Each leg as a track run; each end measured as the plan says."""
+    from khepera_rhc.observers.telemetry import make_telemetry
+    from khepera_rhc.run import RunOptions, execute, prepare
+
+    options = the_plan.options
+    results: list[RunResult] = []
+
+    def asked(prompt: str) -> str:
+        # Between runs the robot stands (every run ends with D,0,0): Ctrl-C at a prompt says so.
+        try:
+            return ask(prompt)
+        except KeyboardInterrupt:
+            raise Interrupted(stopped=True, commanded=bool(first_index or results)) from None
+
+    for position, leg in enumerate(legs):
+        index = first_index + position
+        label, trajectory = leg.label, leg.trajectory
+        log = the_plan.log_dir / f"{index + 1:02d}-{leg.stem}.csv"
+        mock_log = log.with_suffix(".mock.jsonl")
+        port = options.port
+        if port is not None and port.startswith(MOCK_URL_SCHEME) and not options.mock:
+            port = port_with_log(port, mock_log)
+        run_options = RunOptions(
+            mode=RunMode.track,
+            trajectory=trajectory.name,
+            reference=trajectory,
+            controller=options.controller,
+            robot=options.robot,
+            config=robot_config,
+            log=log,
+            port=port,
+            mock=options.mock,
+            mock_args=options.mock_args,
+            overwrite=options.overwrite,
+        )
+        prepared = prepare(run_options)
+        left = total_runs - index - 1
+        if not the_plan.on_mock:
+            asked(
+                f"run {index + 1}/{total_runs} ({label}): put the robot on its start mark, facing the start "
+                "heading, and press Enter "
+            )
+        say(
+            f"run {index + 1}/{total_runs}: {label}, {leg.what} "
+            f"({trajectory.duration:.0f} s), {left} run(s) left after it; log {log}"
+        )
+        robot = prepared.config.robot
+        telemetry = make_telemetry(options.live, label, prepared.steps, robot.sample_time, robot.max_speed)
+        with telemetry:
+            execute(prepared, observers=[telemetry])
+        odometry, true_end, counts = run_end(log, mock_log if the_plan.on_mock else None)
+        if the_plan.measured is not None:
+            measured = the_plan.measured[index]
+            if wild(measured, odometry, options.side):
+                raise RunFailed(
+                    f"--measured {options.measured}: run {index + 1} ({label}) ends at {measured[0]:g}, "
+                    f"{measured[1]:g} m, more than {WILD_FACTOR * options.side:g} m from where the odometry ends "
+                    f"({odometry[0]:.3f}, {odometry[1]:.3f}): millimetres for metres? (logs in {the_plan.log_dir})"
+                )
+        elif true_end is not None:
+            measured = true_end
+        else:
+            measured = ask_end(label, odometry, options.side, asked, say)
+        result = RunResult(label, leg.clockwise, str(log), odometry, measured, counts)
+        say(
+            f"  end: odometry {odometry[0]:+.4f}, {odometry[1]:+.4f} m; measured {measured[0]:+.4f}, "
+            f"{measured[1]:+.4f} m; error {math.hypot(*result.error) * 1000:.1f} mm"
+        )
+        results.append(result)
+    if the_plan.on_mock:
+        say("  (the mock restarts at its start pose for every run: the robot put back on its mark)")
+    return results
+
+
+def errors_of(results: Sequence[RunResult], clockwise: bool) -> list[tuple[float, float]]:
+    return [r.error for r in results if r.clockwise == clockwise]
+
+
+def run_umbmark(options: UmbmarkOptions, say: Say, ask: Ask, stdin_is_terminal: bool) -> dict[str, Any]:
+    """The whole calibration; returns what it writes to calibration.json."""
+    the_plan = plan(options, stdin_is_terminal)
+    the_plan.log_dir.mkdir(parents=True, exist_ok=True)
+    total = 2 * options.runs * (2 if options.verify else 1)
+    robot = the_plan.robot
+    say(
+        f"UMBmark: {options.runs} clockwise and {options.runs} counter-clockwise {options.side:g} m squares"
+        f"{' then as many to verify' if options.verify else ''}; believed D = {robot.wheel_distance * 1000:.2f} mm, "
+        f"radii {robot.radius_left * 1000:.3f} / {robot.radius_right * 1000:.3f} mm; logs in {the_plan.log_dir}"
+    )
+    before = drive_squares(the_plan, options.config, "before", 0, total, say, ask)
+    believed = umbmark.Geometry.of(robot)
+    found = umbmark.formulas(options.side, errors_of(before, True), errors_of(before, False), robot.wheel_distance)
+    by_formulas = found.corrected(believed)
+    fitted = umbmark.fit([(r.counts, r.measured_end) for r in before], believed, robot.pulses_per_rev, by_formulas)
+    geometry = fitted.geometry
+    profile_text, profile = geometry_profile(
+        the_plan,
+        geometry,
+        "wheel_distance",
+        [
+            f"UMBmark {time.strftime('%Y-%m-%d %H:%M')}, {options.runs}+{options.runs} squares of "
+            f"{options.side:g} m, preset {options.robot}; E_max,syst {found.e_max_syst * 1000:.1f} mm before",
+            f"the paper's formulas gave D = {by_formulas.wheel_distance:.6f} m, radii "
+            f"{by_formulas.radius_left:.7f} / {by_formulas.radius_right:.7f} m; these are the least-squares fit",
+            "the mean radius is kept: UMBmark cannot see it (a square closes at any scale)",
+        ],
+    )
+    report: dict[str, Any] = {
+        "side_m": options.side,
+        "runs_each_way": options.runs,
+        "believed": dataclasses.asdict(believed),
+        "before": [_run_dict(r) for r in before],
+        "e_max_syst_before_m": found.e_max_syst,
+        "formulas": {
+            "centroid_cw_m": found.centroid_cw,
+            "centroid_ccw_m": found.centroid_ccw,
+            "alpha_deg": math.degrees(found.alpha),
+            "beta_deg": math.degrees(found.beta),
+            "E_d": found.e_d,
+            "E_b": found.e_b,
+            "geometry": dataclasses.asdict(by_formulas),
+        },
+        "fit": {
+            "geometry": dataclasses.asdict(geometry),
+            "ratio": geometry.ratio,
+            "residual_rms_m": fitted.residual_rms,
+            "residual_rms_believed_m": fitted.residual_rms_before,
+        },
+        "profile": str(profile),
+    }
+    say(_summary_lines(found, by_formulas, fitted, believed))
+    after: list[RunResult] = []
+    if options.verify:
+        after = drive_squares(the_plan, profile, "after", 2 * options.runs, total, say, ask)
+        e_after = umbmark.e_max_syst(errors_of(after, True), errors_of(after, False))
+        report["after"] = [_run_dict(r) for r in after]
+        report["e_max_syst_after_m"] = e_after
+        report["improvement"] = found.e_max_syst / e_after if e_after > 0 else math.inf
+        say(
+            f"verify: E_max,syst {found.e_max_syst * 1000:.1f} mm before, {e_after * 1000:.2f} mm after: "
+            f"{report['improvement']:.1f} times smaller"
+        )
+    publish_profile(options.out, profile, profile_text, say)
+    if options.plot is not None:
+        from khepera_rhc.plots import draw_umbmark
+
+        draw_umbmark(
+            Path(options.plot),
+            [r.error for r in before],
+            [r.clockwise for r in before],
+            [r.error for r in after],
+            [r.clockwise for r in after],
+            options.side,
+        )
+        say(f"plot: {options.plot}")
+    write_atomically(the_plan.log_dir / "calibration.json", json.dumps(report, indent=2) + "\n")
+    return report
+
+
+def run_straight(options: UmbmarkOptions, say: Say, ask: Ask, stdin_is_terminal: bool) -> dict[str, Any]:
+    """What UMBmark cannot see: straight runs of a known length (options.side) give the scale of every
+    length, k = measured distance / odometry's distance; both radii and the wheel distance are multiplied
+    by k (so that a profile's squares still close) and written into the profile."""
+    if not (math.isfinite(options.side) and umbmark.MIN_SIDE <= options.side <= MAX_SIDE):
+        raise UsageError(f"--length must be in metres, from {umbmark.MIN_SIDE:g} to {MAX_SIDE:g}, got {options.side:g}")
+    the_plan = plan(dataclasses.replace(options, verify=False), stdin_is_terminal, options.runs, "straight")
+    the_plan.log_dir.mkdir(parents=True, exist_ok=True)
+    robot = the_plan.robot
+    say(
+        f"straight: {options.runs} run(s) of {options.side:g} m along the start heading; believed radii "
+        f"{robot.radius_left * 1000:.4f} / {robot.radius_right * 1000:.4f} mm, D {robot.wheel_distance * 1000:.2f} mm"
+    )
+    legs = [
+        Leg(
+            f"straight {n}",
+            f"straight{n}",
+            umbmark.straight(options.side, options.speed),
+            False,
+            f"{options.side:g} m straight",
+        )
+        for n in range(1, options.runs + 1)
+    ]
+    runs = drive(the_plan, options.config, legs, 0, options.runs, say, ask)
+    scales = [math.hypot(*r.measured_end) / math.hypot(*r.odometry_end) for r in runs]
+    scale = float(np.mean(scales))
+    scaled = umbmark.Geometry(robot.wheel_distance * scale, robot.radius_left * scale, robot.radius_right * scale)
+    try:
+        scaled.applied(robot).validate()
+    except UsageError as exc:
+        raise RunFailed(f"the straight runs give a scale of {scale:.4f}, an implausible robot: {exc}") from None
+    text, profile = geometry_profile(
+        the_plan,
+        scaled,
+        "wheel_radius",
+        [
+            f"calibrate straight {time.strftime('%Y-%m-%d %H:%M')}: {options.runs} run(s) of {options.side:g} m, "
+            f"every length scaled by {scale:.5f} (measured over odometry distance)"
+        ],
+    )
+    say(
+        f"scale {scale:.5f} (runs: {', '.join(f'{k:.5f}' for k in scales)}): radii "
+        f"{scaled.radius_left * 1000:.4f} / {scaled.radius_right * 1000:.4f} mm, D {scaled.wheel_distance * 1000:.2f} mm"
+    )
+    publish_profile(options.out, profile, text, say)
+    report = {
+        "length_m": options.side,
+        "runs": [_run_dict(r) for r in runs],
+        "scales": scales,
+        "scale": scale,
+        "geometry": dataclasses.asdict(scaled),
+        "profile": str(profile),
+    }
+    write_atomically(the_plan.log_dir / "straight.json", json.dumps(report, indent=2) + "\n")
+    return report
+
+
+def geometry_profile(the_plan: Plan, geometry: umbmark.Geometry, key: str, notes: list[str]) -> tuple[str, Path]:
+    """The --config's text with the calibrated geometry in [robot] (wheel_radius, the nominal one, kept),
+    `notes` as comments above `key`; written to the log folder's profile.toml."""
+    text = update_robot_table(
+        the_plan.base_text,
+        {
+            "wheel_radius": the_plan.robot.wheel_radius,
+            "wheel_radius_left": round(geometry.radius_left, 8),
+            "wheel_radius_right": round(geometry.radius_right, 8),
+            "wheel_distance": round(geometry.wheel_distance, 8),
+        },
+        {key: notes},
+    )
+    profile = the_plan.log_dir / "profile.toml"
+    write_atomically(profile, text)
+    return text, profile
+
+
+def publish_profile(out: Path | None, profile: Path, text: str, say: Say) -> None:
+    if out is not None:
+        write_atomically(Path(out), text)
+        say(f"profile: {out} (use it with --config {out})")
+    else:
+        say(f"profile: {profile} (not copied anywhere: give --out FILE)")
+
+
+def _run_dict(result: RunResult) -> dict[str, Any]:
+    return {
+        "label": result.label,
+        "log": result.log,
+        "odometry_end_m": result.odometry_end,
+        "measured_end_m": result.measured_end,
+        "error_m": result.error,
+    }
+
+
+def _summary_lines(
+    found: umbmark.Formulas, by_formulas: umbmark.Geometry, fitted: umbmark.Fit, believed: umbmark.Geometry
+) -> str:
+    g = fitted.geometry
+    return "\n".join(
+        [
+            f"E_max,syst before: {found.e_max_syst * 1000:.1f} mm (centroids cw {found.centroid_cw[0] * 1000:+.1f}, "
+            f"{found.centroid_cw[1] * 1000:+.1f} mm; ccw {found.centroid_ccw[0] * 1000:+.1f}, "
+            f"{found.centroid_ccw[1] * 1000:+.1f} mm)",
+            f"formulas: alpha {math.degrees(found.alpha):+.3f} deg, beta {math.degrees(found.beta):+.3f} deg, "
+            f"E_d {found.e_d:.5f}, E_b {found.e_b:.5f} -> D {by_formulas.wheel_distance * 1000:.2f} mm, radii "
+            f"{by_formulas.radius_left * 1000:.4f} / {by_formulas.radius_right * 1000:.4f} mm",
+            f"least squares (counts and measured ends): D {g.wheel_distance * 1000:.2f} mm, radii "
+            f"{g.radius_left * 1000:.4f} / {g.radius_right * 1000:.4f} mm (ratio {g.ratio:.5f}); ends explained "
+            f"to {fitted.residual_rms * 1000:.2f} mm rms ({fitted.residual_rms_before * 1000:.1f} mm with the "
+            "believed geometry)",
+            f"mean radius kept at {believed.mean_radius * 1000:.4f} mm: UMBmark cannot see it (a square closes at "
+            "any scale); `calibrate straight` measures it with runs of a known length",
+        ]
+    )
+
+
+def stdin_terminal() -> bool:
+    try:
+        return sys.stdin.isatty()
+    except (AttributeError, ValueError):
+        return False
+
+
+# --- motors: step tests on the spot, the link's round trips ----------------------------------------------
+
+ROUND_TRIPS = 200
+WELL_TIMED_SLACK = 0.002  # s added to 1.5 median round trips: a reading slower than that is not used
+MIN_SAMPLE_PERIOD = 0.002  # s: at most one reading per 2 ms (the motor controller updates every 10 ms)
+MAX_TRAVEL = 0.1  # m: the axle must stay this close to where it stood; farther, the test stops
+
+
+@dataclass
+class MotorsOptions:
+    robot: str = "khepera4"
+    config: Path | None = None
+    port: str | None = None
+    mock: bool = False
+    mock_args: tuple[str, ...] = ()
+    out: Path | None = None
+    log_dir: Path | None = None
+    overwrite: bool = False
+
+
+def _check_mock_args(mock: bool, mock_args: Sequence[str]) -> None:
+    if not mock_args:
+        return
+    if not mock:
+        raise UsageError("--mock-args needs --mock: it configures the bundled mock robot")
+    from mock_robot.cli import parse_fault_args
+
+    try:
+        parse_fault_args(mock_args)
+    except ValueError as exc:
+        raise UsageError(f"--mock-args: {exc}") from None
+
+
+@contextlib.contextmanager
+def _connected(options: MotorsOptions, robot: RobotParams, log_dir: Path) -> Iterator[Khepera4]:
+    """The device, stopped and with its encoders reset; D,0,0 on every way out while the link answers."""
+    from khepera_rhc import link
+
+    with contextlib.ExitStack() as stack:
+        port = options.port
+        if options.mock:
+            port = stack.enter_context(
+                link.start_mock(options.robot, (0.0, 0.0, 0.0), log_dir / "motors.mock.jsonl", options.mock_args)
+            )
+        assert port is not None
+        device = link.open_device(port, robot.max_speed)
+        stack.callback(device.close)  # close() sends D,0,0 first
+        device.stop(deadline=device.clock.monotonic() + 1.0)
+        device.reset_encoders(deadline=device.clock.monotonic() + 1.0)
+        yield device
+
+
+def run_motors(options: MotorsOptions, say: Say) -> dict[str, Any]:
+    """Time the link, step the motors on the spot, fit each wheel's lag; write motor_lag into --out."""
+    from khepera_rhc import motors
+    from khepera_rhc.controllers import REGISTRY
+    from khepera_rhc.interrupts import interrupts
+    from khepera_rhc.loop import smallest_workable_ts
+    from khepera_rhc.odometry import Odometry
+
+    if options.port is None and not options.mock:
+        raise UsageError("calibrate needs --port or --mock")
+    _check_mock_args(options.mock, options.mock_args)
+    robot = load_config(options.robot, options.config, known_controllers=REGISTRY).robot
+    if options.out is not None:  # an existing profile is updated (its other lines kept): read it now
+        check_output(options.out, True, "--out", ".toml")
+    base = read_text_or_empty(options.out if options.out is not None and Path(options.out).exists() else None)
+    if base:
+        try:
+            tomllib.loads(base)
+        except tomllib.TOMLDecodeError as exc:
+            raise UsageError(f"--out {options.out} is not valid TOML: {' '.join(str(exc).split())}") from None
+    log_dir = _log_dir(UmbmarkOptions(log_dir=options.log_dir, overwrite=options.overwrite), "motors")
+    log_dir.mkdir(parents=True, exist_ok=True)
+    sequence = motors.step_sequence()
+    samples: list[tuple[float, int, int]] = []  # (t, left, right counts)
+    switches: list[tuple[float, float, int, int]] = []  # (written, acknowledged, left, right command)
+    trips: list[float] = []
+    odometry = Odometry(robot, (0.0, 0.0, 0.0), (0, 0))
+    with interrupts.installed(), _connected(options, robot, log_dir) as device:
+        interrupts.poll()
+        clock = device.clock
+        say(f"link: timing {ROUND_TRIPS} round trips (B requests) ...")
+        for _ in range(ROUND_TRIPS):
+            sent = clock.monotonic()
+            device.version(deadline=sent + 1.0)
+            trips.append(clock.monotonic() - sent)
+            if interrupts.stop_requested():
+                raise Interrupted(stopped=True, commanded=False)
+        say(
+            f"motors: {len(sequence)} speed levels of {motors.HOLD_TIME:g} s, turning on the spot "
+            f"(+-{motors.STEP_UNITS} and +-{2 * motors.STEP_UNITS} units), encoders read as fast as the link allows"
+        )
+        # A reading is used only if its round trip was typical: one that a loaded PC (or robot) stretched
+        # leaves its sampling instant uncertain by half of it.
+        well_timed = 1.5 * motors.percentile(trips, 50) + WELL_TIMED_SLACK
+        start = last_read = clock.monotonic()
+        ends = [t for t, _, _ in sequence[1:]] + [sequence[-1][0] + motors.HOLD_TIME]
+        for (_, left, right), until in zip(sequence, ends):
+            sent = clock.monotonic()
+            device.set_speeds(left, right, deadline=sent + 1.0)
+            switches.append((sent - start, clock.monotonic() - start, left, right))
+            say(f"  level {len(switches)}/{len(sequence)}: left {left:+d}, right {right:+d} units")
+            while clock.monotonic() - start < until:
+                asked = clock.monotonic()
+                if asked < last_read + MIN_SAMPLE_PERIOD:  # a link with no delay
+                    clock.sleep_until(last_read + MIN_SAMPLE_PERIOD)
+                    asked = clock.monotonic()
+                last_read = asked
+                counts = device.read_encoders(deadline=asked + 1.0)
+                replied = clock.monotonic()
+                if replied - asked <= well_timed:  # the sampling instant is known to half this round trip
+                    samples.append(((asked + replied) / 2 - start, *counts))
+                pose = odometry.update(counts)
+                if interrupts.stop_requested():
+                    device.stop(deadline=clock.monotonic() + 1.0)
+                    raise Interrupted(stopped=True, commanded=True)
+                if math.hypot(pose[0], pose[1]) > MAX_TRAVEL:
+                    device.stop(deadline=clock.monotonic() + 1.0)
+                    raise RunFailed(
+                        f"the robot moved {math.hypot(pose[0], pose[1]):.2f} m while turning on the spot: "
+                        f"a wheel slips or is blocked; stopped (logs in {log_dir})"
+                    )
+        device.stop(deadline=clock.monotonic() + 1.0)
+    data = np.array(samples, dtype=float)
+    with open(log_dir / "motors.csv", "w", encoding="utf-8") as f:
+        f.write("t,enc_left,enc_right\n")
+        f.writelines(f"{t!r},{int(a)},{int(b)}\n" for t, a, b in samples)
+    sent_at, acknowledged_at = np.array([s[0] for s in switches]), np.array([s[1] for s in switches])
+    fits = [
+        motors.fit_wheel(
+            data[:, 0], data[:, 1 + wheel], sent_at, acknowledged_at, np.array([s[2 + wheel] for s in switches])
+        )
+        for wheel in (0, 1)
+    ]
+    expected_gain = robot.rad_s_per_unit * robot.pulses_per_rev / (2 * math.pi)
+    for name, wheel in zip(("left", "right"), fits):
+        if not 0.5 * expected_gain < abs(wheel.gain) < 2 * expected_gain:
+            raise RunFailed(
+                f"the {name} wheel's counts do not follow its commands ({wheel.gain:.1f} pulses per unit-second, "
+                f"expected about {expected_gain:.1f}): is it blocked or its encoder unplugged? (logs in {log_dir})"
+            )
+    median, p99 = motors.percentile(trips, 50), motors.percentile(trips, 99)
+    workable = math.ceil(smallest_workable_ts(median) * 1000) / 1000
+    lag = round(sum(w.tau for w in fits) / 2, 4)
+    period = float(np.median(np.diff(data[:, 0]))) if len(data) > 1 else math.nan
+    report = {
+        "round_trip_ms": {"median": median * 1000, "p99": p99 * 1000, "count": len(trips)},
+        "smallest_workable_ts_s": workable,
+        "sample_period_ms": period * 1000,
+        "samples": len(samples),
+        "wheels": {name: dataclasses.asdict(w) for name, w in zip(("left", "right"), fits)},
+        "motor_lag": lag,
+        "commands": [{"sent": a, "acknowledged": b, "left": left, "right": right} for a, b, left, right in switches],
+    }
+    say(
+        f"link: round trip median {median * 1000:.1f} ms, p99 {p99 * 1000:.1f} ms over {len(trips)}; smallest "
+        f"workable Ts {workable:.3f} s; encoders read every {period * 1000:.1f} ms ({len(samples)} readings)"
+    )
+    for name, w in zip(("left", "right"), fits):
+        say(
+            f"{name} wheel: tau {w.tau * 1000:.1f} ms, dead time {w.dead * 1000:.1f} ms, "
+            f"{w.gain:.2f} pulses per unit-second, fit {w.residual_rms:.1f} pulses rms"
+        )
+    comments = [
+        f"calibrate motors {time.strftime('%Y-%m-%d %H:%M')}: tau left {fits[0].tau * 1000:.1f} ms, right "
+        f"{fits[1].tau * 1000:.1f} ms (dead time {fits[0].dead * 1000:.1f} / {fits[1].dead * 1000:.1f} ms); motor_lag is their mean",
+        f"link: round trip median {median * 1000:.1f} ms, p99 {p99 * 1000:.1f} ms ({len(trips)} B requests); "
+        f"smallest workable sample_time {workable:.3f} s",
+    ]
+    text = update_robot_table(base, {"motor_lag": lag}, {"motor_lag": comments})
+    write_atomically(log_dir / "profile.toml", text)
+    if options.out is not None:
+        write_atomically(Path(options.out), text)
+        say(f"motor_lag = {lag:g} s written to {options.out}{' (its other values kept)' if base else ''}")
+    else:
+        say(f"motor_lag = {lag:g} s; profile {log_dir / 'profile.toml'} (give --out FILE to update yours)")
+    write_atomically(log_dir / "motors.json", json.dumps(report, indent=2) + "\n")
+    return report
