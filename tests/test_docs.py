@@ -106,6 +106,8 @@ def _unknown_options(command: str) -> list[str]:
         return [f"no command {name!r}"]
     command = commands[name]
     while hasattr(command, "commands") and args and not args[0].startswith("-"):  # a sub-command group
+        if args[0].isupper():
+            return []  # a placeholder: `khepera-rhc calibrate COMMAND --help`
         if args[0] not in command.commands:
             return [f"no command {name} {args[0]!r}"]
         command, args = command.commands[args[0]], args[1:]
