@@ -149,7 +149,7 @@ def _guarded(action: Callable[[], Any]) -> Any:
 
 TRAJECTORY_HELP = (
     "'eight', 'circle' (the paper's, with their start poses), a CSV file with header t,x,y (s, m), "
-    "or 'zenoh': points streamed on khepera/NAME/reference (needs --start)"
+    "'zenoh': points streamed on khepera/NAME/reference, or 'ros2': on /NAME/reference_pose (both need --start)"
 )
 CONTROLLER_HELP = "rhc (the paper's online law), rhc-offline, fl-pd, blazic, kuhne-mpc, klancar-mpc"
 
@@ -255,6 +255,49 @@ ReferenceTimeoutOpt = Annotated[
 ]
 
 
+ROS2_PANEL = "ROS 2"
+Ros2Opt = Annotated[
+    str | None,
+    typer.Option(
+        "--ros2",
+        metavar="dds|zenoh",
+        rich_help_panel=ROS2_PANEL,
+        help="be a ROS 2 node /NAME/khepera_rhc over DDS (Cyclone DDS) or rmw_zenoh: /NAME/odom, /tf, "
+        "/NAME/reference, /NAME/planned_path, /NAME/summary out; /NAME/reference_pose, reference_end, stop in "
+        "(needs the ros2 extra; docs/ros2.md)",
+    ),
+]
+RosDomainOpt = Annotated[
+    int | None,
+    typer.Option(
+        "--ros-domain-id",
+        metavar="N",
+        rich_help_panel=ROS2_PANEL,
+        help="ROS 2 domain; default ROS_DOMAIN_ID, else 0 (ROS_AUTOMATIC_DISCOVERY_RANGE, default LOCALHOST, "
+        "and ROS_STATIC_PEERS are honoured)",
+    ),
+]
+Ros2RouterOpt = Annotated[
+    str,
+    typer.Option(
+        "--ros2-router", metavar="ENDPOINT", rich_help_panel=ROS2_PANEL, help="with --ros2 zenoh: the rmw_zenohd router"
+    ),
+]
+RosbagOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--rosbag",
+        metavar="DIR",
+        rich_help_panel=ROS2_PANEL,
+        help="record the ROS 2 topics to a ROS 2 bag (MCAP storage) in DIR; an existing DIR needs --overwrite",
+    ),
+]
+
+
+def _ros2_options(ros2: str | None, domain: int | None, router: str, rosbag: Path | None) -> dict[str, Any]:
+    return {"ros2": ros2, "ros_domain_id": domain, "ros2_router": router, "rosbag": rosbag}
+
+
 def _zenoh_options(zenoh: bool, connect: list[str] | None, listen: list[str] | None, name: str, timeout: float):
     return {
         "zenoh": zenoh,
@@ -343,6 +386,10 @@ def track(
     mcap: McapOpt = None,
     foxglove: FoxgloveOpt = None,
     overwrite: OverwriteOpt = False,
+    ros2: Ros2Opt = None,
+    ros_domain_id: RosDomainOpt = None,
+    ros2_router: Ros2RouterOpt = "tcp/127.0.0.1:7447",
+    rosbag: RosbagOpt = None,
 ) -> None:
     from khepera_rhc.recording import RecordingOptions
     from khepera_rhc.results import RunMode
@@ -369,6 +416,7 @@ def track(
             workspace=DEFAULT_WORKSPACE if workspace is None else workspace,
             compensate=compensate,
             **_zenoh_options(zenoh, zenoh_connect, zenoh_listen, name, reference_timeout),
+            **_ros2_options(ros2, ros_domain_id, ros2_router, rosbag),
         )
         _run(options, live, RecordingOptions(mcap, foxglove, overwrite))
 
@@ -411,6 +459,10 @@ def simulate(
     mcap: McapOpt = None,
     foxglove: FoxgloveOpt = None,
     overwrite: OverwriteOpt = False,
+    ros2: Ros2Opt = None,
+    ros_domain_id: RosDomainOpt = None,
+    ros2_router: Ros2RouterOpt = "tcp/127.0.0.1:7447",
+    rosbag: RosbagOpt = None,
 ) -> None:
     """Run the same loop against an ideal kinematic robot (optionally behind a delayed link, with lagging
     motors), as fast as the computer allows (in real time with the trajectory zenoh: it waits for the
@@ -438,6 +490,7 @@ def simulate(
         jitter_ms=jitter,
         motor_lag=motor_lag,
         **_zenoh_options(zenoh, zenoh_connect, zenoh_listen, name, reference_timeout),
+        **_ros2_options(ros2, ros_domain_id, ros2_router, rosbag),
     )
     _guarded(lambda: _run(options, live, RecordingOptions(mcap, foxglove, overwrite)))
 
@@ -560,7 +613,7 @@ def compare(
 
 @app.command()
 def report(
-    log: Path = typer.Argument(..., help="a run log CSV written by track or simulate"),
+    log: Path = typer.Argument(..., help="a run log CSV written by track or simulate, or a ROS 2 bag DIR (--rosbag)"),
     plot: Path | None = typer.Option(
         None, help="draw trajectory vs reference, wheel speeds, orientation and error to this PNG"
     ),

@@ -187,8 +187,21 @@ class StreamedReference:
 
     def offer(self, payload: bytes | str) -> str | None:
         """Take one message; returns why it was rejected (None when it was accepted)."""
+        return self._counted(self._parse(payload, self.clock()))
+
+    def offer_point(self, x: float, y: float, t: float | None = None) -> str | None:
+        """Take one typed point (a ROS 2 PoseStamped): the same checks as a JSON message's; t None means
+        its arrival time. Returns why it was rejected (None when it was accepted)."""
         arrival = self.clock()
-        reason = self._parse(payload, arrival)
+        shown = f"(x {x!r}, y {y!r}" + ("" if t is None else f", t {t!r}") + ")"
+        return self._counted(self._accept(x, y, arrival if t is None else t, arrival, shown))
+
+    def end(self) -> None:
+        """The stream is over: the run completes at its next step."""
+        with self._lock:
+            self._ended = True
+
+    def _counted(self, reason: str | None) -> str | None:
         if reason is not None:
             with self._lock:
                 self.rejected += 1
@@ -207,16 +220,18 @@ class StreamedReference:
         if not isinstance(message, dict):
             return f"not a JSON object: {str(message)[:60]}"
         if message.get("end") is True:
-            with self._lock:
-                self._ended = True
+            self.end()
             return None
         try:
             x, y = float(message["x"]), float(message["y"])
             t = float(message["t"]) if message.get("t") is not None else arrival
         except (KeyError, TypeError, ValueError):
             return f'needs numbers "x" and "y" (m), optional "t" (s): {json.dumps(message)[:80]}'
+        return self._accept(x, y, t, arrival, json.dumps(message)[:80])
+
+    def _accept(self, x: float, y: float, t: float, arrival: float, shown: str) -> str | None:
         if not all(math.isfinite(v) for v in (x, y, t)):
-            return f"non-finite value in {json.dumps(message)[:80]}"
+            return f"non-finite value in {shown}"
         point = np.array([x, y])
         distance = float(np.hypot(*(point - self.start)))
         if distance > self.max_range:

@@ -266,6 +266,12 @@ def format_report(info: dict[str, Any]) -> str:
 
 
 def run_report(log: Path, plot: Path | None, mcap: Path | None = None, overwrite: bool = False) -> dict[str, Any]:
+    from khepera_rhc.ros2.bag import is_bag  # light: rosbags only when it is one
+
+    if is_bag(Path(log)):
+        if plot is not None or mcap is not None:
+            raise UsageError(f"{log} is a ROS 2 bag: report prints its indices; --plot and --mcap take a run's CSV")
+        return report_bag(Path(log))
     if mcap is not None:
         from khepera_rhc.recording import check_mcap_path
 
@@ -288,6 +294,29 @@ def run_report(log: Path, plot: Path | None, mcap: Path | None = None, overwrite
         info["mcap"] = str(mcap)
         print(f"mcap: {mcap} ({steps} steps on the Foxglove channels)")
     return info
+
+
+def report_bag(path: Path) -> dict[str, Any]:
+    """`report DIR` of a ROS 2 bag (--rosbag): each robot's indices, as its CSV's."""
+    from khepera_rhc.ros2.bag import read_bag
+
+    described = {}
+    for name, recorded in sorted(read_bag(path).items()):
+        statuses = recorded["statuses"]
+        run = LoggedRun(
+            Path(path),
+            [{"status": s} for s in statuses],
+            recorded["columns"],
+            Counter(statuses),
+            recorded["summary"],
+            [],
+        )
+        info = describe(run)
+        info["log"] = f"{path} (ROS 2 bag, /{name})"
+        info["messages"] = recorded["counts"]
+        print(format_report(info))
+        described[name] = info
+    return {"robots": described}
 
 
 def convert_log(log: Path, out: Path, overwrite: bool = False, name: str | None = None) -> int:

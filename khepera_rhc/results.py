@@ -102,6 +102,7 @@ class RunSummary:
     true_metrics: dict[str, float] | None = None  # after a --mock run: the mock's true pose (khepera_rhc/truth.py)
     true_metrics_error: str | None = None  # why a --mock run has no true_metrics
     zenoh: dict[str, Any] | None = None  # name, received/rejected points and commands (with --zenoh)
+    ros2: dict[str, Any] | None = None  # name, transport, received/rejected points (with --ros2, --rosbag)
     signal: str | None = None  # the stop signal that ended the run, e.g. "SIGTERM"
 
     def as_dict(self) -> dict[str, Any]:

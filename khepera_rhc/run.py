@@ -50,9 +50,15 @@ class RunOptions:
     zenoh_connect: tuple[str, ...] = ()
     zenoh_listen: tuple[str, ...] = ()
     reference_timeout: float = 0.5  # s without a fresh streamed point before the robot is held stopped
+    ros2: str | None = None  # "dds" or "zenoh": a ROS 2 participant (khepera_rhc/ros2/)
+    ros_domain_id: int | None = None  # None: ROS_DOMAIN_ID, else 0
+    ros2_router: str = "tcp/127.0.0.1:7447"  # with ros2 = "zenoh": rmw_zenohd's endpoint
+    rosbag: Path | None = None  # a ROS 2 bag (MCAP) of the ROS 2 topics
 
 
 STREAMED = "zenoh"  # the trajectory argument of a reference streamed on khepera/NAME/reference
+ROS2_STREAMED = "ros2"  # the trajectory argument of a reference streamed on /NAME/reference_pose
+STREAMED_KINDS = (STREAMED, ROS2_STREAMED)
 STREAMED_DURATION = 3600.0  # s: a streamed run's length unless --duration, {"end": true} or a stop ends it
 
 
@@ -67,11 +73,15 @@ class Prepared:
 
     @property
     def streamed(self) -> bool:
-        return self.options.trajectory == STREAMED
+        return self.options.trajectory in STREAMED_KINDS
 
     @property
     def uses_zenoh(self) -> bool:
-        return self.options.zenoh or self.streamed
+        return self.options.zenoh or self.options.trajectory == STREAMED
+
+    @property
+    def uses_ros2(self) -> bool:
+        return self.options.ros2 is not None or self.options.rosbag is not None
 
 
 def prepare(options: RunOptions) -> Prepared:
@@ -82,7 +92,7 @@ def prepare(options: RunOptions) -> Prepared:
         raise UsageError("a simulated run drives the ideal robot: --port and --mock belong to track")
     if options.experiment not in (1, 2):
         raise UsageError(f"--experiment must be 1 or 2, got {options.experiment}")
-    if options.trajectory == STREAMED:
+    if options.trajectory in STREAMED_KINDS:
         trajectory = _streamed_trajectory(options)
     else:
         trajectory = load_trajectory(options.trajectory)
@@ -107,6 +117,7 @@ def prepare(options: RunOptions) -> Prepared:
         raise UsageError(f"--workspace must be a positive number of metres, got {options.workspace}")
     _check_mock_args(options)
     _check_zenoh(options)
+    _check_ros2(options)
     for value, flag, unit in (
         (options.latency_ms, "--latency", "ms"),
         (options.jitter_ms, "--jitter", "ms"),
@@ -116,12 +127,12 @@ def prepare(options: RunOptions) -> Prepared:
             raise UsageError(f"{flag} must be a number >= 0 ({unit}), got {value}")
         if value and options.mode == RunMode.track:
             raise UsageError(f"{flag} is for simulate; on the mock use --mock-args '{flag} ...'")
-        if value and flag != "--motor-lag" and options.trajectory == STREAMED:
+        if value and flag != "--motor-lag" and options.trajectory in STREAMED_KINDS:
             raise UsageError(f"{flag} needs the simulated clock; a streamed reference runs in real time")
     ts = config.robot.sample_time
     steps = int(math.floor(duration / ts + 1e-9)) + 1
     top_speed = FIRMWARE_MAX_SPEED * config.robot.speed_unit  # m/s: both wheels at the motors' ceiling
-    if options.trajectory != STREAMED:  # streamed points are checked as they arrive
+    if options.trajectory not in STREAMED_KINDS:  # streamed points are checked as they arrive
         check_reachable(trajectory, start_pose, options.workspace, top_speed)
     log_path = _log_path(options, trajectory)
     return Prepared(options, config, trajectory, start_pose, steps, log_path)
@@ -142,7 +153,7 @@ def _log_path(options: RunOptions, trajectory: Trajectory) -> Path:
         raise UsageError(
             f"--log {log_path}: the JSON summary is written beside the log as <stem>.json; give a .csv path"
         )
-    inputs = [Path(options.trajectory)] if options.trajectory not in ("eight", "circle", STREAMED) else []
+    inputs = [Path(options.trajectory)] if options.trajectory not in ("eight", "circle", *STREAMED_KINDS) else []
     inputs += [options.config] if options.config is not None else []
     for output in _outputs(log_path, options):
         for given in inputs:
@@ -168,14 +179,15 @@ def _same_file(a: Path, b: Path) -> bool:
 
 
 def _streamed_trajectory(options: RunOptions) -> Trajectory:
-    """A stand-in that names the run and gives it a length; the points come over Zenoh."""
+    """A stand-in that names the run and gives it a length; the points come over Zenoh or ROS 2."""
     if options.start is None:
-        raise UsageError("the trajectory zenoh (streamed on khepera/NAME/reference) needs --start x,y,theta")
+        where = "khepera/NAME/reference" if options.trajectory == STREAMED else "/NAME/reference_pose"
+        raise UsageError(f"the trajectory {options.trajectory} (streamed on {where}) needs --start x,y,theta")
 
     def no_samples(times):
         raise RuntimeError("a streamed reference has no samples ahead of time")
 
-    return Trajectory(STREAMED, STREAMED_DURATION, None, no_samples)
+    return Trajectory(options.trajectory, STREAMED_DURATION, None, no_samples)
 
 
 def _check_zenoh(options: RunOptions) -> None:
@@ -191,6 +203,24 @@ def _check_zenoh(options: RunOptions) -> None:
             check_endpoint(endpoint)
 
 
+def _check_ros2(options: RunOptions) -> None:
+    if options.trajectory == ROS2_STREAMED and options.ros2 is None:
+        raise UsageError("the trajectory ros2 (streamed on /NAME/reference_pose) needs --ros2 dds or --ros2 zenoh")
+    if options.ros2 is None and options.rosbag is None:
+        if options.ros_domain_id is not None:
+            raise UsageError("--ros-domain-id needs --ros2 dds or --ros2 zenoh")
+        return
+    from khepera_rhc import ros2
+
+    ros2.check_ros_name(options.name)  # the namespace /NAME and the frames NAME/odom, NAME/base_link
+    if options.ros2 is not None:
+        ros2.settings(options.ros2, options.ros_domain_id, options.ros2_router)
+    if options.rosbag is not None:
+        from khepera_rhc.ros2.bag import check_bag_target
+
+        check_bag_target(options.rosbag, options.overwrite)
+
+
 def make_source(prepared: Prepared) -> Any:
     """The reference as the loop asks for it: from the trajectory, or streamed (then also the one
     `zenoh_io.RobotEndpoints` feeds)."""
@@ -198,7 +228,10 @@ def make_source(prepared: Prepared) -> Any:
 
     robot = prepared.config.robot
     if prepared.streamed:
-        return StreamedReference(prepared.start_pose, robot.sample_time, prepared.options.reference_timeout)
+        options = prepared.options  # points beyond --workspace are refused as they arrive
+        return StreamedReference(
+            prepared.start_pose, robot.sample_time, options.reference_timeout, max_range=options.workspace
+        )
     return ReferenceSource(prepared.trajectory, robot.sample_time, prepared.options.experiment)
 
 
@@ -307,6 +340,13 @@ def execute(
         zenoh_stack.callback(session.close)
         endpoints = zenoh_io.RobotEndpoints(session, options.name, source if prepared.streamed else None)
         observers = [*observers, endpoints.publisher]
+    ros2 = None
+    if prepared.uses_ros2:  # a participant or a bag that cannot start is bad input, before anything moves
+        from khepera_rhc.ros2.session import open_ros2
+
+        ros2_run = zenoh_stack.enter_context(open_ros2(options))
+        ros2 = ros2_run.robot(options.name, robot, source if options.trajectory == ROS2_STREAMED else None)
+        observers = [*observers, *ros2.observers]
     # From the log on, a stop signal is polled, not raised: the run's way out must complete.
     interrupts.poll()
     try:
@@ -320,7 +360,7 @@ def execute(
         dead_time=options.dead_time,
         compensate=options.compensate,
         stop_requested=interrupts.stop_requested,
-        remote_stop=endpoints.commands.stop_requested if endpoints else (lambda: False),
+        remote_stop=_remote_stops(endpoints.commands if endpoints else None, ros2),
     )
     context = run_context(prepared, controller, log)
     watchers = Observers([*observers, *([_CallbackObserver(on_step)] if on_step else [])])
@@ -360,6 +400,7 @@ def execute(
             if options.mock:
                 summary.true_metrics, summary.true_metrics_error = _true_metrics(prepared)
             summary.zenoh = endpoints.summary_fields() if endpoints is not None else None
+            summary.ros2 = ros2.summary_fields() if ros2 is not None else None
             summary_error = log.write_summary(summary)
             watchers.on_end(summary)
     if summary_error:
@@ -372,6 +413,12 @@ def execute(
         exit_ = RunExit.error if stats.exit in ENDED_WELL else stats.exit
         raise RunFailed(f"run ended: {exit_}: {stats.error}{_unstopped(stats)} (log: {log.path})")
     return summary
+
+
+def _remote_stops(*sources: Any) -> Callable[[], bool]:
+    """One remote-stop flag from the Zenoh and ROS 2 ones (whichever the run has)."""
+    flags = [s.stop_requested for s in sources if s is not None]
+    return lambda: any(flag() for flag in flags)
 
 
 class _CallbackObserver:

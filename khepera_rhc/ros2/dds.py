@@ -1,0 +1,194 @@
+"""`--ros2 dds`: a Cyclone DDS participant that speaks as rmw_cyclonedds_cpp does: topics `rt/...`, the
+rosidl type names (khepera_rhc.ros2.idl), XCDR1 little-endian, ROS 2's default QoS (reliable, volatile,
+keep last 10) and transient local (keep last 1) for the latched topics.
+
+Discovery follows ROS 2's variables (docs/ros2.md), in a Cyclone DDS configuration generated here:
+- LOCALHOST (the default when unset): the loopback only, no multicast, unicast discovery of the
+  participants of this host (participant indices 0..MAX_PARTICIPANTS), plus ROS_STATIC_PEERS;
+- SUBNET: Cyclone DDS's default (multicast on the default interface), plus ROS_STATIC_PEERS;
+- OFF: no multicast, no discovery but of ROS_STATIC_PEERS;
+- SYSTEM_DEFAULT: nothing generated: CYCLONEDDS_URI, if set, is the whole configuration.
+
+One participant per process (the fleet's robots each get their own writers and readers on it); the
+readers' callbacks run on Cyclone DDS's threads and only hand over.
+"""
+
+from __future__ import annotations
+
+import logging
+from types import SimpleNamespace
+from typing import Any
+from xml.sax.saxutils import quoteattr
+
+from khepera_rhc.errors import UsageError
+from khepera_rhc.ros2 import (
+    DEPTH,
+    INSTALL_HINT,
+    LATCHED,
+    OUT_TOPICS,
+    DiscoveryRange,
+    Ros2Settings,
+    topic,
+)
+from khepera_rhc.ros2.reference import RobotInbox
+
+log = logging.getLogger(__name__)
+
+MAX_PARTICIPANTS = 32  # unicast discovery on LOCALHOST/OFF probes this many participant ports per peer
+
+
+def cyclonedds_config(reach: DiscoveryRange, static_peers: tuple[str, ...] = ()) -> str | None:
+    """The Cyclone DDS XML for a discovery range (None: SYSTEM_DEFAULT, leave the configuration alone)."""
+    if reach == DiscoveryRange.system_default:
+        return None
+    peers = list(static_peers)
+    general = ""
+    discovery = ""
+    if reach in (DiscoveryRange.localhost, DiscoveryRange.off):
+        if reach == DiscoveryRange.localhost:
+            peers.insert(0, "127.0.0.1")
+        # Static peers elsewhere need a routable interface; without them the loopback is the only one.
+        interface = "" if static_peers else '<Interfaces><NetworkInterface address="127.0.0.1"/></Interfaces>'
+        general = f"<General>{interface}<AllowMulticast>false</AllowMulticast></General>"
+        discovery = (
+            f"<ParticipantIndex>auto</ParticipantIndex><MaxAutoParticipantIndex>{MAX_PARTICIPANTS}"
+            "</MaxAutoParticipantIndex>"
+        )
+    if peers:
+        discovery += "<Peers>" + "".join(f"<Peer Address={quoteattr(p)}/>" for p in peers) + "</Peers>"
+    if discovery:
+        discovery = f"<Discovery>{discovery}</Discovery>"
+    return f'<CycloneDDS><Domain Id="any">{general}{discovery}</Domain></CycloneDDS>'
+
+
+def _modules() -> tuple[Any, Any]:
+    try:
+        import cyclonedds.domain  # noqa: F401 - the submodules below
+        import cyclonedds.sub  # noqa: F401
+
+        from khepera_rhc.ros2 import idl
+    except ImportError:
+        raise UsageError(f"--ros2 dds needs the ros2 extra: {INSTALL_HINT}") from None
+    import cyclonedds
+
+    return cyclonedds, idl
+
+
+def _qos(cyclonedds: Any, latched: bool) -> Any:
+    from cyclonedds.core import Policy, Qos
+    from cyclonedds.util import duration
+
+    return Qos(
+        Policy.Reliability.Reliable(duration(milliseconds=100)),
+        Policy.Durability.TransientLocal if latched else Policy.Durability.Volatile,
+        Policy.History.KeepLast(1 if latched else DEPTH),
+        Policy.DataRepresentation(use_cdrv0_representation=True),  # XCDR1, as ROS 2 on Cyclone DDS
+    )
+
+
+class DdsParticipant:
+    """The process's DDS participant on the run's domain, with /tf shared by its robots."""
+
+    def __init__(self, settings: Ros2Settings):
+        cyclonedds, self.idl = _modules()
+        from cyclonedds.core import DDSException
+        from cyclonedds.domain import Domain, DomainParticipant
+        from cyclonedds.pub import DataWriter
+
+        self.settings = settings
+        self._topics: dict[str, Any] = {}
+        try:
+            config = cyclonedds_config(settings.reach, settings.static_peers)
+            self._domain: Any = Domain(settings.domain_id, config) if config is not None else None
+            self.participant: Any = DomainParticipant(settings.domain_id)
+        except DDSException as exc:
+            raise UsageError(f"cannot start a DDS participant on domain {settings.domain_id}: {exc}") from None
+        self.volatile = _qos(cyclonedds, latched=False)
+        self.latched = _qos(cyclonedds, latched=True)
+        self.tf: Any = DataWriter(self.participant, self.topic("/tf", self.idl.TFMessage), qos=self.volatile)
+        self.nodes: list[DdsNode] = []
+
+    def topic(self, name: str, kind: Any) -> Any:
+        """One Topic per name and participant: `rt/` + the ROS name, as rmw_cyclonedds_cpp."""
+        from cyclonedds.topic import Topic
+
+        if name not in self._topics:
+            self._topics[name] = Topic(self.participant, "rt" + name, kind)
+        return self._topics[name]
+
+    def node(self, name: str, inbox: RobotInbox) -> DdsNode:
+        node = DdsNode(self, name, inbox)
+        self.nodes.append(node)
+        return node
+
+    def describe(self) -> str:
+        return f"DDS domain {self.settings.domain_id}, ROS_AUTOMATIC_DISCOVERY_RANGE={self.settings.reach}"
+
+    def close(self) -> None:
+        # Cyclone DDS deletes the entities with the participant; dropping the references is enough.
+        self.nodes.clear()
+        self._topics.clear()
+        self.tf = None
+        self.participant = None
+        self._domain = None
+
+
+class DdsNode:
+    """One robot's writers and readers: an Outlet for its Ros2Observer, and its inbox fed from DDS."""
+
+    transport = "dds"
+
+    def __init__(self, dds: DdsParticipant, name: str, inbox: RobotInbox):
+        from cyclonedds.core import Listener
+        from cyclonedds.pub import DataWriter
+        from cyclonedds.sub import DataReader
+
+        idl = dds.idl
+        self.dds = dds
+        self.name = name
+        self.inbox = inbox
+        self.types = SimpleNamespace(**{k: getattr(idl, k) for k in dir(idl) if not k.startswith("_")})
+        kinds = {"odom": idl.Odometry, "reference": idl.PoseStamped, "planned_path": idl.Path, "summary": idl.String}
+        self.writers: dict[str, Any] = {"tf": dds.tf}
+        for leaf in OUT_TOPICS:
+            qos = dds.latched if leaf in LATCHED else dds.volatile
+            self.writers[leaf] = DataWriter(dds.participant, dds.topic(topic(name, leaf), kinds[leaf]), qos=qos)
+        self.readers = [
+            DataReader(
+                dds.participant,
+                dds.topic(topic(name, leaf), kind),
+                qos=dds.volatile,
+                listener=Listener(on_data_available=handler),
+            )
+            for leaf, kind, handler in (
+                ("reference_pose", idl.PoseStamped, self._on_pose),
+                ("reference_end", idl.Empty, self._on_end),
+                ("stop", idl.Empty, self._on_stop),
+            )
+        ]
+
+    def publish(self, leaf: str, message: Any, stamp_ns: int) -> None:
+        self.writers[leaf].write(message)
+
+    def unmatched(self) -> str | None:
+        if self.writers["odom"].get_matched_subscriptions():
+            return None
+        return (
+            f"ROS 2: no subscriber has matched {topic(self.name, 'odom')} ({self.dds.describe()}); "
+            "a subscriber on another domain, another discovery range or with another QoS sees nothing"
+        )
+
+    def _on_pose(self, reader: Any) -> None:
+        for sample in reader.take(N=64):
+            if not isinstance(sample, self.dds.idl.PoseStamped):  # a disposal, not data
+                continue
+            stamp, position = sample.header.stamp, sample.pose.position
+            self.inbox.pose(stamp.sec, stamp.nanosec, position.x, position.y)
+
+    def _on_end(self, reader: Any) -> None:
+        if any(isinstance(s, self.dds.idl.Empty) for s in reader.take(N=64)):
+            self.inbox.end()
+
+    def _on_stop(self, reader: Any) -> None:
+        if any(isinstance(s, self.dds.idl.Empty) for s in reader.take(N=64)):
+            self.inbox.stop()
