@@ -518,6 +518,10 @@ def fleet(
     mcap: McapOpt = None,
     foxglove: FoxgloveOpt = None,
     overwrite: McapOverwriteOpt = False,
+    ros2: Ros2Opt = None,
+    ros_domain_id: RosDomainOpt = None,
+    ros2_router: Ros2RouterOpt = "tcp/127.0.0.1:7447",
+    rosbag: RosbagOpt = None,
 ) -> None:
     """Drive several robots from one process on one clock (every robot's step k at the same deadline).
     A robot whose link fails is stopped and dropped while the others go on. Exit code: the worst of the
@@ -541,6 +545,8 @@ def fleet(
             zenoh_listen=tuple(zenoh_listen or ()),
             reference_timeout=reference_timeout,
             dead_time=dead_time,
+            **_ros2_options(ros2, ros_domain_id, ros2_router, rosbag),
+            overwrite=overwrite,
         )
         shown = sys.stdout.isatty() if live is None else live
         recording = RecordingOptions(mcap, foxglove, overwrite)

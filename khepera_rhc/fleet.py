@@ -39,11 +39,15 @@ from khepera_rhc.interrupts import interrupts
 from khepera_rhc.observers import Observers, RunObserver
 from khepera_rhc.results import RunExit, RunMode, RunSummary
 from khepera_rhc.run import (
+    ROS2_STREAMED,
+    STREAMED,
+    STREAMED_KINDS,
     Prepared,
     RunOptions,
     default_device,
     make_source,
     prepare,
+    remote_stops,
     run_context,
     run_info,
     start_source,
@@ -66,6 +70,11 @@ class FleetOptions:
     zenoh_listen: tuple[str, ...] = ()
     reference_timeout: float = 0.5
     dead_time: float = 1.0
+    ros2: str | None = None  # "dds" or "zenoh": every robot a ROS 2 node /NAME/khepera_rhc
+    ros_domain_id: int | None = None
+    ros2_router: str = "tcp/127.0.0.1:7447"
+    rosbag: Path | None = None  # one ROS 2 bag for the fleet
+    overwrite: bool = False  # replace an existing rosbag DIR
 
 
 def _start_text(value: Any, where: str) -> str:
@@ -125,7 +134,7 @@ def robot_options(fleet: FleetOptions, log_dir: Path) -> list[RunOptions]:
         trajectory = table.get("trajectory")
         if not isinstance(trajectory, str):
             raise UsageError(f'{where}: needs trajectory = "eight", "circle", a CSV file or "zenoh"')
-        if trajectory not in BUILTIN and trajectory != "zenoh":
+        if trajectory not in BUILTIN and trajectory not in STREAMED_KINDS:
             trajectory = _relative(base, trajectory)
         controller = table.get("controller", "rhc")
         config = table.get("config")
@@ -149,6 +158,9 @@ def robot_options(fleet: FleetOptions, log_dir: Path) -> list[RunOptions]:
                 zenoh_connect=fleet.zenoh_connect,
                 zenoh_listen=fleet.zenoh_listen,
                 reference_timeout=fleet.reference_timeout,
+                ros2=fleet.ros2,
+                ros_domain_id=fleet.ros_domain_id,
+                ros2_router=fleet.ros2_router,
             )
         )
     return options
@@ -181,6 +193,7 @@ class FleetRobot:
     observers: list[RunObserver]
     last: LastRow = field(default_factory=LastRow)
     endpoints: Any = None  # zenoh_io.RobotEndpoints with a session
+    ros2: Any = None  # ros2.session.Ros2Robot with --ros2 or --rosbag
     loop: Any = None  # loop.ControlLoop, its device set once connected
     watchers: Observers | None = None
     context: dict[str, Any] = field(default_factory=dict)
@@ -257,6 +270,10 @@ def run_fleet(
         raise UsageError(f"--duration must be a positive number of seconds, got {fleet.duration}")
     log_dir = fleet.log_dir or default_log_dir()
     prepared = [prepare(options) for options in robot_options(fleet, log_dir)]
+    if fleet.rosbag is not None:
+        from khepera_rhc.ros2.bag import check_bag_target
+
+        check_bag_target(fleet.rosbag, fleet.overwrite)
     sample_times = {p.config.robot.sample_time for p in prepared}
     if len(sample_times) != 1:
         raise UsageError(f"the robots of a fleet share one clock: one sample time for all, got {sorted(sample_times)}")
@@ -274,11 +291,18 @@ def run_fleet(
     robots: list[FleetRobot] = []
     with contextlib.ExitStack() as stack:
         session = None
-        if fleet.zenoh or any(p.streamed for p in prepared):
+        if fleet.zenoh or any(p.uses_zenoh for p in prepared):
             from khepera_rhc import zenoh_io
 
             session = zenoh_io.open_session(zenoh_io.ZenohSettings(fleet.zenoh_connect, fleet.zenoh_listen))
             stack.callback(session.close)
+        ros2_run = None
+        if fleet.ros2 is not None or fleet.rosbag is not None:  # one participant and one bag for the fleet
+            from khepera_rhc import ros2
+            from khepera_rhc.ros2.session import Ros2Run
+
+            chosen = None if fleet.ros2 is None else ros2.settings(fleet.ros2, fleet.ros_domain_id, fleet.ros2_router)
+            ros2_run = stack.enter_context(Ros2Run(chosen, fleet.rosbag, fleet.overwrite))
         for p, controller in zip(prepared, controllers):
             source = make_source(p)
             robot = FleetRobot(p, controller, source, RunLog(p.log_path), [*extra_observers(p)])
@@ -286,8 +310,13 @@ def run_fleet(
             if session is not None:
                 from khepera_rhc import zenoh_io
 
-                robot.endpoints = zenoh_io.RobotEndpoints(session, robot.name, source if p.streamed else None)
+                streamed = p.options.trajectory == STREAMED
+                robot.endpoints = zenoh_io.RobotEndpoints(session, robot.name, source if streamed else None)
                 robot.observers.append(robot.endpoints.publisher)
+            if ros2_run is not None:
+                streamed = p.options.trajectory == ROS2_STREAMED
+                robot.ros2 = ros2_run.robot(robot.name, p.config.robot, source if streamed else None)
+                robot.observers.extend(robot.ros2.observers)
             robots.append(robot)
         abort = threading.Event()  # the fleet itself failed: every robot ends at its next step
         switch_interval = sys.getswitchinterval()
@@ -326,7 +355,7 @@ def _drive(
             start_pose=p.start_pose,
             dead_time=p.options.dead_time,
             stop_requested=lambda: interrupts.stop_requested() or abort.is_set(),
-            remote_stop=robot.endpoints.commands.stop_requested if robot.endpoints else (lambda: False),
+            remote_stop=remote_stops(robot.endpoints.commands if robot.endpoints else None, robot.ros2),
             after_sense=functools.partial(gate.sensed, robot.name),
         )
         robot.gate = gate
@@ -397,6 +426,8 @@ def _close(robot: FleetRobot) -> None:
         summary.observer_errors = list(robot.watchers.errors) or None
     if robot.endpoints is not None:
         summary.zenoh = robot.endpoints.summary_fields()
+    if robot.ros2 is not None:
+        summary.ros2 = robot.ros2.summary_fields()
     robot.log.write_summary(summary)
     if robot.watchers is not None:
         robot.watchers.on_end(summary)

@@ -360,7 +360,7 @@ def execute(
         dead_time=options.dead_time,
         compensate=options.compensate,
         stop_requested=interrupts.stop_requested,
-        remote_stop=_remote_stops(endpoints.commands if endpoints else None, ros2),
+        remote_stop=remote_stops(endpoints.commands if endpoints else None, ros2),
     )
     context = run_context(prepared, controller, log)
     watchers = Observers([*observers, *([_CallbackObserver(on_step)] if on_step else [])])
@@ -415,7 +415,7 @@ def execute(
     return summary
 
 
-def _remote_stops(*sources: Any) -> Callable[[], bool]:
+def remote_stops(*sources: Any) -> Callable[[], bool]:
     """One remote-stop flag from the Zenoh and ROS 2 ones (whichever the run has)."""
     flags = [s.stop_requested for s in sources if s is not None]
     return lambda: any(flag() for flag in flags)
