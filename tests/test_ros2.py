@@ -112,7 +112,8 @@ def eight(t: float) -> tuple[float, float]:  # as tests/zenoh_planner.py
 
 @in_netns
 def test_dds_out_odom_at_one_per_step_equal_to_the_csv_with_tf_frames_and_a_late_joiner(tmp_path):
-    from tests.ros2_peer import Odometry, Path as PathMsg, Peer, PoseStamped, String, TFMessage
+    from tests.ros2_peer import Odometry, Peer, PoseStamped, String, TFMessage
+    from tests.ros2_peer import Path as PathMsg
 
     peer = Peer()
     peer.subscribe("/khepera/odom", Odometry)
@@ -298,8 +299,8 @@ def test_a_bag_holds_every_step_report_prints_the_csv_indices_and_nothing_matche
     rows = rows_of(run.log)
     store = get_typestore(Stores.ROS2_JAZZY)
     counts: dict[str, int] = {}
+    assert "storage_identifier: mcap" in (bag / "metadata.yaml").read_text()
     with Reader(bag) as reader:
-        assert reader.metadata["storage_identifier"] == "mcap"
         for connection, _, data in reader.messages():
             message = store.deserialize_cdr(data, connection.msgtype)  # every message decodes
             counts[connection.topic] = counts.get(connection.topic, 0) + 1
