@@ -393,3 +393,126 @@ def test_the_dds_types_serialize_to_rosbags_cdr_bytes():
         ours = bytes(build(idl).serialize())
         assert ours[:4] == b"\x00\x01\x00\x00"  # CDR little-endian (XCDR1), no options
         assert ours == bytes(store.serialize_cdr(build(theirs), kind)), kind
+
+
+# --- rmw_zenoh ------------------------------------------------------------------------------------
+
+
+def zenoh_router(endpoint: str):
+    import zenoh
+
+    config = zenoh.Config()
+    config.insert_json5("mode", '"router"')
+    config.insert_json5("listen/endpoints", json.dumps([endpoint]))
+    config.insert_json5("scouting/multicast/enabled", "false")
+    return zenoh.open(config)
+
+
+def zenoh_client(endpoint: str):
+    import zenoh
+
+    config = zenoh.Config()
+    config.insert_json5("mode", '"client"')
+    config.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    config.insert_json5("scouting/multicast/enabled", "false")
+    return zenoh.open(config)
+
+
+@in_netns
+def test_rmw_zenoh_keys_hashes_attachments_and_liveliness_through_a_router(tmp_path):
+    """A router the test starts, a plain subscriber on <domain>/** and @ros2_lv/**: the odometry's key is
+    <domain>/khepera/odom/<DDS type>/<rosbags' RIHS01 hash>, its CDR decodes with rosbags to the CSV's
+    rows, the attachments' sequence numbers count 1, 2, 3, ... and the node's and topics' tokens exist.
+    Then a stop published on /khepera/stop the same way ends a second run as remote-stop."""
+    import threading
+
+    from rosbags.typesys import Stores, get_typestore
+
+    from tests.test_zenoh import free_port
+
+    store = get_typestore(Stores.ROS2_JAZZY)
+    odom_hash = store.hash_rihs01("nav_msgs/msg/Odometry")
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    domain = 7
+    samples, tokens, lock = [], [], threading.Lock()
+    with zenoh_router(endpoint), zenoh_client(endpoint) as client:
+
+        def keep(sample):
+            with lock:
+                samples.append((str(sample.key_expr), bytes(sample.payload.to_bytes()), sample.attachment))
+
+        def keep_token(sample):
+            with lock:
+                tokens.append(str(sample.key_expr))
+
+        client.declare_subscriber(f"{domain}/**", keep)
+        client.liveliness().declare_subscriber("@ros2_lv/**", keep_token, history=True)
+        args = ("--ros2", "zenoh", "--ros2-router", endpoint, "--ros-domain-id", str(domain), "--duration", "4")
+        run = finish(*khepera(tmp_path, "z", "track", "circle", "--mock", *args))
+        assert run.returncode == 0, run.describe()
+        assert "no rmw_zenoh router" not in run.stderr
+        odom_key = f"{domain}/khepera/odom/nav_msgs::msg::dds_::Odometry_/{odom_hash}"
+        with lock:
+            odom = [(payload, attachment) for key, payload, attachment in samples if key == odom_key]
+            keys = {key for key, _, _ in samples}
+            live = list(tokens)
+        rows = rows_of(run.log)
+        assert len(odom) == len(rows) > 20, sorted(keys)
+        for row, (payload, _) in zip(rows, odom):
+            message = store.deserialize_cdr(payload, "nav_msgs/msg/Odometry")
+            assert message.header.frame_id == "khepera/odom"
+            assert message.pose.pose.position.x == pytest.approx(float(row["x"]), abs=2e-9)
+        attached = [bytes(a.to_bytes()) for _, a in odom]
+        assert {len(a) for a in attached} == {33} and {a[16] for a in attached} == {16}
+        assert [int.from_bytes(a[:8], "little", signed=True) for a in attached] == list(range(1, len(odom) + 1))
+        assert len({a[17:] for a in attached}) == 1  # one GID: one publisher
+        for leaf, kind in (("tf", "tf2_msgs/msg/TFMessage"), ("khepera/summary", "std_msgs/msg/String")):
+            assert f"{domain}/{leaf}/{kind.replace('/msg/', '::msg::dds_::')}_/{store.hash_rihs01(kind)}" in keys
+        node = [t for t in live if "/NN/" in t]
+        assert node and node[0].startswith(f"@ros2_lv/{domain}/") and node[0].endswith("/NN/%/%khepera/khepera_rhc")
+        published = {t.split("/")[9] for t in live if "/MP/" in t}
+        subscribed = {t.split("/")[9] for t in live if "/MS/" in t}
+        assert {"%khepera%odom", "%tf", "%khepera%reference", "%khepera%planned_path"} <= published
+        assert {"%khepera%reference_pose", "%khepera%reference_end", "%khepera%stop"} <= subscribed
+        odom_token = next(t for t in live if "/MP/" in t and "%khepera%odom" in t)
+        assert odom_token.split("/")[10:12] == ["nav_msgs::msg::dds_::Odometry_", odom_hash]
+
+        # In: an Empty on /khepera/stop, as an rmw_zenoh publisher sends it, ends a run as remote-stop.
+        empty = "std_msgs/msg/Empty"
+        stop_key = f"{domain}/khepera/stop/std_msgs::msg::dds_::Empty_/{store.hash_rihs01(empty)}"
+        robot, log = khepera(tmp_path, "zstop", "track", "circle", "--mock", *args[:-1], "60")
+        started = time.monotonic()
+        while len(rows_of(log) if log.exists() else []) < 10:
+            assert time.monotonic() - started < 40 and robot.poll() is None, "the run never got going"
+            time.sleep(0.05)
+        cdr = store.serialize_cdr(store.types[empty](), empty)
+        client.put(stop_key, bytes(cdr), attachment=bytes(33))
+        stopped = finish(robot, log, timeout=60)
+    assert stopped.returncode == 0, stopped.describe()
+    assert stopped.summary["exit"] == "remote-stop"
+    assert speeds(wheel_commands(stopped.mock_entries)[-1]) == (0, 0)
+
+
+@in_netns
+def test_rmw_zenoh_without_a_router_says_so_once(tmp_path):
+    from tests.test_zenoh import free_port
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"  # nothing listens there
+    run = finish(
+        *khepera(
+            tmp_path,
+            "alone",
+            "track",
+            "circle",
+            "--mock",
+            "--ros2",
+            "zenoh",
+            "--ros2-router",
+            endpoint,
+            "--duration",
+            "4",
+        )
+    )
+    assert run.returncode == 0, run.describe()
+    warnings = [line for line in run.stderr.splitlines() if "router" in line]
+    assert len(warnings) == 1 and endpoint in warnings[0], run.stderr

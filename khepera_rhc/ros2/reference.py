@@ -9,10 +9,13 @@ is ignored, as a Zenoh point has none. The transports call these from their own 
 
 from __future__ import annotations
 
+import logging
 import threading
 from typing import Any
 
 from khepera_rhc.ros2 import stamp_seconds
+
+log = logging.getLogger("khepera_rhc.ros2")
 
 
 class RobotInbox:
@@ -24,6 +27,7 @@ class RobotInbox:
         self._stop = False
         self._first_stamp: float | None = None
         self.ignored = 0  # points that came while the run takes no streamed reference
+        self.undecodable = 0  # payloads that were not the topic's type
 
     def pose(self, sec: int, nanosec: int, x: float, y: float) -> str | None:
         """One PoseStamped; returns why it was rejected, or None."""
@@ -39,6 +43,14 @@ class RobotInbox:
                     self._first_stamp = stamp
                 t = stamp - self._first_stamp
         return self.reference.offer_point(float(x), float(y), t)
+
+    def malformed(self, where: str, why: str) -> None:
+        """A payload that does not decode as its topic's type: counted; the first one is logged."""
+        with self._lock:
+            self.undecodable += 1
+            first = self.undecodable == 1
+        if first:
+            log.warning("%s: ignored a message that does not decode (%s); further ones are only counted", where, why)
 
     def end(self) -> None:
         if self.reference is not None:
@@ -62,4 +74,6 @@ class RobotInbox:
             )
         elif self.ignored:
             fields["ignored_points"] = self.ignored
+        if self.undecodable:
+            fields["undecodable"] = self.undecodable
         return fields
