@@ -214,3 +214,41 @@ def pose_stamped(seconds: float, x: float, y: float, frame: str = "khepera/odom"
         header=Header(stamp=stamp(seconds), frame_id=frame),
         pose=Pose(position=Point(x=x, y=y, z=0.0), orientation=Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)),
     )
+
+
+# rmw_dds_common/msg (Jazzy): Gid (uint8[16] data), NodeEntitiesInfo, ParticipantEntitiesInfo, on the
+# topic ros_discovery_info (no rt/ prefix): how `ros2 node list` learns a participant's nodes.
+@dataclass
+class Gid(IdlStruct, typename="rmw_dds_common::msg::dds_::Gid_"):
+    data: array[uint8, 16]
+
+
+@dataclass
+class NodeEntitiesInfo(IdlStruct, typename="rmw_dds_common::msg::dds_::NodeEntitiesInfo_"):
+    node_namespace: str
+    node_name: str
+    reader_gid_seq: sequence[Gid]
+    writer_gid_seq: sequence[Gid]
+
+
+@dataclass
+class ParticipantEntitiesInfo(IdlStruct, typename="rmw_dds_common::msg::dds_::ParticipantEntitiesInfo_"):
+    gid: Gid
+    node_entities_info_seq: sequence[NodeEntitiesInfo]
+
+
+def subscribe_graph(peer: Peer) -> None:
+    """ros_discovery_info, kept in peer.received["ros_discovery_info"]."""
+    name = "ros_discovery_info"
+    peer.received.setdefault(name, [])
+    topic = Topic(peer.participant, name, ParticipantEntitiesInfo)
+
+    def on_data(reader):
+        for sample in reader.take(N=100):
+            if isinstance(sample, ParticipantEntitiesInfo):
+                with peer.lock:
+                    peer.received[name].append((time.monotonic(), sample))
+
+    peer.readers[name] = DataReader(
+        peer.participant, topic, qos=ros_qos(latched=True), listener=Listener(on_data_available=on_data)
+    )

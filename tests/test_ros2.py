@@ -173,7 +173,7 @@ def test_dds_out_odom_at_one_per_step_equal_to_the_csv_with_tf_frames_and_a_late
 
 @in_netns
 def test_a_fleet_of_two_mock_robots_is_seen_in_both_namespaces(tmp_path):
-    from tests.ros2_peer import Odometry, Peer
+    from tests.ros2_peer import Odometry, Peer, subscribe_graph
 
     fleet_file = tmp_path / "fleet.toml"
     fleet_file.write_text(
@@ -183,6 +183,7 @@ def test_a_fleet_of_two_mock_robots_is_seen_in_both_namespaces(tmp_path):
     peer = Peer()
     for name in ("k1", "k2"):
         peer.subscribe(f"/{name}/odom", Odometry)
+    subscribe_graph(peer)
     process = subprocess.Popen(
         [*KHEPERA, "fleet", str(fleet_file), "--duration", "3", "--log-dir", str(tmp_path / "logs"), "--no-live"]
         + ["--ros2", "dds"],
@@ -198,6 +199,14 @@ def test_a_fleet_of_two_mock_robots_is_seen_in_both_namespaces(tmp_path):
         assert len(messages) == len(rows) > 10
         assert {m.header.frame_id for m in messages} == {f"{name}/odom"}
         assert messages[-1].pose.pose.position.x == pytest.approx(float(rows[-1]["x"]), abs=2e-9)
+    # The ROS 2 graph (what `ros2 node list` reads): one participant with both nodes, whose writers
+    # include the one that sent each robot's odometry.
+    graph = peer.messages("ros_discovery_info")[-1]
+    nodes = {(n.node_namespace, n.node_name): n for n in graph.node_entities_info_seq}
+    assert set(nodes) == {("/k1", "khepera_rhc"), ("/k2", "khepera_rhc")}
+    for name in ("k1", "k2"):
+        writers = {bytes(g.data) for g in nodes[(f"/{name}", "khepera_rhc")].writer_gid_seq}
+        assert len(writers) == 5 and len(nodes[(f"/{name}", "khepera_rhc")].reader_gid_seq) == 3
 
 
 # --- DDS in ---------------------------------------------------------------------------------------
@@ -516,3 +525,55 @@ def test_rmw_zenoh_without_a_router_says_so_once(tmp_path):
     assert run.returncode == 0, run.describe()
     warnings = [line for line in run.stderr.splitlines() if "router" in line]
     assert len(warnings) == 1 and endpoint in warnings[0], run.stderr
+
+
+# --- discovery, as ROS 2 reads its variables ------------------------------------------------------------
+
+
+def test_discovery_follows_ros_automatic_discovery_range_and_static_peers():
+    import xml.etree.ElementTree as ET
+
+    from khepera_rhc.ros2 import DiscoveryRange, discovery
+    from khepera_rhc.ros2.dds import cyclonedds_config
+
+    assert discovery({}) == (DiscoveryRange.localhost, ())  # unset: closed by default
+    assert discovery({"ROS_AUTOMATIC_DISCOVERY_RANGE": "subnet", "ROS_STATIC_PEERS": "10.0.0.2; lab-pc"}) == (
+        DiscoveryRange.subnet,
+        ("10.0.0.2", "lab-pc"),
+    )
+
+    def parsed(reach, peers=()):
+        domain = ET.fromstring(cyclonedds_config(reach, peers)).find("Domain")
+        return (
+            domain.findtext("General/AllowMulticast"),
+            [i.get("address") for i in domain.findall("General/Interfaces/NetworkInterface")],
+            [p.get("Address") for p in domain.findall("Discovery/Peers/Peer")],
+        )
+
+    assert parsed(DiscoveryRange.localhost) == ("false", ["127.0.0.1"], ["127.0.0.1"])
+    assert parsed(DiscoveryRange.localhost, ("10.0.0.2",)) == ("false", [], ["127.0.0.1", "10.0.0.2"])
+    assert parsed(DiscoveryRange.off) == ("false", ["127.0.0.1"], [])
+    assert parsed(DiscoveryRange.subnet) == (None, [], [])  # Cyclone DDS's own default: multicast
+    assert parsed(DiscoveryRange.subnet, ("10.0.0.2",)) == (None, [], ["10.0.0.2"])
+    assert cyclonedds_config(DiscoveryRange.system_default) is None  # CYCLONEDDS_URI alone
+
+
+@in_netns
+def test_ros_domain_id_puts_the_run_on_that_domain_only(tmp_path):
+    from tests.ros2_peer import Odometry, Peer
+
+    elsewhere, here = Peer(domain=3), Peer(domain=4)
+    elsewhere.subscribe("/khepera/odom", Odometry)
+    here.subscribe("/khepera/odom", Odometry)
+    env_args = ("track", "circle", "--mock", "--ros2", "dds", "--duration", "4")
+    process = subprocess.Popen(
+        [*KHEPERA, *env_args, "--no-live", "--log", str(tmp_path / "d.csv")],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "ROS_DOMAIN_ID": "4"},
+    )
+    run = finish(process, tmp_path / "d.csv")
+    assert run.returncode == 0, run.describe()
+    assert len(here.messages("/khepera/odom")) == len(rows_of(run.log)) and not elsewhere.messages("/khepera/odom")
+    assert "no subscriber" not in run.stderr

@@ -25,6 +25,7 @@ from khepera_rhc.ros2 import (
     DEPTH,
     INSTALL_HINT,
     LATCHED,
+    NODE_NAME,
     OUT_TOPICS,
     DiscoveryRange,
     Ros2Settings,
@@ -34,6 +35,8 @@ from khepera_rhc.ros2.reference import RobotInbox
 
 log = logging.getLogger(__name__)
 
+GRAPH_TOPIC = "ros_discovery_info"  # no rt/ prefix: ROS 2's own
+ENCLAVE = b"enclave=/;"
 MAX_PARTICIPANTS = 32  # unicast discovery on LOCALHOST/OFF probes this many participant ports per peer
 
 
@@ -91,22 +94,29 @@ class DdsParticipant:
 
     def __init__(self, settings: Ros2Settings):
         cyclonedds, self.idl = _modules()
-        from cyclonedds.core import DDSException
+        from cyclonedds.core import DDSException, Policy, Qos
         from cyclonedds.domain import Domain, DomainParticipant
         from cyclonedds.pub import DataWriter
+        from cyclonedds.topic import Topic
 
         self.settings = settings
         self._topics: dict[str, Any] = {}
         try:
             config = cyclonedds_config(settings.reach, settings.static_peers)
             self._domain: Any = Domain(settings.domain_id, config) if config is not None else None
-            self.participant: Any = DomainParticipant(settings.domain_id)
+            # rmw_cyclonedds_cpp's participant user data: the enclave
+            self.participant: Any = DomainParticipant(settings.domain_id, qos=Qos(Policy.Userdata(ENCLAVE)))
         except DDSException as exc:
             raise UsageError(f"cannot start a DDS participant on domain {settings.domain_id}: {exc}") from None
         self.volatile = _qos(cyclonedds, latched=False)
         self.latched = _qos(cyclonedds, latched=True)
         self.tf: Any = DataWriter(self.participant, self.topic("/tf", self.idl.TFMessage), qos=self.volatile)
         self.nodes: list[DdsNode] = []
+        self.graph: Any = DataWriter(
+            self.participant,
+            Topic(self.participant, GRAPH_TOPIC, self.idl.ParticipantEntitiesInfo),
+            qos=self.latched,
+        )
 
     def topic(self, name: str, kind: Any) -> Any:
         """One Topic per name and participant: `rt/` + the ROS name, as rmw_cyclonedds_cpp."""
@@ -119,7 +129,26 @@ class DdsParticipant:
     def node(self, name: str, inbox: RobotInbox) -> DdsNode:
         node = DdsNode(self, name, inbox)
         self.nodes.append(node)
+        self._announce()
         return node
+
+    def _announce(self) -> None:
+        """The participant's nodes on ros_discovery_info, as rmw_cyclonedds_cpp publishes them."""
+        idl = self.idl
+
+        def gid(entity: Any) -> Any:
+            return idl.Gid(data=list(entity.guid.bytes))
+
+        nodes = [
+            idl.NodeEntitiesInfo(
+                node_namespace=f"/{node.name}",
+                node_name=NODE_NAME,
+                reader_gid_seq=[gid(r) for r in node.readers],
+                writer_gid_seq=[gid(w) for w in node.writers.values()],
+            )
+            for node in self.nodes
+        ]
+        self.graph.write(idl.ParticipantEntitiesInfo(gid=gid(self.participant), node_entities_info_seq=nodes))
 
     def describe(self) -> str:
         return f"DDS domain {self.settings.domain_id}, ROS_AUTOMATIC_DISCOVERY_RANGE={self.settings.reach}"
@@ -129,6 +158,7 @@ class DdsParticipant:
         self.nodes.clear()
         self._topics.clear()
         self.tf = None
+        self.graph = None
         self.participant = None
         self._domain = None
 

@@ -1,0 +1,125 @@
+#!/usr/bin/env python3
+"""`--ros2 dds`'s cost to the loop, in one run: `khepera-rhc track circle --mock` without and with
+`--ros2 dds` (a subscriber of this process matched to /khepera/odom, /tf and /khepera/reference, so
+every message is really sent), interleaved, REPEATS times each; and `--help` stays light.
+
+- the loop's period p99 (the summary's period_ms.p99), median over the repeats, with against without;
+- the run's CPU (the summary's cpu_s, every thread of the process: Cyclone DDS's too) as a share of one
+  core over the run's length, with against without;
+- `khepera-rhc --help`: median wall time of 5 runs, and `python -X importtime -c "import khepera_rhc.cli"`
+  imports none of cyclonedds, rosbags, zenoh.
+
+Targets (issue 24): period p99 within 1 ms, CPU within 2 % of a core. Figures on a machine shared with
+other work carry its noise: run it on the lab PC.
+
+    python benchmarks/ros2.py [--duration 30] [--repeats 2] [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+KHEPERA = [str(Path(sys.executable).with_name("khepera-rhc"))]
+HEAVY = ("cyclonedds", "rosbags", "zenoh")
+
+
+def subscriber():
+    """A DDS reader per out topic of robot `khepera`, on the default LOCALHOST discovery."""
+    from cyclonedds.domain import Domain, DomainParticipant
+    from cyclonedds.sub import DataReader
+    from cyclonedds.topic import Topic
+
+    from khepera_rhc.ros2 import DiscoveryRange, idl
+    from khepera_rhc.ros2.dds import _qos, cyclonedds_config
+
+    domain = Domain(0, cyclonedds_config(DiscoveryRange.localhost))
+    participant = DomainParticipant(0)
+    readers = [
+        DataReader(participant, Topic(participant, "rt" + name, kind), qos=_qos(None, latched=False))
+        for name, kind in (
+            ("/khepera/odom", idl.Odometry),
+            ("/tf", idl.TFMessage),
+            ("/khepera/reference", idl.PoseStamped),
+        )
+    ]
+    return domain, participant, readers
+
+
+def one_run(tmp: Path, index: int, duration: float, ros2: bool, readers) -> dict:
+    log = tmp / f"run{index}.csv"
+    argv = [*KHEPERA, "track", "circle", "--mock", "--no-live", "--duration", str(duration), "--log", str(log)]
+    if ros2:
+        argv += ["--ros2", "dds"]
+    done = subprocess.run(argv, capture_output=True, text=True, timeout=duration * 3 + 60)
+    if done.returncode != 0:
+        raise SystemExit(f"run failed: {' '.join(argv)}\n{done.stderr}")
+    received = sum(len(r.take(N=100000)) for r in readers) if ros2 else 0
+    summary = json.loads(log.with_suffix(".json").read_text())
+    span = summary["steps"] * summary["robot"]["sample_time"]
+    return {"p99_ms": summary["period_ms"]["p99"], "cpu_share": summary["cpu_s"] / span, "received": received}
+
+
+def help_cost() -> dict:
+    times = []
+    for _ in range(5):
+        tick = time.perf_counter()
+        subprocess.run([*KHEPERA, "--help"], capture_output=True, check=True)
+        times.append(time.perf_counter() - tick)
+    imported = subprocess.run(
+        [sys.executable, "-X", "importtime", "-c", "import khepera_rhc.cli"], capture_output=True, text=True
+    ).stderr
+    heavy = sorted({m for m in HEAVY for line in imported.splitlines() if line.rstrip().endswith(f"| {m}")})
+    return {"help_median_s": statistics.median(times), "heavy_imports": heavy}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--duration", type=float, default=30.0)
+    parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args()
+    os.environ.pop("ROS_AUTOMATIC_DISCOVERY_RANGE", None)  # the default: LOCALHOST
+    _domain, _participant, readers = subscriber()
+    results: dict[str, list[dict]] = {"without": [], "with": []}
+    with tempfile.TemporaryDirectory() as tmp:
+        for i in range(args.repeats):
+            results["without"].append(one_run(Path(tmp), 2 * i, args.duration, False, readers))
+            results["with"].append(one_run(Path(tmp), 2 * i + 1, args.duration, True, readers))
+    med = {k: {m: statistics.median(r[m] for r in v) for m in ("p99_ms", "cpu_share")} for k, v in results.items()}
+    report = {
+        "duration_s": args.duration,
+        "repeats": args.repeats,
+        "period_p99_ms": {"without": med["without"]["p99_ms"], "with": med["with"]["p99_ms"]},
+        "period_p99_delta_ms": med["with"]["p99_ms"] - med["without"]["p99_ms"],
+        "cpu_share": {"without": med["without"]["cpu_share"], "with": med["with"]["cpu_share"]},
+        "cpu_delta_share_of_a_core": med["with"]["cpu_share"] - med["without"]["cpu_share"],
+        "messages_received": [r["received"] for r in results["with"]],
+        **help_cost(),
+        "load_average": os.getloadavg()[0],
+    }
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return
+    print(
+        f"period p99: {report['period_p99_ms']['without']:.2f} ms without, {report['period_p99_ms']['with']:.2f} ms with --ros2 dds (delta {report['period_p99_delta_ms']:+.2f} ms; target within 1 ms)"
+    )
+    print(
+        f"CPU: {100 * report['cpu_share']['without']:.1f} % of a core without, {100 * report['cpu_share']['with']:.1f} % with (delta {100 * report['cpu_delta_share_of_a_core']:+.2f} points; target within 2)"
+    )
+    print(f"messages received by the subscriber per run: {report['messages_received']}")
+    print(
+        f"--help: median {report['help_median_s'] * 1000:.0f} ms; heavy imports at `import khepera_rhc.cli`: {report['heavy_imports'] or 'none'}"
+    )
+    print(f"load average {report['load_average']:.1f}")
+
+
+if __name__ == "__main__":
+    main()
