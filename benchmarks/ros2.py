@@ -33,6 +33,7 @@ HEAVY = ("cyclonedds", "rosbags", "zenoh")
 
 def subscriber():
     """A DDS reader per out topic of robot `khepera`, on the default LOCALHOST discovery."""
+    from cyclonedds.core import Listener
     from cyclonedds.domain import Domain, DomainParticipant
     from cyclonedds.sub import DataReader
     from cyclonedds.topic import Topic
@@ -42,18 +43,29 @@ def subscriber():
 
     domain = Domain(0, cyclonedds_config(DiscoveryRange.localhost))
     participant = DomainParticipant(0)
+    counted = {"messages": 0}
+
+    def count(reader) -> None:
+        counted["messages"] += len(reader.take(N=1000))
+
     readers = [
-        DataReader(participant, Topic(participant, "rt" + name, kind), qos=_qos(None, latched=False))
+        DataReader(
+            participant,
+            Topic(participant, "rt" + name, kind),
+            qos=_qos(None, latched=False),
+            listener=Listener(on_data_available=count),
+        )
         for name, kind in (
             ("/khepera/odom", idl.Odometry),
             ("/tf", idl.TFMessage),
             ("/khepera/reference", idl.PoseStamped),
         )
     ]
-    return domain, participant, readers
+    return domain, participant, readers, counted
 
 
-def one_run(tmp: Path, index: int, duration: float, ros2: bool, readers) -> dict:
+def one_run(tmp: Path, index: int, duration: float, ros2: bool, counted: dict) -> dict:
+    before = counted["messages"]
     log = tmp / f"run{index}.csv"
     argv = [*KHEPERA, "track", "circle", "--mock", "--no-live", "--duration", str(duration), "--log", str(log)]
     if ros2:
@@ -61,7 +73,7 @@ def one_run(tmp: Path, index: int, duration: float, ros2: bool, readers) -> dict
     done = subprocess.run(argv, capture_output=True, text=True, timeout=duration * 3 + 60)
     if done.returncode != 0:
         raise SystemExit(f"run failed: {' '.join(argv)}\n{done.stderr}")
-    received = sum(len(r.take(N=100000)) for r in readers) if ros2 else 0
+    received = counted["messages"] - before
     summary = json.loads(log.with_suffix(".json").read_text())
     span = summary["steps"] * summary["robot"]["sample_time"]
     return {"p99_ms": summary["period_ms"]["p99"], "cpu_share": summary["cpu_s"] / span, "received": received}
@@ -87,12 +99,12 @@ def main() -> None:
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
     os.environ.pop("ROS_AUTOMATIC_DISCOVERY_RANGE", None)  # the default: LOCALHOST
-    _domain, _participant, readers = subscriber()
+    _domain, _participant, _readers, counted = subscriber()
     results: dict[str, list[dict]] = {"without": [], "with": []}
     with tempfile.TemporaryDirectory() as tmp:
         for i in range(args.repeats):
-            results["without"].append(one_run(Path(tmp), 2 * i, args.duration, False, readers))
-            results["with"].append(one_run(Path(tmp), 2 * i + 1, args.duration, True, readers))
+            results["without"].append(one_run(Path(tmp), 2 * i, args.duration, False, counted))
+            results["with"].append(one_run(Path(tmp), 2 * i + 1, args.duration, True, counted))
     med = {k: {m: statistics.median(r[m] for r in v) for m in ("p99_ms", "cpu_share")} for k, v in results.items()}
     report = {
         "duration_s": args.duration,
@@ -114,7 +126,7 @@ def main() -> None:
     print(
         f"CPU: {100 * report['cpu_share']['without']:.1f} % of a core without, {100 * report['cpu_share']['with']:.1f} % with (delta {100 * report['cpu_delta_share_of_a_core']:+.2f} points; target within 2)"
     )
-    print(f"messages received by the subscriber per run: {report['messages_received']}")
+    print(f"messages received by the subscriber per --ros2 run (3 per step): {report['messages_received']}")
     print(
         f"--help: median {report['help_median_s'] * 1000:.0f} ms; heavy imports at `import khepera_rhc.cli`: {report['heavy_imports'] or 'none'}"
     )

@@ -21,6 +21,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from tests.cli_runs import KHEPERA, TS, Run, speeds, wheel_commands
@@ -577,3 +578,32 @@ def test_ros_domain_id_puts_the_run_on_that_domain_only(tmp_path):
     assert run.returncode == 0, run.describe()
     assert len(here.messages("/khepera/odom")) == len(rows_of(run.log)) and not elsewhere.messages("/khepera/odom")
     assert "no subscriber" not in run.stderr
+
+
+def test_a_posestamped_stream_is_the_json_stream_first_stamp_t0_zero_stamp_no_t():
+    """The inbox feeds the same StreamedReference as Zenoh's JSON: the same points give the same windows,
+    and the same bad points the same refusals."""
+    from khepera_rhc.reference import StreamedReference
+    from khepera_rhc.ros2.reference import RobotInbox
+
+    now = [100.0]
+    by_json = StreamedReference((0.0, 0.0, 0.0), TS, clock=lambda: now[0], max_range=2.0)
+    by_ros = StreamedReference((0.0, 0.0, 0.0), TS, clock=lambda: now[0], max_range=2.0)
+    inbox = RobotInbox(by_ros)
+    for k in range(4):
+        x, y = eight(k * TS)
+        by_json.offer(json.dumps({"x": x, "y": y, "t": k * TS}))
+        sec, nanosec = divmod(round((50.0 + k * TS) * 1e9), 1_000_000_000)
+        assert inbox.pose(sec, nanosec, x, y) is None
+        ours, theirs = by_json.window(k, 3), by_ros.window(k, 3)
+        assert np.allclose(ours.position, theirs.position) and np.allclose(ours.velocity, theirs.velocity)
+        now[0] += TS
+    assert inbox.pose(60, 0, 5.0, 0.0) == by_json.offer(json.dumps({"x": 5.0, "y": 0.0, "t": 10.0}))
+    assert "over 2 m" in (inbox.pose(61, 0, 5.0, 0.0) or "")
+    assert "non-finite" in (inbox.pose(0, 0, float("nan"), 0.0) or "")  # zero stamp: no t, still checked
+    assert by_ros.rejected == 3 and by_ros.received == 4
+    assert inbox.pose(0, 0, 0.1, 0.1) is None  # zero stamp: the arrival time stands in for t
+    inbox.end()
+    assert by_ros.ended and not inbox.stop_requested()
+    inbox.stop()
+    assert inbox.stop_requested()
