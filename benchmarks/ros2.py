@@ -39,9 +39,9 @@ def subscriber():
     from cyclonedds.topic import Topic
 
     from khepera_rhc.ros2 import DiscoveryRange, idl
-    from khepera_rhc.ros2.dds import _qos, cyclonedds_config
+    from khepera_rhc.ros2.dds import _domain, _qos, cyclonedds_config
 
-    domain = Domain(0, cyclonedds_config(DiscoveryRange.localhost))
+    domain = _domain(Domain, 0, cyclonedds_config(DiscoveryRange.localhost))  # shared with the observer's
     participant = DomainParticipant(0)
     counted = {"messages": 0}
 
@@ -79,6 +79,37 @@ def one_run(tmp: Path, index: int, duration: float, ros2: bool, counted: dict) -
     return {"p99_ms": summary["period_ms"]["p99"], "cpu_share": summary["cpu_s"] / span, "received": received}
 
 
+def observer_cost(counted: dict, steps: int = 2000) -> dict:
+    """The DDS observer's on_step alone, in this process (a subscriber matched): wall and thread CPU per
+    step, free of the loop's scheduling noise."""
+    from types import SimpleNamespace
+
+    from khepera_rhc.params import DEFAULT_ROBOT
+    from khepera_rhc.ros2 import Ros2Settings, Transport
+    from khepera_rhc.ros2.dds import DdsParticipant
+    from khepera_rhc.ros2.observer import Ros2Observer
+    from khepera_rhc.ros2.reference import RobotInbox
+    from khepera_rhc.runlog import StepRow
+
+    dds = DdsParticipant(Ros2Settings(Transport.dds))
+    observer = Ros2Observer(dds.node("khepera", RobotInbox()), "khepera", DEFAULT_ROBOT)
+    time.sleep(1.0)  # discovery of this process's own subscriber
+    ts = DEFAULT_ROBOT.sample_time
+    wall, cpu = [], []
+    for k in range(steps):
+        row = StepRow(k, k * ts, 0.1 * k / steps, 0.2, 0.3, 0.1, 0.2, 0.01, 100, 120, 10 * k, 12 * k, 0.5, 150.0, "ok")
+        tick, tock = time.perf_counter(), time.thread_time()
+        observer.on_step(SimpleNamespace(row=row))
+        wall.append(time.perf_counter() - tick)
+        cpu.append(time.thread_time() - tock)
+    wall.sort()
+    dds.close()
+    return {
+        "on_step_wall_ms": {"p50": 1000 * wall[len(wall) // 2], "p99": 1000 * wall[int(0.99 * len(wall))]},
+        "on_step_cpu_ms_mean": 1000 * statistics.fmean(cpu),
+    }
+
+
 def help_cost() -> dict:
     times = []
     for _ in range(5):
@@ -114,6 +145,7 @@ def main() -> None:
         "cpu_share": {"without": med["without"]["cpu_share"], "with": med["with"]["cpu_share"]},
         "cpu_delta_share_of_a_core": med["with"]["cpu_share"] - med["without"]["cpu_share"],
         "messages_received": [r["received"] for r in results["with"]],
+        **observer_cost(counted),
         **help_cost(),
         "load_average": os.getloadavg()[0],
     }
@@ -129,6 +161,10 @@ def main() -> None:
     print(f"messages received by the subscriber per --ros2 run (3 per step): {report['messages_received']}")
     print(
         f"--help: median {report['help_median_s'] * 1000:.0f} ms; heavy imports at `import khepera_rhc.cli`: {report['heavy_imports'] or 'none'}"
+    )
+    o = report["on_step_wall_ms"]
+    print(
+        f"the DDS observer's on_step alone: p50 {o['p50']:.3f} ms, p99 {o['p99']:.3f} ms wall, {report['on_step_cpu_ms_mean']:.3f} ms CPU per step"
     )
     print(f"load average {report['load_average']:.1f}")
 

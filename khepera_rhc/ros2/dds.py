@@ -37,7 +37,8 @@ log = logging.getLogger(__name__)
 
 GRAPH_TOPIC = "ros_discovery_info"  # no rt/ prefix: ROS 2's own
 ENCLAVE = b"enclave=/;"
-MAX_PARTICIPANTS = 32  # unicast discovery on LOCALHOST/OFF probes this many participant ports per peer
+MAX_PARTICIPANTS = 32
+MAX_BLOCKING_MS = 5  # unicast discovery on LOCALHOST/OFF probes this many participant ports per peer
 
 
 def cyclonedds_config(reach: DiscoveryRange, static_peers: tuple[str, ...] = ()) -> str | None:
@@ -81,12 +82,34 @@ def _qos(cyclonedds: Any, latched: bool) -> Any:
     from cyclonedds.core import Policy, Qos
     from cyclonedds.util import duration
 
+    # A writer blocks at most this long for a slow reader (matching ignores it; ROS 2 says 100 ms): the
+    # loop's step comes first.
     return Qos(
-        Policy.Reliability.Reliable(duration(milliseconds=100)),
+        Policy.Reliability.Reliable(duration(milliseconds=MAX_BLOCKING_MS)),
         Policy.Durability.TransientLocal if latched else Policy.Durability.Volatile,
         Policy.History.KeepLast(1 if latched else DEPTH),
         Policy.DataRepresentation(use_cdrv0_representation=True),  # XCDR1, as ROS 2 on Cyclone DDS
     )
+
+
+_DOMAINS: dict[int, tuple[str, Any]] = {}  # Cyclone DDS takes one configuration per domain and process
+
+
+def _domain(domain_class: Any, domain_id: int, config: str | None) -> Any:
+    """The domain with this configuration, created once per process (a second run in one Python
+    process, a test, a benchmark reuses it); another configuration for it is refused."""
+    if config is None:
+        return None
+    if domain_id in _DOMAINS:
+        known, domain = _DOMAINS[domain_id]
+        if known != config:
+            raise UsageError(
+                f"DDS domain {domain_id} already runs in this process with another discovery configuration"
+            )
+        return domain
+    domain = domain_class(domain_id, config)
+    _DOMAINS[domain_id] = (config, domain)
+    return domain
 
 
 class DdsParticipant:
@@ -103,7 +126,7 @@ class DdsParticipant:
         self._topics: dict[str, Any] = {}
         try:
             config = cyclonedds_config(settings.reach, settings.static_peers)
-            self._domain: Any = Domain(settings.domain_id, config) if config is not None else None
+            self._domain: Any = _domain(Domain, settings.domain_id, config)
             # rmw_cyclonedds_cpp's participant user data: the enclave
             self.participant: Any = DomainParticipant(settings.domain_id, qos=Qos(Policy.Userdata(ENCLAVE)))
         except DDSException as exc:
