@@ -10,7 +10,7 @@ FLEET.toml holds one `[[robot]]` table per robot:
     [[robot]]
     name = "k1"                 # its log DIR/k1.csv, its Zenoh keys khepera/k1/...
     mock = true                 # or: port = "/dev/rfcomm0"
-    trajectory = "eight"        # a built-in, a CSV file (relative to FLEET.toml) or "zenoh"
+    trajectory = "eight"        # a built-in, a CSV file (relative to FLEET.toml), "zenoh" or "ros2"
     start = "0.6,0,3.1416"      # optional (x, y, theta); needed for "zenoh" and CSVs without one
     controller = "rhc"          # optional
     config = "k1.toml"          # optional, relative to FLEET.toml
@@ -133,7 +133,7 @@ def robot_options(fleet: FleetOptions, log_dir: Path) -> list[RunOptions]:
             raise UsageError(f'{where}: give either port = "..." or mock = true')
         trajectory = table.get("trajectory")
         if not isinstance(trajectory, str):
-            raise UsageError(f'{where}: needs trajectory = "eight", "circle", a CSV file or "zenoh"')
+            raise UsageError(f'{where}: needs trajectory = "eight", "circle", a CSV file, "zenoh" or "ros2"')
         if trajectory not in BUILTIN and trajectory not in STREAMED_KINDS:
             trajectory = _relative(base, trajectory)
         controller = table.get("controller", "rhc")

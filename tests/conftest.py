@@ -57,6 +57,9 @@ def stop_signals_given_back() -> Iterator[None]:
 # in collection order, so the modules that take longest (`pytest -n 0 --durations=0`: 10-40 s each) are
 # collected first; the rest keep their order after them.
 LONGEST_FIRST = (
+    "test_ros2_zenoh_bag.py",
+    "test_ros2_dds.py",
+    "test_ros2_streams.py",
     "test_e2e.py",
     "test_exits.py",
     "test_recording.py",
