@@ -39,7 +39,7 @@ def subscriber():
     from cyclonedds.topic import Topic
 
     from khepera_rhc.ros2 import DiscoveryRange, idl
-    from khepera_rhc.ros2.dds import _domain, _qos, cyclonedds_config
+    from khepera_rhc.ros2.dds import _domain, cyclonedds_config, qos
 
     domain = _domain(Domain, 0, cyclonedds_config(DiscoveryRange.localhost))  # shared with the observer's
     participant = DomainParticipant(0)
@@ -52,7 +52,7 @@ def subscriber():
         DataReader(
             participant,
             Topic(participant, "rt" + name, kind),
-            qos=_qos(None, latched=False),
+            qos=qos(latched=False),
             listener=Listener(on_data_available=count),
         )
         for name, kind in (

@@ -48,7 +48,11 @@ def in_netns(test):
         if problem:
             pytest.skip(f"the ROS 2 tests run in a private network namespace: {problem}")
         node = os.environ["PYTEST_CURRENT_TEST"].rsplit(" ", 1)[0]
-        inner = f"ip link set lo up && exec {shlex.quote(sys.executable)} -m pytest -n 0 -q -p no:cacheprovider {shlex.quote(node)}"
+        # os._exit once pytest is done: Cyclone DDS's listener threads may call into an interpreter that is
+        # finalizing (a segfault after the test passed); the process has nothing left to flush by then.
+        body = f"import os, sys, pytest; code = pytest.main({['-n', '0', '-q', '-p', 'no:cacheprovider', node]!r}); "
+        body += "sys.stdout.flush(); sys.stderr.flush(); os._exit(int(code))"
+        inner = f"ip link set lo up && exec {shlex.quote(sys.executable)} -c {shlex.quote(body)}"
         done = subprocess.run(
             ["unshare", "-n", "sh", "-c", inner],
             cwd=ROOT,

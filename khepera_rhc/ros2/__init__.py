@@ -18,7 +18,6 @@ modules of this package only, and they only when a run asks for ROS 2: this modu
 
 from __future__ import annotations
 
-import math
 import os
 import re
 from dataclasses import dataclass
@@ -142,15 +141,5 @@ def settings(transport: str, ros_domain_id: int | None, router: str) -> Ros2Sett
     return Ros2Settings(kind, domain_id(ros_domain_id), router, reach, peers)
 
 
-def stamp_parts(seconds: float) -> tuple[int, int]:
-    """A time in s -> builtin_interfaces/Time (sec, nanosec), nanosec in [0, 1e9)."""
-    total = round(seconds * 1e9)
-    return total // 1_000_000_000, total % 1_000_000_000
-
-
 def stamp_seconds(sec: int, nanosec: int) -> float:
     return sec + nanosec * 1e-9
-
-
-def finite(*values: float) -> bool:
-    return all(math.isfinite(v) for v in values)

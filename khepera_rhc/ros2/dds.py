@@ -78,7 +78,7 @@ def _modules() -> tuple[Any, Any]:
     return cyclonedds, idl
 
 
-def _qos(cyclonedds: Any, latched: bool) -> Any:
+def qos(latched: bool) -> Any:
     from cyclonedds.core import Policy, Qos
     from cyclonedds.util import duration
 
@@ -116,7 +116,7 @@ class DdsParticipant:
     """The process's DDS participant on the run's domain, with /tf shared by its robots."""
 
     def __init__(self, settings: Ros2Settings):
-        cyclonedds, self.idl = _modules()
+        _, self.idl = _modules()
         from cyclonedds.core import DDSException, Policy, Qos
         from cyclonedds.domain import Domain, DomainParticipant
         from cyclonedds.pub import DataWriter
@@ -131,8 +131,8 @@ class DdsParticipant:
             self.participant: Any = DomainParticipant(settings.domain_id, qos=Qos(Policy.Userdata(ENCLAVE)))
         except DDSException as exc:
             raise UsageError(f"cannot start a DDS participant on domain {settings.domain_id}: {exc}") from None
-        self.volatile = _qos(cyclonedds, latched=False)
-        self.latched = _qos(cyclonedds, latched=True)
+        self.volatile = qos(latched=False)
+        self.latched = qos(latched=True)
         self.tf: Any = DataWriter(self.participant, self.topic("/tf", self.idl.TFMessage), qos=self.volatile)
         self.nodes: list[DdsNode] = []
         self.graph: Any = DataWriter(
@@ -177,7 +177,14 @@ class DdsParticipant:
         return f"DDS domain {self.settings.domain_id}, ROS_AUTOMATIC_DISCOVERY_RANGE={self.settings.reach}"
 
     def close(self) -> None:
-        # Cyclone DDS deletes the entities with the participant; dropping the references is enough.
+        # The readers' listeners first: a message arriving later must not call into a run that is over
+        # (or an interpreter that is finalizing); Cyclone DDS deletes the rest with the participant.
+        for node in self.nodes:
+            for reader in node.readers:
+                try:
+                    reader.set_listener(None)
+                except Exception:  # noqa: BLE001 - closing; nothing to do but go on
+                    pass
         self.nodes.clear()
         self._topics.clear()
         self.tf = None
