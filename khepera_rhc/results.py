@@ -57,6 +57,7 @@ _OPTIONAL = frozenset(
         "true_metrics",
         "true_metrics_error",
         "zenoh",
+        "ros2",
         "signal",
     }
 )

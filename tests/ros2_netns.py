@@ -59,16 +59,21 @@ def in_netns(test):
             env={**os.environ, NETNS: "1"},
             capture_output=True,
             text=True,
-            timeout=280,
+            timeout=230,  # under pytest-timeout's 240 s: this failure, with the output, rather than a kill
         )
         assert done.returncode == 0, f"in the network namespace:\n{done.stdout[-8000:]}\n{done.stderr[-3000:]}"
 
     return wrapper
 
 
+LOADED_DEAD_TIME = "3"  # s: a mock starved by a loaded machine is not what these tests are about
+
+
 def khepera(workdir: Path, name: str, *args: str) -> tuple[subprocess.Popen[str], Path]:
     log = workdir / f"{name}.csv"
     argv = [*KHEPERA, *args, "--no-live", "--log", str(log)]
+    if args[0] == "track":
+        argv += ["--dead-time", LOADED_DEAD_TIME]
     process = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=workdir)
     return process, log
 

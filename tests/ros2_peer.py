@@ -146,12 +146,16 @@ def ros_qos(latched: bool = False):
 
 
 _DOMAINS: dict[int, Domain] = {}
+# Every peer stays alive until the process leaves (tests/ros2_netns.py ends it with os._exit): a reader
+# deleted while Cyclone DDS's thread runs its Python listener can crash the interpreter.
+_ALIVE: list = []
 
 
 class Peer:
     """A participant on `domain` that subscribes and publishes ROS 2 topics by name."""
 
     def __init__(self, domain: int = 0):
+        _ALIVE.append(self)  # never collected: see _ALIVE
         if domain not in _DOMAINS:  # one configuration per domain and process (Cyclone DDS's rule)
             _DOMAINS[domain] = Domain(domain, LOOPBACK)
         self.participant = DomainParticipant(domain)

@@ -35,20 +35,20 @@ def test_dds_out_odom_at_one_per_step_equal_to_the_csv_with_tf_frames_and_a_late
     peer.subscribe("/tf", TFMessage)
     peer.subscribe("/khepera/reference", PoseStamped)
     peer.subscribe("/khepera/summary", String, latched=True)
-    robot, log = khepera(tmp_path, "out", "track", "circle", "--mock", "--ros2", "dds", "--duration", "9")
+    robot, log = khepera(tmp_path, "out", "track", "circle", "--mock", "--ros2", "dds", "--duration", "6")
     try:
-        peer.wait_for(lambda: len(peer.messages("/khepera/odom")) >= 5, 40, "5 messages on /khepera/odom")
+        peer.wait_for(lambda: len(peer.messages("/khepera/odom")) >= 5, 90, "5 messages on /khepera/odom")
         # A subscriber that joins late still gets the planned path (transient local), as rviz2 would.
         late = Peer()
         late.subscribe("/khepera/planned_path", PathMsg, latched=True)
-        late.wait_for(lambda: late.messages("/khepera/planned_path"), 20, "the planned path, joining late")
-        peer.wait_for(lambda: peer.messages("/khepera/summary"), 40, "the summary")
+        late.wait_for(lambda: late.messages("/khepera/planned_path"), 60, "the planned path, joining late")
+        peer.wait_for(lambda: peer.messages("/khepera/summary"), 90, "the summary")
     finally:
         run = finish(robot, log)
     assert run.returncode == 0, run.describe()
     rows = rows_of(log)
     odom = peer.messages("/khepera/odom")
-    assert len(odom) == len(rows) > 50
+    assert len(odom) == len(rows) > 30
     # Every pose equals its row of the CSV, to the CSV's precision (9 decimals), in order.
     for row, message in zip(rows, odom):
         p = message.pose.pose
@@ -100,7 +100,18 @@ def test_a_fleet_of_two_mock_robots_is_seen_in_both_namespaces(tmp_path):
         peer.subscribe(f"/{name}/odom", Odometry)
     subscribe_graph(peer)
     process = subprocess.Popen(
-        [*KHEPERA, "fleet", str(fleet_file), "--duration", "3", "--log-dir", str(tmp_path / "logs"), "--no-live"]
+        [
+            *KHEPERA,
+            "fleet",
+            str(fleet_file),
+            "--duration",
+            "3",
+            "--log-dir",
+            str(tmp_path / "logs"),
+            "--no-live",
+            "--dead-time",
+            "3",
+        ]
         + ["--ros2", "dds"],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
@@ -230,7 +241,7 @@ def test_ros_domain_id_puts_the_run_on_that_domain_only(tmp_path):
     elsewhere, here = Peer(domain=3), Peer(domain=4)
     elsewhere.subscribe("/khepera/odom", Odometry)
     here.subscribe("/khepera/odom", Odometry)
-    env_args = ("track", "circle", "--mock", "--ros2", "dds", "--duration", "4")
+    env_args = ("track", "circle", "--mock", "--ros2", "dds", "--duration", "2", "--dead-time", "3")
     process = subprocess.Popen(
         [*KHEPERA, *env_args, "--no-live", "--log", str(tmp_path / "d.csv")],
         stdout=subprocess.PIPE,

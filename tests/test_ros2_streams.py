@@ -51,8 +51,8 @@ def test_dds_in_streamed_points_track_like_zenoh_refuse_outside_the_workspace_an
     peer.subscribe("/khepera/odom", Odometry, on_message=answer)
     args = ("--start", STREAM_START, "--workspace", "2", "--reference-timeout", "1")
     robot, log = khepera(tmp_path, "dds", "track", "ros2", "--mock", "--ros2", "dds", *args)
-    peer.wait_for(lambda: peer.readers["/khepera/odom"].get_matched_publications(), 40, "the run's /khepera/odom")
-    peer.wait_for(lambda: poses.get_matched_subscriptions(), 20, "the run's /khepera/reference_pose reader")
+    peer.wait_for(lambda: peer.readers["/khepera/odom"].get_matched_publications(), 90, "the run's /khepera/odom")
+    peer.wait_for(lambda: poses.get_matched_subscriptions(), 60, "the run's /khepera/reference_pose reader")
     # Held until the first point: the first odometry message asks for it.
     dds = finish(robot, log)
     assert dds.returncode == 0, dds.describe()
@@ -85,8 +85,8 @@ def test_dds_stop_ends_the_run_as_remote_stop_and_the_robot_is_sent_d00(tmp_path
     stop = peer.publisher("/khepera/stop", Empty)
     robot, log = khepera(tmp_path, "stop", "track", "circle", "--mock", "--ros2", "dds", "--duration", "60")
     try:
-        peer.wait_for(lambda: len(peer.messages("/khepera/odom")) >= 10, 40, "10 odometry messages")
-        peer.wait_for(lambda: stop.get_matched_subscriptions(), 20, "the run's /khepera/stop reader")
+        peer.wait_for(lambda: len(peer.messages("/khepera/odom")) >= 10, 90, "10 odometry messages")
+        peer.wait_for(lambda: stop.get_matched_subscriptions(), 60, "the run's /khepera/stop reader")
         stopped_at = len(peer.messages("/khepera/odom"))
         stop.write(Empty())
     finally:

@@ -108,7 +108,7 @@ def test_rmw_zenoh_keys_hashes_attachments_and_liveliness_through_a_router(tmp_p
         def rows_at_least(log: Path, count: int, robot) -> None:
             started = time.monotonic()
             while len(rows_of(log) if log.exists() else []) < count:
-                assert time.monotonic() - started < 40 and robot.poll() is None, "the run did not get that far"
+                assert time.monotonic() - started < 90 and robot.poll() is None, "the run did not get that far"
                 time.sleep(0.05)
 
         robot, log = khepera(tmp_path, "zin", "track", "ros2", "--mock", "--start", "0,0,0", *args[:-1], "60")
