@@ -10,7 +10,7 @@ FLEET.toml holds one `[[robot]]` table per robot:
     [[robot]]
     name = "k1"                 # its log DIR/k1.csv, its Zenoh keys khepera/k1/...
     mock = true                 # or: port = "/dev/rfcomm0"
-    trajectory = "eight"        # a built-in, a CSV file (relative to FLEET.toml) or "zenoh"
+    trajectory = "eight"        # a built-in, a CSV file (relative to FLEET.toml), "zenoh" or "ros2"
     start = "0.6,0,3.1416"      # optional (x, y, theta); needed for "zenoh" and CSVs without one
     controller = "rhc"          # optional
     config = "k1.toml"          # optional, relative to FLEET.toml
@@ -41,7 +41,7 @@ from khepera_rhc.errors import UsageError
 from khepera_rhc.interrupts import interrupts
 from khepera_rhc.observers import RunObserver, StepEvent
 from khepera_rhc.results import RunMode, RunSummary, worst_code
-from khepera_rhc.run import STREAMED, Prepared, RunOptions, RunSession, prepare
+from khepera_rhc.run import STREAMED, STREAMED_KINDS, Prepared, RunOptions, RunSession, prepare
 from khepera_rhc.runlog import StepRow
 
 ROBOT_KEYS = ("name", "port", "mock", "trajectory", "start", "controller", "config")
@@ -62,6 +62,10 @@ class FleetOptions:
     overwrite: bool = False  # replace existing logs and summaries (and the --mcap file)
     zenoh_scout: bool = False
     zenoh_config: Path | None = None
+    ros2: str | None = None  # "dds" or "zenoh": every robot a ROS 2 node /NAME/khepera_rhc
+    ros_domain_id: int | None = None
+    ros2_router: str = "tcp/127.0.0.1:7447"
+    rosbag: Path | None = None  # one ROS 2 bag for the fleet (--overwrite replaces an existing one)
 
 
 def _start_text(value: Any, where: str) -> str:  # Any: a TOML value, checked here
@@ -129,8 +133,8 @@ def robot_options(fleet: FleetOptions, log_dir: Path) -> list[RunOptions]:
             ports[same] = name
         trajectory = table.get("trajectory")
         if not isinstance(trajectory, str):
-            raise UsageError(f'{where}: needs trajectory = "eight", "circle", a CSV file or "zenoh"')
-        if trajectory not in BUILTIN and trajectory != "zenoh":
+            raise UsageError(f'{where}: needs trajectory = "eight", "circle", a CSV file, "zenoh" or "ros2"')
+        if trajectory not in BUILTIN and trajectory not in STREAMED_KINDS:
             trajectory = _relative(base, trajectory)
         controller = table.get("controller", "rhc")
         config = table.get("config")
@@ -157,6 +161,9 @@ def robot_options(fleet: FleetOptions, log_dir: Path) -> list[RunOptions]:
                 overwrite=fleet.overwrite,
                 zenoh_scout=fleet.zenoh_scout,
                 zenoh_config=fleet.zenoh_config,
+                ros2=fleet.ros2,
+                ros_domain_id=fleet.ros_domain_id,
+                ros2_router=fleet.ros2_router,
             )
         )
     return options
@@ -275,6 +282,10 @@ def run_fleet(
     for options in robot_options(fleet, log_dir):
         with _in_fleet_file(f"{fleet.path}, robot {options.name}"):
             prepared.append(prepare(options))
+    if fleet.rosbag is not None:
+        from khepera_rhc.ros2.bag import check_bag_target
+
+        check_bag_target(fleet.rosbag, fleet.overwrite)
     sample_times = {p.config.robot.sample_time for p in prepared}
     if len(sample_times) != 1:
         raise UsageError(f"the robots of a fleet share one clock: one sample time for all, got {sorted(sample_times)}")
@@ -302,6 +313,13 @@ def run_fleet(
             )
             zenoh_session = zenoh_io.open_session(settings)
             stack.callback(zenoh_session.close)  # after every robot's summary went out on it
+        ros2_run = None
+        if fleet.ros2 is not None or fleet.rosbag is not None:  # one participant and one bag for the fleet
+            from khepera_rhc import ros2
+            from khepera_rhc.ros2.session import Ros2Run
+
+            chosen = None if fleet.ros2 is None else ros2.settings(fleet.ros2, fleet.ros_domain_id, fleet.ros2_router)
+            ros2_run = stack.enter_context(Ros2Run(chosen, fleet.rosbag, fleet.overwrite))
         switch_interval = sys.getswitchinterval()
         # A robot's thread that wakes at its deadline while another computes waits for the GIL up to
         # the switch interval (5 ms by default): that much jitter on its period. 0.5 ms bounds it.
@@ -311,7 +329,7 @@ def run_fleet(
         try:
             for robot in robots:  # every log before anything connects: a log that cannot open is bad input
                 robot.session.observers.append(robot.last)
-                robot.session.open(zenoh_session)
+                robot.session.open(zenoh_session, ros2_run)
                 opened.append(robot)
             with interrupts.installed():
                 interrupts.poll()

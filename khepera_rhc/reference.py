@@ -230,9 +230,24 @@ class StreamedReference:
             return self._received
 
     def offer(self, payload: bytes | str) -> str | None:
-        """Take one message; returns why it was rejected (None when it was accepted)."""
+        """Take one JSON message; returns why it was rejected (None when it was accepted)."""
+        return self._counted(self._parse(payload, self.clock()))
+
+    def offer_point(self, x: float, y: float, t: float | None = None) -> str | None:
+        """Take one typed point (a ROS 2 PoseStamped): the same checks as a JSON message's; t None means
+        a point without "t" (its arrival time). Returns why it was rejected (None when it was accepted)."""
         arrival = self.clock()
-        rejection = self._parse(payload, arrival)
+        shown = f"(x {x!r}, y {y!r}" + ("" if t is None else f", t {t!r}") + ")"
+        if not (json_number(x) and json_number(y) and (t is None or json_number(t))):
+            return self._counted(("type", f"needs numbers x and y (m), optional t (s): {shown}"))
+        return self._counted(self._accept(float(x), float(y), None if t is None else float(t), arrival, shown))
+
+    def end(self) -> None:
+        """The stream is over: the run completes at its next step."""
+        with self._lock:
+            self._ended = True
+
+    def _counted(self, rejection: tuple[str, str] | None) -> str | None:
         if rejection is None:
             return None
         kind, reason = rejection
@@ -258,14 +273,17 @@ class StreamedReference:
         if "end" in message:
             if message["end"] is not True:
                 return "end", f'"end" must be true to end the run: {text}'
-            with self._lock:
-                self._ended = True
+            self.end()
             return None
         x, y, t_given = message.get("x"), message.get("y"), message.get("t")
         if not (json_number(x) and json_number(y) and (t_given is None or json_number(t_given))):
             return "type", f'needs JSON numbers "x" and "y" (m), optional "t" (s), no strings or booleans: {text}'
-        x, y = float(message["x"]), float(message["y"])
-        t = arrival if t_given is None else float(t_given)
+        t = None if t_given is None else float(message["t"])
+        return self._accept(float(message["x"]), float(message["y"]), t, arrival, text)
+
+    def _accept(self, x: float, y: float, t_given: float | None, arrival: float, text: str) -> tuple[str, str] | None:
+        """A point of numbers, checked against the run's rules; None when accepted, else (kind, reason)."""
+        t = arrival if t_given is None else t_given
         if not all(math.isfinite(v) for v in (x, y, t)):
             return "finite", f"non-finite value in {text}"
         point = np.array([x, y])

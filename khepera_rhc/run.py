@@ -13,7 +13,11 @@ import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any  # Any: the summary's descriptive fields by name, and the zenoh extra's session
+from typing import (
+    TYPE_CHECKING,
+    Any,
+    Protocol,
+)  # Any: the summary's descriptive fields by name, and the zenoh extra's session
 
 from drivers.protocol import FIRMWARE_MAX_SPEED
 from khepera_rhc.errors import Interrupted, RunFailed, UsageError
@@ -39,6 +43,7 @@ if TYPE_CHECKING:
     from khepera_rhc.controllers.base import Controller
     from khepera_rhc.loop import ControlLoop, RobotDevice
     from khepera_rhc.observers import zenoh_io
+    from khepera_rhc.ros2.session import Ros2Robot, Ros2Run
 
 
 @dataclass
@@ -72,9 +77,15 @@ class RunOptions:
     zenoh_config: Path | None = None  # a Zenoh JSON5 configuration file (TLS, authentication, access control)
     controller_object: Controller | None = None  # the Python API's instance (then `controller` is its name)
     reference: Trajectory | None = None  # a trajectory built in code (calibrate's squares), named `trajectory`
+    ros2: str | None = None  # "dds" or "zenoh": a ROS 2 participant (khepera_rhc/ros2/)
+    ros_domain_id: int | None = None  # None: ROS_DOMAIN_ID, else 0
+    ros2_router: str = "tcp/127.0.0.1:7447"  # with ros2 = "zenoh": rmw_zenohd's endpoint
+    rosbag: Path | None = None  # a ROS 2 bag (MCAP) of the ROS 2 topics
 
 
 STREAMED = "zenoh"  # the trajectory argument of a reference streamed on khepera/NAME/reference
+ROS2_STREAMED = "ros2"  # the trajectory argument of a reference streamed on /NAME/reference_pose
+STREAMED_KINDS = (STREAMED, ROS2_STREAMED)
 STREAMED_DURATION = 3600.0  # s: a streamed run's length unless --duration, {"end": true} or a stop ends it
 
 
@@ -89,11 +100,15 @@ class Prepared:
 
     @property
     def streamed(self) -> bool:
-        return self.options.trajectory == STREAMED
+        return self.options.trajectory in STREAMED_KINDS
 
     @property
     def uses_zenoh(self) -> bool:
-        return self.options.zenoh or self.streamed
+        return self.options.zenoh or self.options.trajectory == STREAMED
+
+    @property
+    def uses_ros2(self) -> bool:
+        return self.options.ros2 is not None or self.options.rosbag is not None
 
 
 def prepare(options: RunOptions) -> Prepared:
@@ -132,6 +147,7 @@ def prepare(options: RunOptions) -> Prepared:
         raise UsageError(f"--workspace must be a positive number of metres, got {options.workspace}")
     _check_mock_args(options)
     _check_zenoh(options)
+    _check_ros2(options)
     for value, flag, unit in (
         (options.latency_ms, "--latency", "ms"),
         (options.jitter_ms, "--jitter", "ms"),
@@ -141,12 +157,12 @@ def prepare(options: RunOptions) -> Prepared:
             raise UsageError(f"{flag} must be a number >= 0 ({unit}), got {value}")
         if value and options.mode == RunMode.track:
             raise UsageError(f"{flag} is for simulate; on the mock use --mock-args '{flag} ...'")
-        if value and flag != "--motor-lag" and options.trajectory == STREAMED:
+        if value and flag != "--motor-lag" and options.trajectory in STREAMED_KINDS:
             raise UsageError(f"{flag} needs the simulated clock; a streamed reference runs in real time")
     ts = config.robot.sample_time
     steps = int(math.floor(duration / ts + 1e-9)) + 1
     top_speed = FIRMWARE_MAX_SPEED * config.robot.speed_unit  # m/s: both wheels at the motors' ceiling
-    if options.trajectory != STREAMED:  # streamed points are checked as they arrive
+    if options.trajectory not in STREAMED_KINDS:  # streamed points are checked as they arrive
         check_reachable(trajectory, start_pose, options.workspace, top_speed)
     log_path = _log_path(options, trajectory)
     return Prepared(options, config, trajectory, start_pose, steps, log_path)
@@ -209,14 +225,15 @@ def run_files(options: RunOptions, log_path: Path) -> list[tuple[str, Path]]:
 
 
 def _streamed_trajectory(options: RunOptions) -> Trajectory:
-    """A stand-in that names the run and gives it a length; the points come over Zenoh."""
+    """A stand-in that names the run and gives it a length; the points come over Zenoh or ROS 2."""
     if options.start is None:
-        raise UsageError("the trajectory zenoh (streamed on khepera/NAME/reference) needs --start x,y,theta")
+        where = "khepera/NAME/reference" if options.trajectory == STREAMED else "/NAME/reference_pose"
+        raise UsageError(f"the trajectory {options.trajectory} (streamed on {where}) needs --start x,y,theta")
 
     def no_samples(times: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         raise RuntimeError("a streamed reference has no samples ahead of time")
 
-    return Trajectory(STREAMED, STREAMED_DURATION, None, no_samples)
+    return Trajectory(options.trajectory, STREAMED_DURATION, None, no_samples)
 
 
 def _check_zenoh(options: RunOptions) -> None:
@@ -235,6 +252,24 @@ def _check_zenoh(options: RunOptions) -> None:
         check_name(options.name)
         for endpoint in (*options.zenoh_connect, *options.zenoh_listen):
             check_endpoint(endpoint)
+
+
+def _check_ros2(options: RunOptions) -> None:
+    if options.trajectory == ROS2_STREAMED and options.ros2 is None:
+        raise UsageError("the trajectory ros2 (streamed on /NAME/reference_pose) needs --ros2 dds or --ros2 zenoh")
+    if options.ros2 is None and options.rosbag is None:
+        if options.ros_domain_id is not None:
+            raise UsageError("--ros-domain-id needs --ros2 dds or --ros2 zenoh")
+        return
+    from khepera_rhc import ros2
+
+    ros2.check_ros_name(options.name)  # the namespace /NAME and the frames NAME/odom, NAME/base_link
+    if options.ros2 is not None:
+        ros2.settings(options.ros2, options.ros_domain_id, options.ros2_router)
+    if options.rosbag is not None:
+        from khepera_rhc.ros2.bag import check_bag_target
+
+        check_bag_target(options.rosbag, options.overwrite)
 
 
 def make_source(prepared: Prepared) -> Reference:
@@ -389,6 +424,7 @@ class RunSession:
         self._cpu = 0.0
         self._cpu_start = time.process_time()
         self.endpoints: zenoh_io.RobotEndpoints | None = None
+        self.ros2: Ros2Robot | None = None
         self.log: RunLog | None = None
         self.watchers = Observers()
         self.context: dict[str, Any] = {}  # Any: the summary's descriptive fields, by name
@@ -418,11 +454,21 @@ class RunSession:
             return self.summary.error
         return self.loop.stats.error if self.loop is not None else self._error
 
-    def open(self, zenoh_session: Any = None) -> None:  # Any: a zenoh.Session (the optional extra)
-        """The Zenoh endpoints (on `zenoh_session`, else on a session of its own) and the log; the
-        observers are told the run's start. A session or a log that cannot open is bad input
+    def open(self, zenoh_session: Any = None, ros2_run: Ros2Run | None = None) -> None:  # Any: a zenoh.Session
+        """The Zenoh endpoints (on `zenoh_session`, else on a session of its own), the ROS 2 endpoints (on
+        the fleet's `ros2_run`, else on a participant and bag of its own) and the log; the observers are
+        told the run's start. A session, a participant or a log that cannot open is bad input
         (UsageError), and nothing has moved."""
         options = self.prepared.options
+        if self.prepared.uses_ros2 or ros2_run is not None:
+            if ros2_run is None:
+                from khepera_rhc.ros2.session import open_ros2
+
+                ros2_run = self._zenoh.enter_context(open_ros2(options))
+            streamed = self.source if options.trajectory == ROS2_STREAMED else None
+            assert streamed is None or isinstance(streamed, StreamedReference)
+            self.ros2 = ros2_run.robot(options.name, self.prepared.config.robot, streamed)
+            self.observers.extend(self.ros2.observers)
         if self.prepared.uses_zenoh:
             from khepera_rhc.observers import zenoh_io
 
@@ -474,7 +520,7 @@ class RunSession:
                 dead_time=options.dead_time,
                 compensate=options.compensate,
                 stop_requested=self.stop_requested,
-                remote_stop=self.endpoints.commands.stop_requested if self.endpoints else (lambda: False),
+                remote_stop=remote_stops(self.endpoints.commands if self.endpoints else None, self.ros2),
                 after_sense=self.after_sense,
             )
             robot = self.prepared.config.robot
@@ -551,6 +597,7 @@ class RunSession:
             if options.mock:
                 summary.true_metrics, summary.true_metrics_error = _true_metrics(self.prepared)
             summary.zenoh = self.endpoints.summary_fields() if self.endpoints is not None else None
+            summary.ros2 = self.ros2.summary_fields() if self.ros2 is not None else None
             if self.log is not None:
                 self.summary_error = self.log.write_summary(summary)
             self.summary = summary
@@ -619,6 +666,16 @@ def execute(
     if failure is not None:
         raise failure
     return summary
+
+
+def remote_stops(*sources: RemoteStopSource | None) -> Callable[[], bool]:
+    """One remote-stop flag from the Zenoh and ROS 2 ones (whichever the run has)."""
+    flags = [s.stop_requested for s in sources if s is not None]
+    return lambda: any(flag() for flag in flags)
+
+
+class RemoteStopSource(Protocol):
+    def stop_requested(self) -> bool: ...
 
 
 class _CallbackObserver(RunObserver):
