@@ -20,7 +20,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from drivers.protocol import encoder_delta
-from khepera_rhc.observers import RunInfo, RunObserver
+from khepera_rhc.observers import RunInfo, RunObserver, StepEvent
 from khepera_rhc.params import RobotParams
 from khepera_rhc.results import StepStatus
 from khepera_rhc.ros2 import MATCH_GRACE
