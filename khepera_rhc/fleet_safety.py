@@ -1,0 +1,493 @@
+"""The fleet's safety filter: barrier certificates on the robots' wheel speeds (docs/fleet-safety.md).
+
+Pure maths, no I/O. Every step, after each robot's controller has produced its wheel speeds and before
+anything is sent, `SafetyFilter.filter` solves one QP (Clarabel, called directly) that changes the speeds
+as little as possible subject to
+
+- one control barrier function per pair of robots, on the points p = c + l (cos th, sin th) ahead of the
+  axles: h = |p_i - p_j|^2 - (D_s + 2 l)^2 >= 0 keeps the centres D_s apart; the constraint is
+  -dh/dt <= alpha(h), with alpha(h) = gamma h^3 capped at h / Ts so that one sample step cannot cross the
+  barrier (the Robotarium's unicycle barriers, made discrete);
+- the arena's four walls the same way (gain 0.4 gamma, on h = wall - (D_s / 2 + l) - p), so the whole
+  disc stays inside;
+- each robot's wheel limit |u_L|, |u_R| <= max_speed in speed units: the exact rhombus of (v, omega), so the
+  filtered command never needs the final clamp.
+
+Wheel speeds are in speed units, (left, right): the firmware's order, what `loop.to_wheel_units` returns.
+If the QP fails, the robots of the failed group (robots linked by constraints that can bind) are stopped:
+never sent an unfiltered command. A pair head-on, or four robots into one point, would wait at the
+barrier for ever; a robot that is close to one in front of it and whose command the barrier refuses turns
+right a little (`SafetyParams.bias`), deterministically, so the pair passes left side to left side.
+
+Robots of other processes (`Neighbour`) are discs at their published centre moving at their last published
+velocity; one not heard from for `neighbour_timeout` is a static obstacle at its last position.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from khepera_rhc.controllers.base import unicycle_matrix
+from khepera_rhc.errors import UsageError
+from khepera_rhc.params import RobotParams
+
+Array = np.ndarray
+
+WALL_SHARE = 0.4  # the walls' barrier gain as a share of gamma (the Robotarium's)
+FACING = math.cos(math.radians(60.0))  # another robot within +-60 deg of the heading is "in front"
+CHANGE_TOLERANCE = 0.5  # speed units: a change below the rounding to integers is no change
+FEASIBILITY_TOLERANCE = 1e-7  # of a constraint row's right-hand side scale: the solver's own accuracy
+ACCEPTED = ("Solved", "AlmostSolved")  # then checked against every row
+
+
+@dataclass(frozen=True)
+class Arena:
+    """The floor's rectangle in the arena frame (every robot's start and reference are in it), m."""
+
+    x: tuple[float, float]
+    y: tuple[float, float]
+
+    def contains(self, point: Sequence[float], inset: float = 0.0) -> bool:
+        return bool(
+            self.x[0] + inset <= point[0] <= self.x[1] - inset and self.y[0] + inset <= point[1] <= self.y[1] - inset
+        )
+
+
+@dataclass(frozen=True)
+class SafetyParams:
+    """The fleet file's [safety] (diameter, margin, gamma) and the filter's fixed design choices."""
+
+    diameter: float = 0.14  # m, the robot's body (Khepera IV: 140 mm)
+    margin: float = 0.02  # m added to the diameter: D_s = diameter + margin, centre to centre
+    gamma: float = 100.0  # the barrier gain, 1/(m^4 s) on h in m^2
+    projection: float = 0.03  # m, l: how far ahead of the axle the barrier's point sits
+    bias: float = 0.6  # rad/s, the right turn that breaks a symmetric deadlock
+    neighbour_timeout: float = 0.5  # s: a neighbour silent this long is a static obstacle
+
+    @property
+    def safe_distance(self) -> float:
+        """D_s, centre to centre."""
+        return self.diameter + self.margin
+
+
+@dataclass(frozen=True)
+class Neighbour:
+    """A robot of another process: its centre and velocity as last published, `age` s ago."""
+
+    x: float
+    y: float
+    vx: float = 0.0  # m/s
+    vy: float = 0.0
+    age: float = 0.0  # s since the pose was published
+
+
+@dataclass(frozen=True)
+class FilterResult:
+    wheels: Array  # (N, 2) speed units (left, right), inside every robot's wheel limit
+    changed: Array  # (N,) bool: the filter changed the command (the CSV's `safety`)
+    stopped: Array  # (N,) bool: the QP of the robot's group failed and it is stopped this step
+    nearest: Array  # (N,) m, centre to centre to the nearest robot or neighbour (inf if alone)
+    solve_ms: float  # the filter's time this step, building and solving included
+    status: str = "free"  # "free" (nominal kept), "filtered" or "stopped" (some robots)
+    biased: Array = field(default_factory=lambda: np.zeros(0, dtype=bool))  # (N,) turned right this step
+
+
+def alpha(h: Array | float, gain: float, sample_time: float) -> Array:
+    """The barrier's class-K function: gain h^3, capped at h / Ts for h >= 0 (one step cannot cross)."""
+    h = np.asarray(h, dtype=float)
+    cubic = gain * h**3
+    return np.where(h >= 0, np.minimum(cubic, h / sample_time), cubic)
+
+
+def point_jacobian(robot: RobotParams, theta: float, projection: float) -> Array:
+    """G with dp/dt = G [u_L, u_R] (speed units) for the point l ahead of the axle: R(theta) diag(1, l)
+    T [w_R, w_L] with the units' rad/s."""
+    c, s = math.cos(theta), math.sin(theta)
+    rotate = np.array([[c, -projection * s], [s, projection * c]])
+    right_left = rotate @ unicycle_matrix(robot) * robot.rad_s_per_unit
+    return np.asarray(right_left[:, ::-1], dtype=float)
+
+
+def turn_units(robot: RobotParams, omega: float) -> Array:
+    """The (left, right) speed units that turn the robot at omega rad/s without changing its speed."""
+    rim = omega * robot.wheel_distance / 2 / robot.speed_unit
+    return np.array([-rim, rim])
+
+
+class SafetyFilter:
+    """Barrier certificates for N robots (module docstring). `robots` gives each robot's geometry and
+    wheel limit; they share one sample time (the fleet's clock)."""
+
+    def __init__(self, params: SafetyParams, arena: Arena | None, robots: Sequence[RobotParams]):
+        if not robots:
+            raise ValueError("a safety filter needs at least one robot")
+        sample_times = {robot.sample_time for robot in robots}
+        if len(sample_times) != 1:
+            raise ValueError(f"the robots share one clock, got sample times {sorted(sample_times)}")
+        import clarabel  # noqa: F401  here, before anything moves: the first step does not pay the import
+
+        self.params, self.arena, self.robots = params, arena, list(robots)
+        self.sample_time = sample_times.pop()
+        self.limits = np.array([[r.max_speed, r.max_speed] for r in robots], dtype=float)
+        self.scale = float(self.limits.max())  # QP variables in units / scale: O(1), well conditioned
+
+    def filter(
+        self,
+        poses: Array,
+        nominal: Array,
+        neighbours: Sequence[Neighbour] = (),
+        held: Sequence[bool] | None = None,
+    ) -> FilterResult:
+        """poses (N, 3) of the axle centres; nominal (N, 2) speed units (left, right), the controllers'
+        commands before the clamp. `held[i]`: robot i keeps the command in force this step (its nominal;
+        a missed encoder read), a moving obstacle the others avoid."""
+        tick = time.perf_counter()
+        poses = np.asarray(poses, dtype=float).reshape(-1, 3)
+        n = len(self.robots)
+        if poses.shape[0] != n or not np.all(np.isfinite(poses)):
+            raise ValueError(f"poses must be {n} finite rows of x, y, theta")
+        wanted = np.clip(np.asarray(nominal, dtype=float).reshape(n, 2), -self.limits, self.limits)
+        if not np.all(np.isfinite(wanted)):
+            raise ValueError("nominal wheel speeds must be finite")
+        fixed = np.zeros(n, dtype=bool) if held is None else np.asarray(held, dtype=bool)
+        problem = _Problem(self, poses, fixed, wanted, self._neighbours(neighbours))
+        nearest = problem.nearest()
+        biased = np.zeros(n, dtype=bool)
+        if problem.satisfied(wanted):
+            wheels, stopped, status = wanted, np.zeros(n, dtype=bool), "free"
+        else:
+            target, biased = self._biased(problem, wanted, fixed)
+            wheels, stopped = problem.solve(target)
+            status = "stopped" if stopped.any() else "filtered"
+        changed = np.any(np.abs(wheels - wanted) > CHANGE_TOLERANCE, axis=1)
+        solve_ms = (time.perf_counter() - tick) * 1000
+        return FilterResult(wheels, changed, stopped, nearest, solve_ms, status, biased)
+
+    def _neighbours(self, neighbours: Sequence[Neighbour]) -> Array:
+        """(M, 4): each neighbour's centre now and its velocity; a stale one is still."""
+        rows = []
+        for nb in neighbours:
+            values = (nb.x, nb.y, nb.vx, nb.vy, nb.age)
+            if not all(math.isfinite(v) for v in values):
+                raise ValueError(f"a neighbour's pose, velocity and age must be finite, got {values}")
+            if nb.age > self.params.neighbour_timeout:
+                rows.append((nb.x, nb.y, 0.0, 0.0))
+            else:  # where it is now if it kept its velocity since it published
+                age = max(nb.age, 0.0)
+                rows.append((nb.x + nb.vx * age, nb.y + nb.vy * age, nb.vx, nb.vy))
+        return np.array(rows, dtype=float).reshape(-1, 4)
+
+    def _biased(self, problem: _Problem, wanted: Array, fixed: Array) -> tuple[Array, Array]:
+        """The nominal with a right turn for each free robot whose refused pair constraint has the other
+        robot (or neighbour) in front of it: the deadlock breaker, a function of the state alone."""
+        target = wanted.copy()
+        biased = np.zeros(len(wanted), dtype=bool)
+        for i in problem.facing_refused(wanted):
+            if not fixed[i]:
+                target[i] += turn_units(self.robots[i], -self.params.bias)
+                biased[i] = True
+        return np.clip(target, -self.limits, self.limits), biased
+
+
+class _Problem:
+    """One step's constraint rows A z <= b on z = units / scale (2 per robot, (left, right)); the rows that
+    cannot bind anywhere in the wheel box are dropped, and the robots they link form the groups."""
+
+    def __init__(self, owner: SafetyFilter, poses: Array, fixed: Array, held: Array, neighbours: Array):
+        self.owner, self.poses, self.fixed, self.neighbours = owner, poses, fixed, neighbours
+        self.held = held  # the held robots' commands in force (rows of the others use them)
+        params, ts = owner.params, owner.sample_time
+        n = len(poses)
+        ahead = params.projection
+        self.points = poses[:, :2] + ahead * np.column_stack([np.cos(poses[:, 2]), np.sin(poses[:, 2])])
+        # each robot's dp/dt per scaled variable
+        self.jacobians = [point_jacobian(r, th, ahead) * owner.scale for r, th in zip(owner.robots, poses[:, 2])]
+        self.bounds = (owner.limits / owner.scale).reshape(-1)
+        rows: list[Array] = []
+        rhs: list[float] = []
+        self.row_robots: list[tuple[int, ...]] = []  # the free robots each row involves
+        self.pair_rows: list[tuple[int, int, int]] = []  # (row, i, j): j >= n is neighbour j - n
+        radius = params.safe_distance + 2 * ahead
+        for i in range(n):
+            for j in range(i + 1, n):
+                diff = self.points[i] - self.points[j]
+                row = np.zeros(2 * n)
+                row[2 * i : 2 * i + 2] = -2 * diff @ self.jacobians[i]
+                row[2 * j : 2 * j + 2] = 2 * diff @ self.jacobians[j]
+                h = float(diff @ diff - radius**2)
+                self._add(rows, rhs, row, float(alpha(h, params.gamma, ts)), i, j)
+        # a neighbour is a disc at its centre: the point ahead keeps D_s + l from it
+        for m, (x, y, vx, vy) in enumerate(neighbours):
+            for i in range(n):
+                diff = self.points[i] - (x, y)
+                row = np.zeros(2 * n)
+                row[2 * i : 2 * i + 2] = -2 * diff @ self.jacobians[i]
+                h = float(diff @ diff - (params.safe_distance + ahead) ** 2)
+                self._add(rows, rhs, row, float(alpha(h, params.gamma, ts) - 2 * diff @ (vx, vy)), i, n + m)
+        arena = owner.arena
+        if arena is not None:
+            inset = params.safe_distance / 2 + ahead
+            for i in range(n):
+                for axis, low, high in ((0, *arena.x), (1, *arena.y)):
+                    for sign, wall in ((1.0, high), (-1.0, low)):
+                        row = np.zeros(2 * n)
+                        row[2 * i : 2 * i + 2] = sign * self.jacobians[i][axis]
+                        h = sign * (wall - self.points[i, axis]) - inset
+                        self._add(rows, rhs, row, float(alpha(h, WALL_SHARE * params.gamma, ts)), i)
+        self.A = np.array(rows).reshape(-1, 2 * n)
+        self.b = np.array(rhs)
+
+    def _add(self, rows: list[Array], rhs: list[float], row: Array, bound: float, *robots: int) -> None:
+        n = len(self.poses)
+        free = [k for k in robots if k < n and not self.fixed[k]]
+        for k in robots:  # a held robot's command is known: its term moves to the right-hand side
+            if k < n and self.fixed[k]:
+                bound -= float(row[2 * k : 2 * k + 2] @ self.held[k]) / self.owner.scale
+                row[2 * k : 2 * k + 2] = 0.0
+        if not free or np.abs(row) @ self.bounds <= bound:  # nothing to choose, or it can never bind
+            return
+        if len(robots) == 2:
+            self.pair_rows.append((len(rows), robots[0], robots[1]))
+        rows.append(row)
+        rhs.append(bound)
+        self.row_robots.append(tuple(free))
+
+    def nearest(self) -> Array:
+        centres = self.poses[:, :2]
+        others = np.vstack([centres, self.neighbours[:, :2]])
+        distances = np.linalg.norm(centres[:, None, :] - others[None, :, :], axis=2)
+        distances[np.arange(len(centres)), np.arange(len(centres))] = np.inf
+        return np.asarray(distances.min(axis=1), dtype=float)
+
+    def violations(self, wheels: Array) -> Array:
+        z = wheels.reshape(-1) / self.owner.scale
+        return np.asarray(self.A @ z - self.b, dtype=float)
+
+    def satisfied(self, wheels: Array) -> bool:
+        return bool(np.all(self.violations(wheels) <= FEASIBILITY_TOLERANCE * (1.0 + np.abs(self.b))))
+
+    def facing_refused(self, wheels: Array) -> list[int]:
+        """Robots whose violated pair row has the other one within +-60 deg of their heading."""
+        violated = self.violations(wheels) > 0
+        n = len(self.poses)
+        found: set[int] = set()
+        for row, i, j in self.pair_rows:
+            if not violated[row]:
+                continue
+            other_j = self.poses[j, :2] if j < n else self.neighbours[j - n, :2]
+            for me, other in ((i, other_j), (j, self.poses[i, :2])):
+                if me >= n:
+                    continue
+                heading = np.array([math.cos(self.poses[me, 2]), math.sin(self.poses[me, 2])])
+                towards = other - self.poses[me, :2]
+                distance = float(np.linalg.norm(towards))
+                if distance > 0 and heading @ towards >= FACING * distance:
+                    found.add(me)
+        return sorted(found)
+
+    def solve(self, target: Array) -> tuple[Array, Array]:
+        """The QP for every group at once; if it fails, each group on its own, and a failed group stops."""
+        n = len(self.poses)
+        free = ~self.fixed
+        wheels = np.where(free[:, None], target, self.held)
+        solution = self._qp(np.flatnonzero(free), target)
+        if solution is not None:
+            wheels[free] = solution
+            return wheels, np.zeros(n, dtype=bool)
+        stopped = np.zeros(n, dtype=bool)
+        for group in self.groups():
+            part = self._qp(group, target)
+            if part is None:
+                wheels[group] = 0.0
+                stopped[group] = True
+            else:
+                wheels[group] = part
+        return wheels, stopped
+
+    def groups(self) -> list[Array]:
+        """The free robots joined by rows (union-find); a free robot with no row is a group of one."""
+        n = len(self.poses)
+        parent = list(range(n))
+
+        def root(k: int) -> int:
+            while parent[k] != k:
+                parent[k] = parent[parent[k]]
+                k = parent[k]
+            return k
+
+        for robots in self.row_robots:
+            for k in robots[1:]:
+                parent[root(k)] = root(robots[0])
+        members: dict[int, list[int]] = {}
+        for free in np.flatnonzero(~self.fixed).tolist():
+            members.setdefault(root(free), []).append(free)
+        return [np.array(group) for group in members.values()]
+
+    def _qp(self, robots: Array, target: Array) -> Array | None:
+        """min sum |u - target|^2 over these robots' wheels subject to their rows and the box; checked."""
+        import clarabel  # when a step needs it, not at import: --help and report stay light
+        import scipy.sparse as sp
+
+        if len(robots) == 0:
+            return np.zeros((0, 2))
+        columns = np.concatenate([[2 * k, 2 * k + 1] for k in robots])
+        mine = [r for r, involved in enumerate(self.row_robots) if involved and set(involved) <= set(robots.tolist())]
+        A = self.A[np.ix_(np.array(mine, dtype=int), columns)] if mine else np.zeros((0, len(columns)))
+        b = self.b[mine]
+        bounds = self.bounds[columns]
+        width = len(columns)
+        A_all = np.vstack([A, np.eye(width), -np.eye(width)])
+        b_all = np.concatenate([b, bounds, bounds])
+        z_target = target[robots].reshape(-1) / self.owner.scale
+        settings: Any = clarabel.DefaultSettings()
+        settings.verbose = False
+        solver = clarabel.DefaultSolver(
+            sp.identity(width, format="csc") * 2.0,
+            -2.0 * z_target,
+            sp.csc_matrix(A_all),
+            b_all,
+            [clarabel.NonnegativeConeT(len(b_all))],
+            settings,
+        )
+        result = solver.solve()
+        if str(result.status) not in ACCEPTED:
+            return None
+        z = np.clip(np.asarray(result.x, dtype=float), -bounds, bounds)
+        if np.any(A @ z - b > FEASIBILITY_TOLERANCE * (1.0 + np.abs(b))) or not np.all(np.isfinite(z)):
+            return None  # a point outside its constraints is no certificate
+        return np.asarray(z.reshape(-1, 2) * self.owner.scale, dtype=float)
+
+
+# --- the fleet file's [arena] and [safety] ---------------------------------------------------------------
+
+SAFETY_BOUNDS: dict[str, tuple[float, float, str]] = {
+    "diameter": (0.01, 1.0, "m"),
+    "margin": (0.0, 0.5, "m"),
+    "gamma": (1e-3, 1e6, ""),
+}
+
+
+def _number(value: Any, where: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise UsageError(f"{where} must be a finite number, got {value!r}")
+    return float(value)
+
+
+def _interval(value: Any, where: str) -> tuple[float, float]:
+    if not isinstance(value, list) or len(value) != 2:
+        raise UsageError(f"{where} must be [min, max] in m, got {value!r}")
+    low, high = (_number(v, where) for v in value)
+    if not low < high:
+        raise UsageError(f"{where} = [{low:g}, {high:g}]: min must be below max")
+    return low, high
+
+
+def parse_safety(data: Mapping[str, Any], where: str) -> tuple[Arena | None, SafetyParams | None]:
+    """A fleet file's [arena] and [safety] tables (either may be absent) -> (arena, params); the filter
+    is on when [safety] is there. UsageError (exit 2), one line naming the bad key, for bad input."""
+    arena = None
+    if "arena" in data:
+        table = data["arena"]
+        if not isinstance(table, Mapping):
+            raise UsageError(f"{where}: [arena] must be a table with x = [min, max] and y = [min, max]")
+        unknown = sorted(set(table) - {"x", "y"})
+        if unknown or set(table) != {"x", "y"}:
+            what = f"unknown key(s) {', '.join(unknown)}" if unknown else "needs both x and y"
+            raise UsageError(f"{where}: [arena] {what}; it holds x = [min, max] and y = [min, max] (m)")
+        arena = Arena(_interval(table["x"], f"{where}: arena.x"), _interval(table["y"], f"{where}: arena.y"))
+    params = None
+    if "safety" in data:
+        table = data["safety"]
+        if not isinstance(table, Mapping):
+            raise UsageError(f"{where}: [safety] must be a table with diameter, margin and gamma")
+        unknown = sorted(set(table) - set(SAFETY_BOUNDS))
+        if unknown:
+            raise UsageError(
+                f"{where}: [safety] unknown key(s) {', '.join(unknown)}; known: {', '.join(SAFETY_BOUNDS)}"
+            )
+        values = {}
+        for key, raw in table.items():
+            value = _number(raw, f"{where}: safety.{key}")
+            low, high, unit = SAFETY_BOUNDS[key]
+            if not low <= value <= high:
+                raise UsageError(
+                    f"{where}: safety.{key} = {value:g} {unit} is outside {low:g} to {high:g} {unit}".strip()
+                )
+            values[key] = value
+        params = SafetyParams(**values)
+        if arena is not None:
+            inset = params.safe_distance / 2 + params.projection
+            for axis, (low, high) in (("x", arena.x), ("y", arena.y)):
+                if high - low <= 2 * inset:
+                    raise UsageError(
+                        f"{where}: arena.{axis} is {high - low:g} m wide, no room for a robot of D_s = "
+                        f"{params.safe_distance:g} m (needs more than {2 * inset:g} m)"
+                    )
+    return arena, params
+
+
+def check_starts(
+    starts: Mapping[str, Sequence[float]], arena: Arena | None, params: SafetyParams | None, where: str
+) -> None:
+    """Before anything moves: every start pose inside the arena, and no two robots' bodies overlapping
+    (the filter holds the distance; it cannot make it). UsageError naming the robot(s)."""
+    radius = (params.diameter if params else 0.0) / 2
+    if arena is not None:
+        for name, pose in starts.items():
+            if not arena.contains(pose, radius):
+                raise UsageError(
+                    f"{where}: robot {name} starts at ({pose[0]:g}, {pose[1]:g}), outside the arena "
+                    f"x = [{arena.x[0]:g}, {arena.x[1]:g}], y = [{arena.y[0]:g}, {arena.y[1]:g}] (its body included)"
+                )
+    if params is not None:
+        names = list(starts)
+        for a, first in enumerate(names):
+            for second in names[a + 1 :]:
+                gap = math.dist(starts[first][:2], starts[second][:2])
+                if gap < params.diameter:
+                    raise UsageError(
+                        f"{where}: robots {first} and {second} start {gap:.3f} m apart, closer than their "
+                        f"diameter {params.diameter:g} m"
+                    )
+
+
+# --- closest approach, for the summary and the --no-safety warning --------------------------------------
+
+
+@dataclass(frozen=True)
+class Approach:
+    distance: float  # m, centre to centre (inf for a fleet of one)
+    first: str = ""
+    second: str = ""
+    t: float = math.nan  # s, run time
+
+
+def closest_approach(times: Array, tracks: Mapping[str, Array]) -> Approach:
+    """The closest two robots came: `tracks[name]` (T, 2) centre positions at `times` (T,), one clock."""
+    names = list(tracks)
+    best = Approach(math.inf)
+    for a, first in enumerate(names):
+        for second in names[a + 1 :]:
+            gaps = np.linalg.norm(np.asarray(tracks[first])[:, :2] - np.asarray(tracks[second])[:, :2], axis=1)
+            finite = np.where(np.isfinite(gaps), gaps, np.inf)
+            if finite.size and float(finite.min()) < best.distance:
+                k = int(np.argmin(finite))
+                best = Approach(float(finite[k]), first, second, float(times[k]))
+    return best
+
+
+def no_safety_warning(approach: Approach, diameter: float) -> str:
+    """The warning of `fleet --no-safety`: how close the robots came, against their diameter."""
+    if not math.isfinite(approach.distance):
+        return "safety filter off (--no-safety): one robot, no distances to check"
+    verdict = "they would have touched" if approach.distance < diameter else "no contact"
+    return (
+        f"safety filter off (--no-safety): robots {approach.first} and {approach.second} came within "
+        f"{approach.distance:.3f} m centre to centre at t = {approach.t:.2f} s (diameter {diameter:g} m: {verdict})"
+    )
