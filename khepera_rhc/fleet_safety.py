@@ -130,7 +130,8 @@ class SafetyFilter:
         sample_times = {robot.sample_time for robot in robots}
         if len(sample_times) != 1:
             raise ValueError(f"the robots share one clock, got sample times {sorted(sample_times)}")
-        import clarabel  # noqa: F401  here, before anything moves: the first step does not pay the import
+        import clarabel  # noqa: F401  here, before anything moves: the first step does not pay the imports
+        import scipy.sparse  # noqa: F401
 
         self.params, self.arena, self.robots = params, arena, list(robots)
         self.sample_time = sample_times.pop()
@@ -196,67 +197,98 @@ class SafetyFilter:
 
 
 class _Problem:
-    """One step's constraint rows A z <= b on z = units / scale (2 per robot, (left, right)); the rows that
-    cannot bind anywhere in the wheel box are dropped, and the robots they link form the groups."""
+    """One step's constraint rows A z <= b on z = units / scale (2 per robot, (left, right)). Each row
+    involves one or two robots; a held robot's term moves to the right-hand side, and a row that cannot
+    bind anywhere in the wheel box is dropped. The robots the kept rows link form the groups."""
 
     def __init__(self, owner: SafetyFilter, poses: Array, fixed: Array, held: Array, neighbours: Array):
         self.owner, self.poses, self.fixed, self.neighbours = owner, poses, fixed, neighbours
-        self.held = held  # the held robots' commands in force (rows of the others use them)
+        self.held = held  # the commands in force of the held robots (the others' rows use them)
         params, ts = owner.params, owner.sample_time
         n = len(poses)
         ahead = params.projection
         self.points = poses[:, :2] + ahead * np.column_stack([np.cos(poses[:, 2]), np.sin(poses[:, 2])])
-        # each robot's dp/dt per scaled variable
-        self.jacobians = [point_jacobian(r, th, ahead) * owner.scale for r, th in zip(owner.robots, poses[:, 2])]
+        # each robot's dp/dt per scaled variable, (n, 2, 2)
+        jacobians = np.array([point_jacobian(r, th, ahead) for r, th in zip(owner.robots, poses[:, 2])])
+        jacobians *= owner.scale
         self.bounds = (owner.limits / owner.scale).reshape(-1)
-        rows: list[Array] = []
-        rhs: list[float] = []
-        self.row_robots: list[tuple[int, ...]] = []  # the free robots each row involves
-        self.pair_rows: list[tuple[int, int, int]] = []  # (row, i, j): j >= n is neighbour j - n
-        radius = params.safe_distance + 2 * ahead
-        for i in range(n):
-            for j in range(i + 1, n):
-                diff = self.points[i] - self.points[j]
-                row = np.zeros(2 * n)
-                row[2 * i : 2 * i + 2] = -2 * diff @ self.jacobians[i]
-                row[2 * j : 2 * j + 2] = 2 * diff @ self.jacobians[j]
-                h = float(diff @ diff - radius**2)
-                self._add(rows, rhs, row, float(alpha(h, params.gamma, ts)), i, j)
-        # a neighbour is a disc at its centre: the point ahead keeps D_s + l from it
-        for m, (x, y, vx, vy) in enumerate(neighbours):
-            for i in range(n):
-                diff = self.points[i] - (x, y)
-                row = np.zeros(2 * n)
-                row[2 * i : 2 * i + 2] = -2 * diff @ self.jacobians[i]
-                h = float(diff @ diff - (params.safe_distance + ahead) ** 2)
-                self._add(rows, rhs, row, float(alpha(h, params.gamma, ts) - 2 * diff @ (vx, vy)), i, n + m)
-        arena = owner.arena
-        if arena is not None:
+        first, second = np.triu_indices(n, 1)
+        diff = self.points[first] - self.points[second]
+        h = np.einsum("pk,pk->p", diff, diff) - (params.safe_distance + 2 * ahead) ** 2
+        blocks = [
+            _rows(
+                first,
+                -2 * np.einsum("pk,pkm->pm", diff, jacobians[first]),
+                second,
+                2 * np.einsum("pk,pkm->pm", diff, jacobians[second]),
+                alpha(h, params.gamma, ts),
+                "pair",
+            ),
+        ]
+        if len(neighbours):  # a neighbour is a disc at its centre: the point ahead keeps D_s + l from it
+            robot, other = (a.reshape(-1) for a in np.meshgrid(np.arange(n), np.arange(len(neighbours)), indexing="ij"))
+            diff = self.points[robot] - neighbours[other, :2]
+            h = np.einsum("pk,pk->p", diff, diff) - (params.safe_distance + ahead) ** 2
+            bound = alpha(h, params.gamma, ts) - 2 * np.einsum("pk,pk->p", diff, neighbours[other, 2:])
+            rows = -2 * np.einsum("pk,pkm->pm", diff, jacobians[robot])
+            blocks.append(_rows(robot, rows, n + other, np.zeros_like(rows), bound, "neighbour"))
+        if owner.arena is not None:
             inset = params.safe_distance / 2 + ahead
-            for i in range(n):
-                for axis, low, high in ((0, *arena.x), (1, *arena.y)):
-                    for sign, wall in ((1.0, high), (-1.0, low)):
-                        row = np.zeros(2 * n)
-                        row[2 * i : 2 * i + 2] = sign * self.jacobians[i][axis]
-                        h = sign * (wall - self.points[i, axis]) - inset
-                        self._add(rows, rhs, row, float(alpha(h, WALL_SHARE * params.gamma, ts)), i)
-        self.A = np.array(rows).reshape(-1, 2 * n)
-        self.b = np.array(rhs)
+            robot = np.repeat(np.arange(n), 4)
+            axis = np.tile([0, 0, 1, 1], n)
+            sign = np.tile([1.0, -1.0, 1.0, -1.0], n)
+            wall = np.tile([owner.arena.x[1], owner.arena.x[0], owner.arena.y[1], owner.arena.y[0]], n)
+            h = sign * (wall - self.points[robot, axis]) - inset
+            rows = sign[:, None] * jacobians[robot, axis]
+            blocks.append(
+                _rows(
+                    robot,
+                    rows,
+                    np.full(len(robot), -1),
+                    np.zeros_like(rows),
+                    alpha(h, WALL_SHARE * params.gamma, ts),
+                    "wall",
+                )
+            )
+        self._assemble(blocks, held / owner.scale)
 
-    def _add(self, rows: list[Array], rhs: list[float], row: Array, bound: float, *robots: int) -> None:
+    def _assemble(self, blocks: list[_Rows], held_z: Array) -> None:
         n = len(self.poses)
-        free = [k for k in robots if k < n and not self.fixed[k]]
-        for k in robots:  # a held robot's command is known: its term moves to the right-hand side
-            if k < n and self.fixed[k]:
-                bound -= float(row[2 * k : 2 * k + 2] @ self.held[k]) / self.owner.scale
-                row[2 * k : 2 * k + 2] = 0.0
-        if not free or np.abs(row) @ self.bounds <= bound:  # nothing to choose, or it can never bind
-            return
-        if len(robots) == 2:
-            self.pair_rows.append((len(rows), robots[0], robots[1]))
-        rows.append(row)
-        rhs.append(bound)
-        self.row_robots.append(tuple(free))
+        first = np.concatenate([b.first for b in blocks])
+        second = np.concatenate([b.second for b in blocks])
+        c1 = np.concatenate([b.c1 for b in blocks])
+        c2 = np.concatenate([b.c2 for b in blocks])
+        bound = np.concatenate([b.bound for b in blocks])
+        kinds = np.concatenate([np.full(len(b.first), b.kind) for b in blocks])
+        robot_two = (second >= 0) & (
+            second < n
+        )  # the second party is a robot of this fleet (not a neighbour or a wall)
+        second_index = np.where(robot_two, second, 0)
+        held_one = self.fixed[first]
+        held_two = robot_two & self.fixed[second_index]
+        # a held robot's command is known: its term moves to the right-hand side
+        bound = bound - np.where(held_one, np.einsum("pk,pk->p", c1, held_z[first]), 0.0)
+        bound = bound - np.where(held_two, np.einsum("pk,pk->p", c2, held_z[second_index]), 0.0)
+        c1 = np.where(held_one[:, None], 0.0, c1)
+        c2 = np.where((held_two | ~robot_two)[:, None], 0.0, c2)
+        box = self.bounds.reshape(n, 2)
+        reach = np.einsum("pk,pk->p", np.abs(c1), box[first]) + np.einsum("pk,pk->p", np.abs(c2), box[second_index])
+        keep = reach > bound  # otherwise nothing to choose, or it holds for every command in the box
+        keep &= ~held_one | (robot_two & ~held_two)
+        kept = np.flatnonzero(keep)
+        self.A = np.zeros((len(kept), 2 * n))
+        rows = np.arange(len(kept))
+        for k in range(2):
+            self.A[rows, 2 * first[kept] + k] += c1[kept, k]
+            self.A[rows, 2 * second_index[kept] + k] += c2[kept, k]
+        self.b = bound[kept]
+        one = np.where(held_one[kept], -1, first[kept])
+        two = np.where(robot_two[kept] & ~held_two[kept], second[kept], -1)
+        self.row_robots = [tuple(int(r) for r in pair if r >= 0) for pair in zip(one, two)]
+        # (row, i, j) of the pair and neighbour rows: j >= n is neighbour j - n (the deadlock breaker's view)
+        self.pair_rows = [
+            (row, int(first[k]), int(second[k])) for row, k in enumerate(kept) if kinds[k] in ("pair", "neighbour")
+        ]
 
     def nearest(self) -> Array:
         centres = self.poses[:, :2]
@@ -275,33 +307,32 @@ class _Problem:
     def facing_refused(self, wheels: Array) -> list[int]:
         """Robots whose violated pair row has the other one within +-60 deg of their heading."""
         violated = self.violations(wheels) > 0
+        pairs = np.array([(i, j) for row, i, j in self.pair_rows if violated[row]], dtype=int).reshape(-1, 2)
         n = len(self.poses)
-        found: set[int] = set()
-        for row, i, j in self.pair_rows:
-            if not violated[row]:
-                continue
-            other_j = self.poses[j, :2] if j < n else self.neighbours[j - n, :2]
-            for me, other in ((i, other_j), (j, self.poses[i, :2])):
-                if me >= n:
-                    continue
-                heading = np.array([math.cos(self.poses[me, 2]), math.sin(self.poses[me, 2])])
-                towards = other - self.poses[me, :2]
-                distance = float(np.linalg.norm(towards))
-                if distance > 0 and heading @ towards >= FACING * distance:
-                    found.add(me)
-        return sorted(found)
+        centres = np.vstack([self.poses[:, :2], self.neighbours[:, :2]])
+        me = np.concatenate([pairs[:, 0], pairs[:, 1]])
+        other = np.concatenate([pairs[:, 1], pairs[:, 0]])
+        me, other = me[me < n], other[me < n]  # a neighbour's heading is not ours to bias
+        towards = centres[other] - centres[me]
+        heading = np.column_stack([np.cos(self.poses[me, 2]), np.sin(self.poses[me, 2])])
+        distance = np.linalg.norm(towards, axis=1)
+        ahead = (distance > 0) & (np.einsum("pk,pk->p", heading, towards) >= FACING * distance)
+        return sorted(set(me[ahead].tolist()))
 
     def solve(self, target: Array) -> tuple[Array, Array]:
         """The QP for every group at once; if it fails, each group on its own, and a failed group stops."""
         n = len(self.poses)
-        free = ~self.fixed
-        wheels = np.where(free[:, None], target, self.held)
-        solution = self._qp(np.flatnonzero(free), target)
+        wheels = np.where(self.fixed[:, None], self.held, target)  # a robot no row constrains keeps its target
+        bound = np.zeros(n, dtype=bool)
+        bound[[k for robots in self.row_robots for k in robots]] = True
+        solution = self._qp(np.flatnonzero(bound), target)
         if solution is not None:
-            wheels[free] = solution
+            wheels[bound] = solution
             return wheels, np.zeros(n, dtype=bool)
         stopped = np.zeros(n, dtype=bool)
         for group in self.groups():
+            if not bound[group].any():
+                continue
             part = self._qp(group, target)
             if part is None:
                 wheels[group] = 0.0
@@ -337,9 +368,9 @@ class _Problem:
         if len(robots) == 0:
             return np.zeros((0, 2))
         columns = np.concatenate([[2 * k, 2 * k + 1] for k in robots])
-        mine = [r for r, involved in enumerate(self.row_robots) if involved and set(involved) <= set(robots.tolist())]
-        A = self.A[np.ix_(np.array(mine, dtype=int), columns)] if mine else np.zeros((0, len(columns)))
-        b = self.b[mine]
+        members = set(robots.tolist())
+        mine = np.array([r for r, involved in enumerate(self.row_robots) if set(involved) <= members], dtype=int)
+        A, b = self.A[np.ix_(mine, columns)], self.b[mine]
         bounds = self.bounds[columns]
         width = len(columns)
         A_all = np.vstack([A, np.eye(width), -np.eye(width)])
@@ -348,7 +379,7 @@ class _Problem:
         settings: Any = clarabel.DefaultSettings()
         settings.verbose = False
         solver = clarabel.DefaultSolver(
-            sp.identity(width, format="csc") * 2.0,
+            sp.diags(np.full(width, 2.0), format="csc"),
             -2.0 * z_target,
             sp.csc_matrix(A_all),
             b_all,
@@ -364,12 +395,28 @@ class _Problem:
         return np.asarray(z.reshape(-1, 2) * self.owner.scale, dtype=float)
 
 
+@dataclass(frozen=True)
+class _Rows:
+    """Constraint rows c1 z_first + c2 z_second <= bound; second >= N is a neighbour or (-1) no one."""
+
+    first: Array
+    c1: Array
+    second: Array
+    c2: Array
+    bound: Array
+    kind: str
+
+
+def _rows(first: Array, c1: Array, second: Array, c2: Array, bound: Array, kind: str) -> _Rows:
+    return _Rows(np.asarray(first, dtype=int), c1, np.asarray(second, dtype=int), c2, np.asarray(bound, float), kind)
+
+
 # --- the fleet file's [arena] and [safety] ---------------------------------------------------------------
 
 SAFETY_BOUNDS: dict[str, tuple[float, float, str]] = {
     "diameter": (0.01, 1.0, "m"),
     "margin": (0.0, 0.5, "m"),
-    "gamma": (1e-3, 1e6, ""),
+    "gamma": (1e-3, 1e4, ""),
 }
 
 
@@ -415,10 +462,9 @@ def parse_safety(data: Mapping[str, Any], where: str) -> tuple[Arena | None, Saf
         for key, raw in table.items():
             value = _number(raw, f"{where}: safety.{key}")
             low, high, unit = SAFETY_BOUNDS[key]
+            unit = f" {unit}" if unit else ""
             if not low <= value <= high:
-                raise UsageError(
-                    f"{where}: safety.{key} = {value:g} {unit} is outside {low:g} to {high:g} {unit}".strip()
-                )
+                raise UsageError(f"{where}: safety.{key} = {value:g}{unit} is outside {low:g} to {high:g}{unit}")
             values[key] = value
         params = SafetyParams(**values)
         if arena is not None:
