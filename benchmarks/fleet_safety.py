@@ -251,7 +251,7 @@ def figure(out: Path) -> None:
     import matplotlib.pyplot as plt
     from matplotlib.patches import Circle, Rectangle
 
-    fig, axes = plt.subplots(1, 2, figsize=(11, 5.6))
+    fig, axes = plt.subplots(1, 2, figsize=(11, 6.4))
     for ax, (name, path) in zip(axes, SCENARIOS.items()):
         scenario = load_scenario(path)
         assert scenario.safety is not None and scenario.arena is not None
@@ -268,7 +268,8 @@ def figure(out: Path) -> None:
             colour = colours[i % len(colours)]
             ax.plot(*off.poses[i, :, :2].T, ls=":", color=colour, lw=1)
             ax.plot(*on.poses[i, :, :2].T, color=colour, lw=1.8, label=member.name)
-            ax.plot(*on.poses[i, 0, :2], "o", color=colour, ms=4)
+            ax.plot(*on.poses[i, 0, :2], "o", color=colour, ms=6)  # start
+            ax.plot(*member.trajectory.position(member.trajectory.duration), "x", color=colour, ms=9, mew=2)  # goal
             x, y, th = on.poses[i, closest]
             disc = scenario.safety.diameter / 2
             ax.add_patch(Circle((x, y), disc, fill=False, color=colour, lw=1.2))
@@ -288,7 +289,7 @@ def figure(out: Path) -> None:
         ax.grid(alpha=0.3)
     fig.suptitle(
         f"Safety filter, lockstep simulation (rhc, Ts = {_robot().sample_time:g} s): solid with the filter, "
-        "dotted without;\ndiscs: body (solid) and half of D_s = diameter + margin (dashed)",
+        "dotted without; o start, x goal;\ndiscs: body (solid) and D_s / 2 = (diameter + margin) / 2 (dashed)",
         fontsize=10,
     )
     fig.tight_layout()
