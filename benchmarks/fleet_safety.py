@@ -7,6 +7,7 @@ simulated clock, its controller fed by its odometry, every step's commands passe
 `khepera_rhc.fleet_safety.SafetyFilter` (or not, `--no-safety`) before they are sent.
 
     python benchmarks/fleet_safety.py table            # the docs' table: both scenarios, filter off and on
+    python benchmarks/fleet_safety.py table --latency 20 --jitter 10 --motor-lag 0.05   # simulate's imperfections
     python benchmarks/fleet_safety.py figure [--out docs/figures/fleet-safety.png]
     python benchmarks/fleet_safety.py timing [--robots 4 16] [--steps 200]
 
@@ -35,7 +36,7 @@ from khepera_rhc.metrics import percentiles, tracking_indices
 from khepera_rhc.odometry import Odometry
 from khepera_rhc.reference import ReferenceSource
 from khepera_rhc.run import RunOptions, prepare
-from khepera_rhc.sim import IdealRobot, SimClock
+from khepera_rhc.sim import IdealRobot, SimClock, SimLink
 from khepera_rhc.trajectories import Trajectory
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -139,9 +140,26 @@ class Outcome:
         return float(outside.max())
 
 
-def simulate(scenario: Scenario, safety: bool = True, steps: int | None = None) -> Outcome:
-    """Every robot on one simulated clock; step k: sense all, decide all, filter once, actuate all."""
-    clock = SimClock()
+@dataclass(frozen=True)
+class Imperfections:
+    """simulate's --latency, --jitter (ms) and --motor-lag (s), for every robot (each its own draws)."""
+
+    latency_ms: float = 0.0
+    jitter_ms: float = 0.0
+    motor_lag: float = 0.0
+
+    def __str__(self) -> str:
+        if self == Imperfections():
+            return "ideal"
+        return f"--latency {self.latency_ms:g} --jitter {self.jitter_ms:g} --motor-lag {self.motor_lag:g}"
+
+
+def simulate(
+    scenario: Scenario, safety: bool = True, steps: int | None = None, imperfect: Imperfections = Imperfections()
+) -> Outcome:
+    """Every robot's step k at k Ts of the simulated time: sense all, decide all, filter once, actuate all.
+    Each robot has a clock of its own, set to k Ts at each step, so that one robot's link delay does not
+    delay the others (as the fleet's threads)."""
     members = scenario.members
     n = len(members)
     controllers, sources, devices, odometries, robots = [], [], [], [], []
@@ -150,7 +168,8 @@ def simulate(scenario: Scenario, safety: bool = True, steps: int | None = None) 
         robots.append(_robot())
         source = ReferenceSource(member.trajectory, robots[-1].sample_time)
         start_controller(controller, ReferenceSource(member.trajectory, robots[-1].sample_time), member.start)
-        device = IdealRobot(robots[-1], member.start, clock)
+        link = SimLink(imperfect.latency_ms / 1000, imperfect.jitter_ms / 1000, seed=len(devices))
+        device = IdealRobot(robots[-1], member.start, SimClock(), link=link, motor_lag=imperfect.motor_lag)
         odometries.append(Odometry(robots[-1], member.start, device.read_encoders()))
         controllers.append(controller)
         sources.append(source)
@@ -166,7 +185,8 @@ def simulate(scenario: Scenario, safety: bool = True, steps: int | None = None) 
     stopped = np.zeros((n, count), dtype=bool)
     outcome = Outcome(scenario, safety, times, poses, references, sent, changed, stopped)
     for k in range(count):
-        clock.sleep_until(k * ts)
+        for device in devices:
+            device.clock.sleep_until(k * ts)
         estimates = np.zeros((n, 3))
         nominal = np.zeros((n, 2))
         for i in range(n):
@@ -198,15 +218,16 @@ def _robot():
     return DEFAULT_ROBOT
 
 
-def table(as_json: bool = False) -> list[dict]:
+def table(as_json: bool = False, imperfect: Imperfections = Imperfections()) -> list[dict]:
     rows = []
     limit = _robot().max_speed
     for name, path in SCENARIOS.items():
         scenario = load_scenario(path)
-        off, on = simulate(scenario, safety=False), simulate(scenario, safety=True)
+        off, on = simulate(scenario, False, imperfect=imperfect), simulate(scenario, True, imperfect=imperfect)
         assert scenario.safety is not None
         row = {
             "scenario": name,
+            "robot_model": str(imperfect),
             "robots": len(scenario.members),
             "min_distance_off_m": off.min_distance(),
             "min_distance_on_m": on.min_distance(),
@@ -230,7 +251,7 @@ def table(as_json: bool = False) -> list[dict]:
     print("|---|---|---|---|---|")
     for r in rows:
         print(
-            f"| {r['scenario']}, lockstep | {r['min_distance_off_m']:.3f} m | {r['min_distance_on_m']:.3f} m "
+            f"| {r['scenario']}, lockstep, {r['robot_model']} | {r['min_distance_off_m']:.3f} m | {r['min_distance_on_m']:.3f} m "
             f"(farthest from goal at the end {r['final_error_on_m'] * 1000:.0f} mm) | {r['wheel_violations_on']} "
             f"| {r['iae_off_m_s']:.3f} -> {r['iae_on_m_s']:.3f} |"
         )
@@ -322,7 +343,11 @@ def timing(robot_counts: list[int], steps: int) -> None:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
-    sub.add_parser("table").add_argument("--json", action="store_true")
+    tab = sub.add_parser("table")
+    tab.add_argument("--json", action="store_true")
+    tab.add_argument("--latency", type=float, default=0.0, help="ms, one way, each robot's simulated link")
+    tab.add_argument("--jitter", type=float, default=0.0, help="ms, U(0, J) added to each direction")
+    tab.add_argument("--motor-lag", type=float, default=0.0, help="s, the motors' first-order lag")
     fig = sub.add_parser("figure")
     fig.add_argument("--out", type=Path, default=ROOT / "docs" / "figures" / "fleet-safety.png")
     tim = sub.add_parser("timing")
@@ -330,7 +355,7 @@ def main(argv: list[str] | None = None) -> int:
     tim.add_argument("--steps", type=int, default=200)
     args = parser.parse_args(argv)
     if args.command == "table":
-        table(args.json)
+        table(args.json, Imperfections(args.latency, args.jitter, args.motor_lag))
     elif args.command == "figure":
         figure(args.out)
     else:

@@ -86,6 +86,14 @@ class Neighbour:
     vy: float = 0.0
     age: float = 0.0  # s since the pose was published
 
+    @classmethod
+    def from_state(cls, state: Mapping[str, Any], age: float, robot: RobotParams) -> Neighbour:
+        """From a robot's published state (its logged row: x, y, theta and the command it sent,
+        cmd_left/cmd_right in speed units): its centre moves at v = s (u_L + u_R) / 2 along its heading."""
+        speed = robot.speed_unit * (float(state["cmd_left"]) + float(state["cmd_right"])) / 2
+        theta = float(state["theta"])
+        return cls(float(state["x"]), float(state["y"]), speed * math.cos(theta), speed * math.sin(theta), age)
+
 
 @dataclass(frozen=True)
 class FilterResult:
@@ -409,6 +417,36 @@ class _Rows:
 
 def _rows(first: Array, c1: Array, second: Array, c2: Array, bound: Array, kind: str) -> _Rows:
     return _Rows(np.asarray(first, dtype=int), c1, np.asarray(second, dtype=int), c2, np.asarray(bound, float), kind)
+
+
+class SafetyTally:
+    """The filter's results step by step, for the summary: per robot `min_distance_m`, `safety_steps`
+    (the filter changed its command) and `safety_stops` (its group's QP failed); the solve time p50/p99."""
+
+    def __init__(self, robots: int):
+        self.min_distance = np.full(robots, math.inf)
+        self.steps = np.zeros(robots, dtype=int)
+        self.stops = np.zeros(robots, dtype=int)
+        self.solve_ms: list[float] = []
+
+    def add(self, result: FilterResult) -> None:
+        self.min_distance = np.minimum(self.min_distance, result.nearest)
+        self.steps += result.changed
+        self.stops += result.stopped
+        self.solve_ms.append(result.solve_ms)
+
+    def fields(self, robot: int) -> dict[str, Any]:
+        nearest = float(self.min_distance[robot])
+        return {
+            "min_distance_m": nearest if math.isfinite(nearest) else None,
+            "safety_steps": int(self.steps[robot]),
+            "safety_stops": int(self.stops[robot]),
+        }
+
+    def solve_ms_p50_p99(self) -> list[float | None]:
+        from khepera_rhc.metrics import percentiles
+
+        return percentiles(self.solve_ms, 50, 99)
 
 
 # --- the fleet file's [arena] and [safety] ---------------------------------------------------------------

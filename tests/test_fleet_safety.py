@@ -26,6 +26,7 @@ from khepera_rhc.fleet_safety import (
     Neighbour,
     SafetyFilter,
     SafetyParams,
+    SafetyTally,
     check_starts,
     closest_approach,
     no_safety_warning,
@@ -393,3 +394,29 @@ def test_a_robot_driven_at_a_wall_stops_inside_the_arena(lockstep):
         reached.append(pose[0])
     assert max(reached) <= ARENA.x[1] - PARAMS.diameter / 2
     assert max(reached) > ARENA.x[1] - 0.3  # it did drive up to the wall
+
+
+def test_a_published_state_is_a_neighbour_moving_along_its_heading():
+    state = {"x": 0.2, "y": -0.1, "theta": math.pi / 2, "cmd_left": 100, "cmd_right": 100, "k": 7}
+    neighbour = Neighbour.from_state(state, age=0.05, robot=DEFAULT_ROBOT)
+    speed = 100 * DEFAULT_ROBOT.speed_unit
+    assert (neighbour.x, neighbour.y, neighbour.age) == (0.2, -0.1, 0.05)
+    assert (neighbour.vx, neighbour.vy) == pytest.approx((0.0, speed))
+
+
+def test_the_tally_fills_the_summary_fields():
+    shield = SafetyFilter(PARAMS, ARENA, [DEFAULT_ROBOT] * 3)
+    tally = SafetyTally(3)
+    poses = np.array([[-0.16, 0.0, 0.0], [0.16, 0.0, math.pi], [0.0, 0.8, 0.0]])
+    tally.add(shield.filter(poses, np.array([[150.0, 150.0], [150.0, 150.0], [0.0, 0.0]])))  # head-on: changed
+    poses[:2, 0] = [-0.2, 0.2]
+    tally.add(shield.filter(poses, np.zeros((3, 2))))  # standing still: safe
+    assert tally.fields(0) == {"min_distance_m": pytest.approx(0.32), "safety_steps": 1, "safety_stops": 0}
+    assert tally.fields(2) == {
+        "min_distance_m": pytest.approx(math.hypot(0.16, 0.8)),
+        "safety_steps": 0,
+        "safety_stops": 0,
+    }
+    p50, p99 = tally.solve_ms_p50_p99()
+    assert p50 is not None and p99 is not None and 0 < p50 <= p99
+    assert SafetyTally(1).fields(0)["min_distance_m"] is None  # alone: no distance
