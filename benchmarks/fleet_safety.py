@@ -10,6 +10,7 @@ simulated clock, its controller fed by its odometry, every step's commands passe
     python benchmarks/fleet_safety.py table --latency 20 --jitter 10 --motor-lag 0.05   # simulate's imperfections
     python benchmarks/fleet_safety.py figure [--out docs/figures/fleet-safety.png]
     python benchmarks/fleet_safety.py timing [--robots 4 16] [--steps 200]
+    python benchmarks/fleet_safety.py crowd [--robots 3 4 5 6 8] [--steps 400]
 
 `timing` drives N robots on crossing lines through one point (N = 4, 16) and reports the filter's time per
 step (all robots at once) as a ratio to the `rhc` controller's step (one robot) in the same run.
@@ -340,6 +341,19 @@ def timing(robot_counts: list[int], steps: int) -> None:
         )
 
 
+def crowd(robot_counts: list[int], steps: int) -> None:
+    """N robots from a 0.6 m circle through its centre: do they all arrive?"""
+    print(f"N robots into one point, {steps} steps ({steps * _robot().sample_time:g} s), with the filter")
+    for n in robot_counts:
+        outcome = simulate(line_scenario(n), safety=True, steps=steps)
+        errors = outcome.final_errors()
+        print(
+            f"{n:3d} robots: closest {outcome.min_distance():.3f} m, farthest from its goal at the end "
+            f"{errors.max():.3f} m, {int(np.sum(errors < 0.03))} of {n} arrived (within 30 mm), "
+            f"{int(outcome.stopped.sum())} robot-steps stopped"
+        )
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -353,11 +367,16 @@ def main(argv: list[str] | None = None) -> int:
     tim = sub.add_parser("timing")
     tim.add_argument("--robots", type=int, nargs="+", default=[4, 16])
     tim.add_argument("--steps", type=int, default=200)
+    many = sub.add_parser("crowd")
+    many.add_argument("--robots", type=int, nargs="+", default=[3, 4, 5, 6, 8])
+    many.add_argument("--steps", type=int, default=400)
     args = parser.parse_args(argv)
     if args.command == "table":
         table(args.json, Imperfections(args.latency, args.jitter, args.motor_lag))
     elif args.command == "figure":
         figure(args.out)
+    elif args.command == "crowd":
+        crowd(args.robots, args.steps)
     else:
         timing(args.robots, args.steps)
     return 0

@@ -106,6 +106,19 @@ class FilterResult:
     biased: Array = field(default_factory=lambda: np.zeros(0, dtype=bool))  # (N,) turned right this step
 
 
+def nearest_distances(poses: Array, others: Array | None = None) -> Array:
+    """(N,) m, each robot's centre to the nearest other robot's or `others`' (rows x, y, ...): the CSV's
+    `nearest_m`, with the filter on or off (inf for a robot alone)."""
+    centres = np.atleast_2d(np.asarray(poses, dtype=float))[:, :2]
+    extra = np.zeros((0, 2))
+    if others is not None and np.size(others):
+        extra = np.atleast_2d(np.asarray(others, dtype=float))[:, :2]
+    everyone = np.vstack([centres, extra])
+    distances = np.linalg.norm(centres[:, None, :] - everyone[None, :, :], axis=2)
+    distances[np.arange(len(centres)), np.arange(len(centres))] = np.inf
+    return np.asarray(distances.min(axis=1), dtype=float)
+
+
 def alpha(h: Array | float, gain: float, sample_time: float) -> Array:
     """The barrier's class-K function: gain h^3, capped at h / Ts for h >= 0 (one step cannot cross)."""
     h = np.asarray(h, dtype=float)
@@ -166,7 +179,7 @@ class SafetyFilter:
             raise ValueError("nominal wheel speeds must be finite")
         fixed = np.zeros(n, dtype=bool) if held is None else np.asarray(held, dtype=bool)
         problem = _Problem(self, poses, fixed, wanted, self._neighbours(neighbours))
-        nearest = problem.nearest()
+        nearest = nearest_distances(poses, problem.neighbours)
         biased = np.zeros(n, dtype=bool)
         if problem.satisfied(wanted):
             wheels, stopped, status = wanted, np.zeros(n, dtype=bool), "free"
@@ -297,13 +310,6 @@ class _Problem:
         self.pair_rows = [
             (row, int(first[k]), int(second[k])) for row, k in enumerate(kept) if kinds[k] in ("pair", "neighbour")
         ]
-
-    def nearest(self) -> Array:
-        centres = self.poses[:, :2]
-        others = np.vstack([centres, self.neighbours[:, :2]])
-        distances = np.linalg.norm(centres[:, None, :] - others[None, :, :], axis=2)
-        distances[np.arange(len(centres)), np.arange(len(centres))] = np.inf
-        return np.asarray(distances.min(axis=1), dtype=float)
 
     def violations(self, wheels: Array) -> Array:
         z = wheels.reshape(-1) / self.owner.scale

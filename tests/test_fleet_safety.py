@@ -29,6 +29,7 @@ from khepera_rhc.fleet_safety import (
     SafetyTally,
     check_starts,
     closest_approach,
+    nearest_distances,
     no_safety_warning,
     parse_safety,
 )
@@ -282,6 +283,10 @@ def test_nearest_is_centre_to_centre():
     poses = np.array([[0.0, 0.0, 1.0], [0.3, 0.4, 2.0], [1.0, 0.0, 3.0]])
     result = shield.filter(poses, np.zeros((3, 2)))
     assert result.nearest.tolist() == pytest.approx([0.5, 0.5, math.dist((0.3, 0.4), (1.0, 0.0))])
+    # the same with the filter off (--no-safety fills nearest_m too), and a neighbour counted
+    assert nearest_distances(poses).tolist() == result.nearest.tolist()
+    assert nearest_distances(poses, [[1.0, 0.1]]).tolist() == pytest.approx([0.5, 0.5, 0.1])
+    assert nearest_distances(poses[:1]).tolist() == [math.inf]
 
 
 # --- the fleet file ---------------------------------------------------------------------------------
