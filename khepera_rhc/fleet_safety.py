@@ -84,7 +84,7 @@ class Neighbour:
     y: float
     vx: float = 0.0  # m/s
     vy: float = 0.0
-    age: float = 0.0  # s since the pose was published
+    age: float = 0.0  # s since the pose was published (inf: a robot whose run ended, an obstacle for good)
 
     @classmethod
     def from_state(cls, state: Mapping[str, Any], age: float, robot: RobotParams) -> Neighbour:
@@ -195,9 +195,9 @@ class SafetyFilter:
         """(M, 4): each neighbour's centre now and its velocity; a stale one is still."""
         rows = []
         for nb in neighbours:
-            values = (nb.x, nb.y, nb.vx, nb.vy, nb.age)
-            if not all(math.isfinite(v) for v in values):
-                raise ValueError(f"a neighbour's pose, velocity and age must be finite, got {values}")
+            values = (nb.x, nb.y, nb.vx, nb.vy)
+            if not all(math.isfinite(v) for v in values) or math.isnan(nb.age):
+                raise ValueError(f"a neighbour's pose and velocity must be finite, got {values}, age {nb.age}")
             if nb.age > self.params.neighbour_timeout:
                 rows.append((nb.x, nb.y, 0.0, 0.0))
             else:  # where it is now if it kept its velocity since it published

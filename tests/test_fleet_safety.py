@@ -216,8 +216,7 @@ def test_an_impossible_group_is_stopped_and_the_others_go_on():
     shield = SafetyFilter(PARAMS, ARENA, [DEFAULT_ROBOT, DEFAULT_ROBOT])
     poses = np.array([[0.0, 0.0, 0.0], [0.6, 0.6, math.pi]])
     nominal = np.array([[100.0, 100.0], [80.0, 60.0]])
-    stale = PARAMS.neighbour_timeout + 1.0
-    walls = [Neighbour(0.12, 0.0, age=stale), Neighbour(-0.12, 0.0, age=stale)]
+    walls = [Neighbour(0.12, 0.0, age=PARAMS.neighbour_timeout + 1.0), Neighbour(-0.12, 0.0, age=math.inf)]
     result = shield.filter(poses, nominal, neighbours=walls)
     assert result.stopped.tolist() == [True, False] and result.status == "stopped"
     assert result.wheels[0].tolist() == [0.0, 0.0]
