@@ -281,9 +281,8 @@ class _Problem:
         c2 = np.concatenate([b.c2 for b in blocks])
         bound = np.concatenate([b.bound for b in blocks])
         kinds = np.concatenate([np.full(len(b.first), b.kind) for b in blocks])
-        robot_two = (second >= 0) & (
-            second < n
-        )  # the second party is a robot of this fleet (not a neighbour or a wall)
+        # the second party is a robot of this fleet (not a neighbour, not a wall)
+        robot_two = (second >= 0) & (second < n)
         second_index = np.where(robot_two, second, 0)
         held_one = self.fixed[first]
         held_two = robot_two & self.fixed[second_index]
