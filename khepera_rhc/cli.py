@@ -467,15 +467,37 @@ def fleet(
     mcap: McapOpt = None,
     foxglove: FoxgloveOpt = None,
     overwrite: OverwriteOpt = False,
+    simulate: bool = typer.Option(
+        False,
+        "--simulate",
+        help="every robot simulate's ideal robot on the simulated clock, as fast as the computer allows "
+        "(with --zenoh paced by the wall clock: the other processes' robots move in real time)",
+    ),
+    no_safety: bool = typer.Option(
+        False,
+        "--no-safety",
+        help="turn the fleet file's [safety] filter off (a rehearsal); a warning says how close the robots came",
+    ),
+    latency: float = typer.Option(
+        0.0, "--latency", metavar="MS", help="with --simulate: each robot's link, one-way delay each way, ms"
+    ),
+    jitter: float = typer.Option(0.0, "--jitter", metavar="MS", help="with --simulate: U(0, MS) more delay"),
+    motor_lag: float = typer.Option(
+        0.0, "--motor-lag", metavar="S", help="with --simulate: the simulated motors' first-order lag, s"
+    ),
+    plot: Path | None = typer.Option(
+        None, "--plot", metavar="PNG", help="every robot's path and reference in one figure, drawn at the end"
+    ),
 ) -> None:
     """Drive several robots from one process on one clock (every robot's step k at the same deadline).
-    A robot whose link fails is stopped and dropped while the others go on. Exit code: the worst of the
-    robots' (2 bad input or a link too slow, 1 a run failed, 130 interrupted, 0); one line on stderr
-    for each robot whose run did not end well."""
+    With [safety] in the fleet file, one safety filter keeps the robots apart and inside [arena]. A robot
+    whose link fails is stopped and dropped while the others go on. Exit code: the worst of the robots'
+    (2 bad input or a link too slow, 1 a run failed, 130 interrupted, 0); one line on stderr for each
+    robot whose run did not end well."""
     import contextlib
     import sys
 
-    from khepera_rhc.fleet import FleetOptions, dashboard, robot_options, run_fleet
+    from khepera_rhc.fleet import FleetOptions, dashboard, draw_paths, robot_options, run_fleet
     from khepera_rhc.observers.recording import RecordingOptions
 
     def action() -> int:
@@ -494,6 +516,12 @@ def fleet(
             reference_timeout=reference_timeout,
             dead_time=dead_time,
             overwrite=overwrite,
+            simulate=simulate,
+            safety=not no_safety,
+            latency_ms=latency,
+            jitter_ms=jitter,
+            motor_lag=motor_lag,
+            plot=plot,
         )
         shown = sys.stdout.isatty() if live is None else live
         recording = RecordingOptions(mcap, foxglove, overwrite)
@@ -519,15 +547,25 @@ def fleet(
                 continue
             m = summary.metrics
             error = f" ({summary.error})" if summary.error else ""
+            closest = "" if summary.min_distance_m is None else f", closest {summary.min_distance_m:.3f} m"
             typer.echo(
                 f"{robot.name}: {summary.exit}{error}: {summary.steps} steps, IAE {m['IAE']:.3f}, "
-                f"period p99 {summary.period_ms.get('p99') or 0:.1f} ms, log {summary.log}"
+                f"period p99 {summary.period_ms.get('p99') or 0:.1f} ms{closest}, log {summary.log}"
             )
         for robot in robots:  # one line per robot whose run did not end well, as track's one line
             failure = robot.session.failure()
             if failure is not None:
                 line = _interrupted_line(failure) if isinstance(failure, KeyboardInterrupt) else str(failure)
                 _say(f"khepera-rhc: {robot.name}: {line}", err=True)
+        gate = robots[0].safety if robots else None
+        if gate is not None and gate.warning:
+            _say(f"khepera-rhc: warning: {gate.warning}", err=True)
+        if plot is not None:
+            try:
+                typer.echo(f"figure: {draw_paths(options, robots)}")
+            except UsageError as exc:  # the robots are stopped and their logs complete: the figure failed
+                _say(f"khepera-rhc: {exc}", err=True)
+                code = code or 1
         return code
 
     code = _guarded(action)

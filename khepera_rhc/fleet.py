@@ -15,8 +15,13 @@ FLEET.toml holds one `[[robot]]` table per robot:
     controller = "rhc"          # optional
     config = "k1.toml"          # optional, relative to FLEET.toml
 
+and optionally `[arena]` (x = [min, max], y = [min, max], m) and `[safety]` (diameter, margin, gamma): with
+`[safety]` every step's commands pass through one safety filter (`SafetyGate`, khepera_rhc/fleet_safety.py,
+docs/fleet-safety.md) after every robot has decided and before any robot's command is sent.
+
 Each robot's run is a `run.RunSession`, as `track`'s is: the same log, summary, observers and way
-out. The fleet only schedules their steps.
+out. The fleet only schedules their steps. With `simulate`, every robot is `simulate`'s ideal robot on a
+simulated clock of its own (paced by the wall clock with Zenoh, whose other robots move in real time).
 
 Exit code: the worst of the robots' outcomes (results.worst_exit_code), 2 (bad input, before anything
 moves; a link too slow for Ts) over 1 (a robot's run failed) over 130 (interrupted) over 0.
@@ -25,6 +30,8 @@ moves; a link too slow for Ts) over 1 (a robot's run failed) over 130 (interrupt
 from __future__ import annotations
 
 import contextlib
+import functools
+import logging
 import math
 import os
 import re
@@ -33,16 +40,41 @@ import threading
 import time
 import tomllib
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any  # Any: TOML values, and the zenoh extra's session
+
+import numpy as np
 
 from khepera_rhc.errors import UsageError
+from khepera_rhc.fleet_safety import (
+    Approach,
+    Arena,
+    FilterResult,
+    Neighbour,
+    SafetyFilter,
+    SafetyParams,
+    SafetyTally,
+    check_starts,
+    nearest_distances,
+    no_safety_warning,
+    parse_safety,
+)
 from khepera_rhc.interrupts import interrupts
+from khepera_rhc.loop import Gated
 from khepera_rhc.observers import RunObserver, StepEvent
+from khepera_rhc.odometry import arc_step
+from khepera_rhc.params import RobotParams
 from khepera_rhc.results import RunMode, RunSummary, worst_code
-from khepera_rhc.run import STREAMED, Prepared, RunOptions, RunSession, prepare
+from khepera_rhc.run import STREAMED, DeviceFactory, Prepared, RunOptions, RunSession, prepare
 from khepera_rhc.runlog import StepRow
+
+if TYPE_CHECKING:
+    from drivers.device import Clock
+    from khepera_rhc.loop import RobotDevice
+    from khepera_rhc.observers.zenoh_io import OtherRobots
+
+log = logging.getLogger(__name__)
 
 ROBOT_KEYS = ("name", "port", "mock", "trajectory", "start", "controller", "config")
 START_MARGIN = 0.05  # s between the last robot's first read and the fleet's step 0
@@ -60,6 +92,12 @@ class FleetOptions:
     reference_timeout: float = 0.5
     dead_time: float = 1.0
     overwrite: bool = False  # replace existing logs and summaries (and the --mcap file)
+    simulate: bool = False  # every robot simulate's ideal robot, on the simulated clock
+    safety: bool = True  # False (--no-safety): the fleet file's [safety] filter off, the distances still measured
+    latency_ms: float = 0.0  # with simulate: each robot's simulated link, as simulate's --latency
+    jitter_ms: float = 0.0
+    motor_lag: float = 0.0  # s
+    plot: Path | None = None  # every robot's path in one figure, drawn at the end (refused before if it cannot be)
 
 
 def _start_text(value: Any, where: str) -> str:  # Any: a TOML value, checked here
@@ -79,17 +117,7 @@ def robot_options(fleet: FleetOptions, log_dir: Path) -> list[RunOptions]:
     """FLEET.toml -> one RunOptions per robot, every field checked; UsageError (exit 2) for bad input."""
     from khepera_rhc.trajectories import BUILTIN
 
-    try:
-        data = tomllib.loads(fleet.path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise UsageError(f"fleet file {fleet.path} does not exist") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise UsageError(f"fleet file {fleet.path} cannot be read: {exc}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise UsageError(f"fleet file {fleet.path}: {exc}") from None
-    unknown = sorted(set(data) - {"robot"})
-    if unknown:
-        raise UsageError(f"fleet file {fleet.path}: unknown table(s) {', '.join(unknown)}; it holds [[robot]] tables")
+    data = read_fleet_file(fleet.path)
     tables = data.get("robot")
     if not isinstance(tables, list) or not tables or not all(isinstance(t, dict) for t in tables):
         raise UsageError(f"fleet file {fleet.path}: needs at least one [[robot]] table")
@@ -143,9 +171,12 @@ def robot_options(fleet: FleetOptions, log_dir: Path) -> list[RunOptions]:
                 start=None if start is None else _start_text(start, where),
                 duration=fleet.duration,
                 log=log_dir / f"{name}.csv",
-                mode=RunMode.track,
-                port=port,
-                mock=mock,
+                mode=RunMode.simulate if fleet.simulate else RunMode.track,
+                port=None if fleet.simulate else port,  # simulated: the ideal robot in its place
+                mock=mock and not fleet.simulate,
+                latency_ms=fleet.latency_ms,
+                jitter_ms=fleet.jitter_ms,
+                motor_lag=fleet.motor_lag,
                 dead_time=fleet.dead_time,
                 name=name,
                 zenoh=fleet.zenoh or streamed,
@@ -156,6 +187,24 @@ def robot_options(fleet: FleetOptions, log_dir: Path) -> list[RunOptions]:
             )
         )
     return options
+
+
+def read_fleet_file(path: Path) -> dict[str, Any]:
+    """The fleet file's tables: [[robot]], and optionally [arena] and [safety]."""
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise UsageError(f"fleet file {path} does not exist") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise UsageError(f"fleet file {path} cannot be read: {exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise UsageError(f"fleet file {path}: {exc}") from None
+    unknown = sorted(set(data) - {"robot", "arena", "safety"})
+    if unknown:
+        raise UsageError(
+            f"fleet file {path}: unknown table(s) {', '.join(unknown)}; it holds [[robot]] tables, [arena] and [safety]"
+        )
+    return data
 
 
 def _port_identity(port: str) -> str:
@@ -198,6 +247,7 @@ class FleetRobot:
     last: LastRow = field(default_factory=LastRow)
     thread: threading.Thread | None = None
     gate: SenseGate | None = None
+    safety: SafetyGate | None = None
 
     @property
     def prepared(self) -> Prepared:
@@ -221,6 +271,8 @@ class FleetRobot:
         """Stopped and dropped from the fleet: nobody waits for its reads any more."""
         if self.gate is not None:
             self.gate.drop(self.name)
+        if self.safety is not None:
+            self.safety.drop(self.name)
         return self.session.close()
 
 
@@ -252,6 +304,182 @@ class SenseGate:
 
 
 GATE_SHARE = 0.2  # of Ts: the longest a robot's compute waits for the others' encoder reads
+DECIDE_SHARE = 0.6  # of Ts after the deadline: the safety filter runs then at the latest, without the late
+
+
+class SafetyGate:
+    """The fleet's safety filter between every robot's decision and its command (docs/fleet-safety.md).
+
+    Each robot's step k calls `decided` with its pose and the command its decision wants, and waits until
+    every robot still running has done so (in real time at most until DECIDE_SHARE of the step; on the
+    simulated clock as long as it takes: lockstep). Then one filter call on all the robots gives each its
+    command. A robot that missed the window was passed to the filter as held (the command it was last given
+    in force, its pose coasted there from its last reading) and sends that command again; a robot whose
+    encoder read failed is held the same way and sends nothing; a robot whose run ended is a stopped
+    obstacle at its last pose. `shield` None (--no-safety): the commands pass unchanged, the distances
+    are still measured. If the filter itself fails, every robot is stopped that step."""
+
+    def __init__(
+        self,
+        names: Sequence[str],
+        robots: Sequence[RobotParams],
+        starts: Sequence[Sequence[float]],
+        shield: SafetyFilter | None,
+        window: float | None,
+        params: SafetyParams,
+        neighbours: Callable[[], Sequence[Neighbour]] = lambda: (),
+    ):
+        self.names = list(names)
+        self.params = params
+        self.robots = list(robots)
+        self.shield, self.window, self.neighbours = shield, window, neighbours
+        self.sample_time = self.robots[0].sample_time
+        self.start = 0.0  # step k's deadline is start + k Ts (set by the fleet before step 0)
+        n = len(self.names)
+        self._index = {name: i for i, name in enumerate(self.names)}
+        self._done_lock = threading.Condition()
+        self._active = set(range(n))
+        self._poses = np.array(starts, dtype=float).reshape(n, 3)  # each robot's last reading (or start)
+        self._pose_step = np.full(n, -1)  # the step of that reading
+        self._in_force = np.zeros((n, 2))  # the command each robot was last given (0, 0 before its first)
+        self._nearest = np.full(n, math.inf)
+        self._entries: dict[int, tuple[np.ndarray | None, tuple[int, int] | None]] = {}  # the open step's
+        self._open = self._done = -1
+        self._results: dict[int, dict[int, Gated]] = {}  # the last steps' commands, per step and robot
+        self.tally = SafetyTally(n)
+        self.closest = Approach(math.inf)  # between this fleet's robots (the --no-safety warning)
+
+    def for_robot(self, name: str) -> Callable[[int, np.ndarray, tuple[int, int] | None, bool], Gated]:
+        i = self._index[name]
+        return lambda k, pose, target, fresh: self.decided(i, k, pose, target, fresh)
+
+    def decided(self, i: int, k: int, pose: np.ndarray, target: tuple[int, int] | None, fresh: bool) -> Gated:
+        """Robot i's step k: its pose (`fresh`: read this step) and the command it wants (None: nothing
+        to send); returns what to send, once the filter has run for step k."""
+        pose = np.asarray(pose, dtype=float)
+        with self._done_lock:
+            if k <= self._done:  # step k was filtered without it: it was held
+                return self._late(i, target)
+            if k > self._open:
+                self._open, self._entries = k, {}
+            self._entries[i] = (pose if fresh and np.all(np.isfinite(pose)) else None, target)
+            self._done_lock.notify_all()
+            timeout = None
+            if self.window is not None:
+                timeout = max(0.0, self.start + k * self.sample_time + self.window - time.monotonic())
+            self._done_lock.wait_for(lambda: self._done >= k or self._active <= set(self._entries), timeout)
+            if self._done < k:  # the last robot in, or the first whose window ended
+                self._filter(k)
+                self._done_lock.notify_all()
+            mine = self._results.get(k, {}).get(i)
+            return mine if mine is not None else self._late(i, target)
+
+    def drop(self, name: str) -> None:
+        """A robot whose run ended: stopped, an obstacle where it was; nobody waits for it."""
+        with self._done_lock:
+            i = self._index[name]
+            self._active.discard(i)
+            self._in_force[i] = 0.0
+            self._done_lock.notify_all()
+
+    def _late(self, i: int, target: tuple[int, int] | None) -> Gated:
+        held = tuple(int(v) for v in self._in_force[i])
+        changed = target is not None and held != target
+        if self.shield is not None:
+            self.tally.steps[i] += changed
+        return Gated(
+            None if target is None else (held[0], held[1]),
+            None if self.shield is None else int(changed),
+            _metres(self._nearest[i]),
+        )
+
+    def _coasted(self, i: int, k: int) -> np.ndarray:
+        """Robot i's last reading moved on at the command in force to step k (a held robot's pose)."""
+        robot = self.robots[i]
+        seconds = (k - max(int(self._pose_step[i]), 0)) * self.sample_time if self._pose_step[i] >= 0 else 0.0
+        left, right = self._in_force[i] * robot.speed_unit * seconds
+        return arc_step(self._poses[i], float(left), float(right), robot.wheel_distance)
+
+    def _filter(self, k: int) -> None:
+        n = len(self.names)
+        poses = np.zeros((n, 3))
+        held = np.ones(n, dtype=bool)
+        nominal = self._in_force.copy()
+        for i in range(n):
+            pose, target = self._entries.get(i, (None, None))
+            if pose is not None:
+                self._poses[i], self._pose_step[i] = pose, k
+                poses[i] = pose
+            else:
+                poses[i] = self._coasted(i, k)
+            if i in self._entries and target is not None and i in self._active:
+                held[i], nominal[i] = False, target
+        neighbours = list(self.neighbours())
+        result = self._filtered(poses, nominal, neighbours, held)
+        self.tally.add(result)
+        self._nearest = result.nearest
+        results = self._results[k] = {}
+        self._results.pop(k - 2, None)
+        for i in range(n):
+            if held[i]:
+                send = None
+            else:
+                send = (_units(result.wheels[i][0], self.robots[i]), _units(result.wheels[i][1], self.robots[i]))
+                self._in_force[i] = send
+            safety = None if self.shield is None else int(bool(result.changed[i]))
+            results[i] = Gated(send, safety, _metres(result.nearest[i]))
+        self._note_closest(poses, k)
+        self._done = k
+
+    def _filtered(
+        self, poses: np.ndarray, nominal: np.ndarray, neighbours: list[Neighbour], held: np.ndarray
+    ) -> FilterResult:
+        n = len(poses)
+        if self.shield is None:
+            others = np.array([(nb.x, nb.y) for nb in neighbours]).reshape(-1, 2)
+            quiet = np.zeros(n, dtype=bool)
+            return FilterResult(nominal, quiet, quiet.copy(), nearest_distances(poses, others), 0.0)
+        try:
+            return self.shield.filter(poses, nominal, neighbours, held)
+        except Exception as exc:  # noqa: BLE001 - a filter that fails stops the robots, it never lets them through
+            log.warning("the safety filter failed at this step (%s): every robot stopped", exc)
+            stopped = ~held
+            wheels = np.where(held[:, None], nominal, 0.0)
+            return FilterResult(wheels, stopped.copy(), stopped, nearest_distances(poses), 0.0, "stopped")
+
+    def _note_closest(self, poses: np.ndarray, k: int) -> None:
+        centres = poses[:, :2]
+        gaps = np.linalg.norm(centres[:, None] - centres[None], axis=2)
+        gaps[np.diag_indices(len(centres))] = math.inf
+        i, j = np.unravel_index(int(np.argmin(gaps)), gaps.shape)
+        if gaps[i, j] < self.closest.distance:
+            first, second = sorted((int(i), int(j)))
+            self.closest = Approach(float(gaps[i, j]), self.names[first], self.names[second], k * self.sample_time)
+
+    @property
+    def warning(self) -> str | None:
+        """With the filter off (--no-safety): how close the robots came."""
+        return None if self.shield is not None else no_safety_warning(self.closest, self.params.diameter)
+
+    def summary_fields(self, name: str) -> dict[str, Any]:
+        """Robot `name`'s summary keys: min_distance_m, and with the filter on safety_steps, safety_stops
+        and the filter's solve time p50/p99 (the fleet's: one call a step for every robot)."""
+        with self._done_lock:
+            fields = self.tally.fields(self._index[name])
+            if self.shield is None:
+                return {"min_distance_m": fields["min_distance_m"]}
+            p50, p99 = self.tally.solve_ms_p50_p99()
+            return {**fields, "safety_solve_ms": {"p50": p50, "p99": p99}}
+
+
+def _units(value: float, robot: RobotParams) -> int:
+    from khepera_rhc.decision import clamp_units
+
+    return clamp_units(float(value), robot.max_speed)
+
+
+def _metres(value: float) -> float | None:
+    return float(value) if math.isfinite(value) else None
 
 
 Display = Callable[[Sequence[FleetRobot]], contextlib.AbstractContextManager[Callable[[], None]]]
@@ -266,7 +494,12 @@ def run_fleet(
     moves. `extra_observers(prepared)` adds observers per robot (recorders)."""
     if fleet.duration is not None and not (math.isfinite(fleet.duration) and fleet.duration > 0):
         raise UsageError(f"--duration must be a positive number of seconds, got {fleet.duration}")
+    if not fleet.simulate and (fleet.latency_ms or fleet.jitter_ms or fleet.motor_lag):
+        raise UsageError("--latency, --jitter and --motor-lag are the simulated robots': they need --simulate")
     log_dir = fleet.log_dir or default_log_dir()
+    arena, params = parse_safety(read_fleet_file(fleet.path), str(fleet.path))
+    if fleet.plot is not None:
+        _check_plot(fleet.plot, fleet.overwrite)
     prepared = []
     for options in robot_options(fleet, log_dir):
         with _in_fleet_file(f"{fleet.path}, robot {options.name}"):
@@ -275,19 +508,28 @@ def run_fleet(
     if len(sample_times) != 1:
         raise UsageError(f"the robots of a fleet share one clock: one sample time for all, got {sorted(sample_times)}")
     ts = sample_times.pop()
+    check_starts({p.options.name: p.start_pose for p in prepared}, arena, params, str(fleet.path))
+    # Simulated robots with Zenoh share the wall clock's pace: the other processes' robots move in real time.
+    paced = fleet.simulate and any(p.uses_zenoh for p in prepared)
+    origin = time.monotonic()
+    safety = _safety_gate(fleet, prepared, arena, params)
     abort = threading.Event()  # the fleet itself failed: every robot ends at its next step
-    gate = SenseGate([p.options.name for p in prepared], GATE_SHARE * ts)
+    # On the simulated clock nothing waits for a read: the sense gate is real time's.
+    gate = None if fleet.simulate else SenseGate([p.options.name for p in prepared], GATE_SHARE * ts)
     robots: list[FleetRobot] = []
-    for p in prepared:  # every offline stage before anything connects: a failure is bad input
+    for number, p in enumerate(prepared):  # every offline stage before anything connects: a failure is bad input
         with _in_fleet_file(f"{fleet.path}, robot {p.options.name}"):
             session = RunSession(
                 p,
                 [*extra_observers(p)],
+                _simulated(origin if paced else None, number) if fleet.simulate else None,
                 stop_requested=lambda: interrupts.stop_requested() or abort.is_set(),
-                after_sense=_gate_for(gate, p.options.name),
+                after_sense=None if gate is None else _gate_for(gate, p.options.name),
                 cpu_of_thread=True,
+                command_gate=None if safety is None else safety.for_robot(p.options.name),
+                summary_fields=None if safety is None else functools.partial(safety.summary_fields, p.options.name),
             )
-        robots.append(FleetRobot(session, gate=gate))
+        robots.append(FleetRobot(session, gate=gate, safety=safety))
     with contextlib.ExitStack() as stack:
         zenoh_session = None
         if any(p.uses_zenoh for p in prepared):
@@ -295,6 +537,9 @@ def run_fleet(
 
             zenoh_session = zenoh_io.open_session(zenoh_io.ZenohSettings(fleet.zenoh_connect, fleet.zenoh_listen))
             stack.callback(zenoh_session.close)  # after every robot's summary went out on it
+            if safety is not None:  # the robots of other processes are neighbours
+                others = zenoh_io.OtherRobots(zenoh_session, {p.options.name for p in prepared})
+                safety.neighbours = _neighbours(others, prepared[0].config.robot, fleet.reference_timeout)
         switch_interval = sys.getswitchinterval()
         # A robot's thread that wakes at its deadline while another computes waits for the GIL up to
         # the switch interval (5 ms by default): that much jitter on its period. 0.5 ms bounds it.
@@ -309,7 +554,7 @@ def run_fleet(
             with interrupts.installed():
                 interrupts.poll()
                 try:
-                    _drive(robots, ts, display)
+                    _drive(robots, ts, display, safety, fleet.simulate)
                 finally:
                     abort.set()
                     interrupts.disarm()
@@ -322,11 +567,46 @@ def run_fleet(
     return worst_code(robot.session.exit_code for robot in robots), robots
 
 
+def _check_plot(plot: Path, overwrite: bool) -> None:
+    """Before anything moves: the figure can be drawn, and replaces nothing unless --overwrite."""
+    import importlib.util
+
+    from khepera_rhc.plots import MATPLOTLIB_MISSING
+
+    if plot.suffix.lower() != ".png":
+        raise UsageError(f"--plot {plot}: the figure is a PNG file; give a .png path")
+    if os.path.lexists(plot) and not (overwrite and plot.is_file()):
+        raise UsageError(f"--plot {plot} exists; pass --overwrite to replace it, or choose another path")
+    if importlib.util.find_spec("matplotlib") is None:
+        raise UsageError(MATPLOTLIB_MISSING)
+
+
+def draw_paths(fleet: FleetOptions, robots: Sequence[FleetRobot]) -> Path:
+    """--plot: every robot's logged path in one figure, the arena and the bodies at the closest instant."""
+    from khepera_rhc.plots import draw_fleet
+
+    assert fleet.plot is not None
+    arena, params = parse_safety(read_fleet_file(fleet.path), str(fleet.path))
+    logs = {robot.name: robot.session.log.path for robot in robots if robot.session.log is not None}
+    filtered = "off" if params is None or not fleet.safety else "on"
+    mode = "simulated" if fleet.simulate else "real time"
+    return draw_fleet(
+        logs,
+        fleet.plot,
+        None if arena is None else (arena.x, arena.y),
+        None if params is None else params.diameter,
+        None if params is None else params.safe_distance,
+        title=f"{fleet.path.name}, {len(logs)} robots, {mode}, safety filter {filtered}",
+    )
+
+
 def _gate_for(gate: SenseGate, name: str) -> Callable[[int], None]:
     return lambda k: gate.sensed(name, k)
 
 
-def _drive(robots: list[FleetRobot], ts: float, display: Display | None) -> None:
+def _drive(
+    robots: list[FleetRobot], ts: float, display: Display | None, safety: SafetyGate | None, simulated: bool
+) -> None:
     from drivers.device import WallClock
 
     clock = WallClock()
@@ -337,13 +617,74 @@ def _drive(robots: list[FleetRobot], ts: float, display: Display | None) -> None
             robot.close()
     with display(robots) if display else contextlib.nullcontext(lambda: None) as refresh:
         start = clock.monotonic() + START_MARGIN  # one clock: every robot's step k at start + k Ts
+        if simulated:  # the simulated clocks: each robot's own, all counting from 0 (or one origin, paced)
+            start = max([r.session.loop.clock.monotonic() for r in ready if r.session.loop], default=0.0) + START_MARGIN
+        if safety is not None:
+            safety.start = start
         for robot in ready:
             robot.thread = threading.Thread(target=_steps, args=(robot, start, ts), name=f"robot-{robot.name}")
             robot.thread.start()
-        while any(r.thread is not None and r.thread.is_alive() for r in ready):
-            time.sleep(0.25)
+        while True:
+            running = [r.thread for r in ready if r.thread is not None and r.thread.is_alive()]
+            if not running:
+                break
+            running[0].join(timeout=0.25)  # a simulated fleet may end within a second: not a fixed sleep
             refresh()
         refresh()
+
+
+def _safety_gate(
+    fleet: FleetOptions, prepared: Sequence[Prepared], arena: Arena | None, params: SafetyParams | None
+) -> SafetyGate | None:
+    """With [safety] in the fleet file: the gate, with the filter (or without it: --no-safety)."""
+    if params is None:
+        return None
+    robots = [p.config.robot for p in prepared]
+    params = replace(params, neighbour_timeout=fleet.reference_timeout)
+    shield = SafetyFilter(params, arena, robots) if fleet.safety else None
+    window = None if fleet.simulate else DECIDE_SHARE * robots[0].sample_time  # simulated: lockstep
+    names, starts = [p.options.name for p in prepared], [p.start_pose for p in prepared]
+    return SafetyGate(names, robots, starts, shield, window, params)
+
+
+def _simulated(paced_origin: float | None, seed: int) -> DeviceFactory:
+    """simulate's ideal robot on a simulated clock of its own (paced from `paced_origin` by the wall
+    clock, when given), its link's jitter drawn from a seed of its own."""
+
+    @contextlib.contextmanager
+    def device(prepared: Prepared) -> Iterator[tuple[RobotDevice, Clock]]:
+        from khepera_rhc.sim import IdealRobot, PacedClock, SimClock, SimLink
+
+        options, robot = prepared.options, prepared.config.robot
+        clock = SimClock() if paced_origin is None else PacedClock(paced_origin)
+        link = SimLink(options.latency_ms / 1000, options.jitter_ms / 1000, seed=seed)
+        yield IdealRobot(robot, prepared.start_pose, clock, robot.max_speed, link, options.motor_lag), clock
+
+    return device
+
+
+def _neighbours(others: OtherRobots, robot: RobotParams, timeout: float) -> Callable[[], list[Neighbour]]:
+    """The robots of other processes as the filter's neighbours; a warning when one falls silent."""
+    silent: set[str] = set()
+
+    def neighbours() -> list[Neighbour]:
+        now = time.monotonic()
+        out = []
+        for name, (state, received, ended) in sorted(others.latest().items()):
+            age = math.inf if ended else now - received
+            if age > timeout and name not in silent:
+                silent.add(name)
+                # a neighbour whose run ended is news (-v); one gone silent mid-run is a warning
+                level = logging.INFO if ended else logging.WARNING
+                why = "ended its run" if ended else f"silent for {age:.1f} s (--reference-timeout {timeout:g} s)"
+                where = f"({state['x']:.3f}, {state['y']:.3f})"
+                log.log(level, "neighbour %s %s: kept as an obstacle at its last pose %s", name, why, where)
+            elif age <= timeout:
+                silent.discard(name)
+            out.append(Neighbour.from_state(state, age, robot))
+        return out
+
+    return neighbours
 
 
 def _steps(robot: FleetRobot, start: float, ts: float) -> None:

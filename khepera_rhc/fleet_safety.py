@@ -123,7 +123,7 @@ def alpha(h: Array | float, gain: float, sample_time: float) -> Array:
     """The barrier's class-K function: gain h^3, capped at h / Ts for h >= 0 (one step cannot cross)."""
     h = np.asarray(h, dtype=float)
     cubic = gain * h**3
-    return np.where(h >= 0, np.minimum(cubic, h / sample_time), cubic)
+    return np.asarray(np.where(h >= 0, np.minimum(cubic, h / sample_time), cubic), dtype=float)
 
 
 def point_jacobian(robot: RobotParams, theta: float, projection: float) -> Array:
@@ -164,7 +164,7 @@ class SafetyFilter:
         poses: Array,
         nominal: Array,
         neighbours: Sequence[Neighbour] = (),
-        held: Sequence[bool] | None = None,
+        held: Sequence[bool] | Array | None = None,
     ) -> FilterResult:
         """poses (N, 3) of the axle centres; nominal (N, 2) speed units (left, right), the controllers'
         commands before the clamp. `held[i]`: robot i keeps the command in force this step (its nominal;

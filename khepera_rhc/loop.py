@@ -139,6 +139,21 @@ def start_controller(controller: Controller, source: Reference, start_pose: Sequ
         raise UsageError(f"cannot start controller {controller.name}: {invalid_reason(exc)}") from None
 
 
+@dataclass(frozen=True)
+class Gated:
+    """What a fleet's safety filter made of one step's command: the command to send (None: nothing, the
+    one in force stays), and the row's `safety` and `nearest_m`."""
+
+    target: tuple[int, int] | None
+    safety: int | None = None
+    nearest_m: float | None = None
+
+
+# A fleet's safety filter, told every step (k, the pose, the command the decision wants or None, whether
+# the pose is this step's reading); it may wait for the other robots' commands of step k.
+CommandGate = Callable[[int, np.ndarray, "tuple[int, int] | None", bool], Gated]
+
+
 @dataclass
 class LoopConfig:
     steps: int
@@ -148,6 +163,7 @@ class LoopConfig:
     stop_requested: Callable[[], bool] = lambda: False  # polled at step boundaries (Ctrl-C, SIGTERM)
     remote_stop: Callable[[], bool] = lambda: False  # polled at step boundaries: a stop over Zenoh
     after_sense: Callable[[int], None] | None = None  # told step k has read its encoders (a fleet's gate)
+    command_gate: CommandGate | None = None  # between the decision and the actuation (a fleet's safety filter)
 
 
 StepCallback = Callable[[StepEvent], None]  # an observer's on_step (the run's Observers fan-out)
@@ -391,14 +407,17 @@ class ControlLoop:
                     if decision.invalid is not None:
                         raise InvalidCommand(decision.invalid)
         except (InvalidCommand, FloatingPointError, OverflowError) as exc:
-            status, stats.error = StepStatus.invalid, invalid_reason(exc)
+            status, stats.error, target = StepStatus.invalid, invalid_reason(exc), None
         else:
             if decision is not None:
                 stats.clamps += decision.clamped
                 stats.violations += decision.beyond_limit(robot.max_speed)
                 stats.fallbacks += status == StepStatus.fallback
-            if target is not None:
-                status, delay_ms = self._actuate(target, status, replied, sampled, actuate_by)
+        gated = Gated(target)
+        if self.config.command_gate is not None:  # every step, so the fleet never waits for this robot
+            gated = self.config.command_gate(k, pose, target, enc is not None)
+        if gated.target is not None:
+            status, delay_ms = self._actuate(gated.target, status, replied, sampled, actuate_by)
         stats.failed_steps += status in (StepStatus.sense_fail, StepStatus.actuate_fail)
         stats.max_abs_cmd = max(stats.max_abs_cmd, abs(self.sent[0]), abs(self.sent[1]))
         # A miss: this step's work ran into the next step's slot.
@@ -428,6 +447,8 @@ class ControlLoop:
             late_ms=(step_start - deadline) * 1000,
             t_sample=sampled - self.start,
             delay_ms=delay_ms,
+            safety=gated.safety,
+            nearest_m=gated.nearest_m,
         )
         return row, None if decision is None else decision.command
 

@@ -238,6 +238,13 @@ def draw_run(
         inset.grid(True, alpha=0.3)
         inset.set_title(f"after t = {t[mask][0]:.1f} s (mm)", fontsize=8)
 
+    return _save(fig, out_path)
+
+
+def _save(fig: Any, out_path: Path) -> Path:  # Any: a matplotlib Figure (imported only when drawing)
+    import matplotlib.pyplot as plt
+
+    out_path = Path(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     try:
         fig.savefig(out_path, dpi=110, format="png")
@@ -260,3 +267,94 @@ def draw_log(log_path: Path, out_path: Path) -> Path:
         return draw_run(rows, out_path, summary_beside(Path(log_path)))
     except ValueError as exc:
         raise UsageError(f"{log_path}: {exc}") from None
+
+
+def draw_fleet(
+    logs: Mapping[str, Path],
+    out_path: Path,
+    arena: tuple[tuple[float, float], tuple[float, float]] | None = None,
+    diameter: float | None = None,
+    safe_distance: float | None = None,
+    title: str = "fleet",
+) -> Path:
+    """Every robot of a fleet in one figure: its path (solid, from its log) and its reference (dotted), o
+    its start, x its last reference point, the arena's rectangle, and every robot's body (and D_s / 2,
+    dashed) at the instant two robots came closest (the logs' `nearest_m`, else the poses at equal k)."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+        from matplotlib.patches import Circle, Rectangle
+    except ImportError:
+        raise UsageError(MATPLOTLIB_MISSING) from None
+    from khepera_rhc.runlog import read_log
+
+    columns = {}
+    for name, path in logs.items():
+        try:
+            columns[name] = to_columns(read_log(path), ("k", "x", "y", "theta", "x_ref", "y_ref", "nearest_m"))
+        except (OSError, ValueError) as exc:
+            raise UsageError(f"cannot read the run log {path}: {exc}") from None
+    closest_k, closest = _closest_step(columns)
+    fig, ax = plt.subplots(figsize=(7.5, 7.0))
+    if arena is not None:
+        (x0, x1), (y0, y1) = arena
+        ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, color="0.4", lw=1.2, label="arena"))
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for number, (name, cols) in enumerate(columns.items()):
+        colour = colours[number % len(colours)]
+        ax.plot(cols["x_ref"], cols["y_ref"], ls=":", color=colour, lw=1)
+        ax.plot(cols["x"], cols["y"], color=colour, lw=1.8, label=name)
+        if len(cols["x"]):
+            ax.plot(cols["x"][0], cols["y"][0], "o", color=colour, ms=6)
+        finite = np.isfinite(cols["x_ref"]) & np.isfinite(cols["y_ref"])
+        if finite.any():
+            ax.plot(cols["x_ref"][finite][-1], cols["y_ref"][finite][-1], "x", color=colour, ms=9, mew=2)
+        at = np.flatnonzero(cols["k"] == closest_k)
+        if diameter is not None and at.size:
+            x, y, theta = (float(cols[c][at[0]]) for c in ("x", "y", "theta"))
+            ax.add_patch(Circle((x, y), diameter / 2, fill=False, color=colour, lw=1.2))
+            if safe_distance is not None:
+                ax.add_patch(Circle((x, y), safe_distance / 2, fill=False, color=colour, lw=0.6, ls="--"))
+            ax.arrow(
+                x, y, 0.6 * diameter * math.cos(theta), 0.6 * diameter * math.sin(theta), color=colour, width=0.004
+            )
+    caption = f"{title}\nsolid: the robots' paths (odometry); dotted: their references; o start, x goal"
+    if math.isfinite(closest):
+        caption += f"\nclosest {closest:.3f} m centre to centre, at step {closest_k}"
+        if diameter is not None:
+            caption += " (bodies drawn then; dashed: D_s / 2)"
+    ax.set_title(caption, fontsize=9)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m, arena frame)")
+    ax.set_ylabel("y (m)")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    return _save(fig, out_path)
+
+
+def _closest_step(columns: Mapping[str, Mapping[str, np.ndarray]]) -> tuple[int, float]:
+    """(k, m) of the closest approach: the logs' smallest `nearest_m`, or the poses at equal k."""
+    best_k, best = -1, math.inf
+    for cols in columns.values():
+        nearest = cols["nearest_m"]
+        if np.isfinite(nearest).any():
+            at = int(np.nanargmin(nearest))
+            if nearest[at] < best:
+                best_k, best = int(cols["k"][at]), float(nearest[at])
+    if best_k >= 0:
+        return best_k, best
+    names = list(columns)
+    for a, first in enumerate(names):
+        for second in names[a + 1 :]:
+            one, two = columns[first], columns[second]
+            common, i, j = np.intersect1d(one["k"], two["k"], return_indices=True)
+            if not common.size:
+                continue
+            gaps = np.hypot(one["x"][i] - two["x"][j], one["y"][i] - two["y"][j])
+            if np.isfinite(gaps).any() and np.nanmin(gaps) < best:
+                at = int(np.nanargmin(gaps))
+                best_k, best = int(common[at]), float(gaps[at])
+    return best_k, best

@@ -97,6 +97,8 @@ _OPTIONAL = frozenset(
         "signal",
     }
 )
+# A fleet's safety keys: written whenever the fleet set them (0 is a value), absent otherwise.
+_WHEN_SET = frozenset({"min_distance_m", "safety_steps", "safety_stops", "safety_solve_ms"})
 
 
 @dataclass
@@ -140,13 +142,19 @@ class RunSummary:
     true_metrics_error: str | None = None  # why a --mock run has no true_metrics
     zenoh: dict[str, Any] | None = None  # name, received/rejected points and commands (with --zenoh)
     signal: str | None = None  # the stop signal that ended the run, e.g. "SIGTERM"
+    # a fleet with [safety] (docs/fleet-safety.md): the closest any other robot came (centre to centre, m),
+    # the steps the filter changed this robot's command and those it stopped it; the filter's time p50/p99
+    min_distance_m: float | None = None
+    safety_steps: int | None = None
+    safety_stops: int | None = None
+    safety_solve_ms: dict[str, float | None] | None = None
 
     def as_dict(self) -> dict[str, Any]:
         """The summary as plain JSON values (enums as their strings), optional keys only when set."""
         out: dict[str, Any] = {}
         for f in dataclasses.fields(self):
             value = getattr(self, f.name)
-            if f.name in _OPTIONAL and not value:
+            if (f.name in _OPTIONAL and not value) or (f.name in _WHEN_SET and value is None):
                 continue
             out[f.name] = str(value) if isinstance(value, StrEnum) else value
         return out

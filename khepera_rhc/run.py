@@ -30,7 +30,7 @@ if TYPE_CHECKING:
 
     from drivers.device import Clock
     from khepera_rhc.controllers.base import Controller
-    from khepera_rhc.loop import ControlLoop, RobotDevice
+    from khepera_rhc.loop import CommandGate, ControlLoop, RobotDevice
     from khepera_rhc.observers import zenoh_io
 
 
@@ -317,6 +317,8 @@ class RunSession:
         stop_requested: Callable[[], bool] = interrupts.stop_requested,
         after_sense: Callable[[int], None] | None = None,
         cpu_of_thread: bool = False,
+        command_gate: CommandGate | None = None,
+        summary_fields: Callable[[], dict[str, Any]] | None = None,
     ) -> None:
         from khepera_rhc.controllers import make_controller
         from khepera_rhc.loop import start_controller
@@ -335,6 +337,8 @@ class RunSession:
         self.device_factory = device_factory
         self.stop_requested = stop_requested
         self.after_sense = after_sense
+        self.command_gate = command_gate  # a fleet's safety filter, between each step's decision and its command
+        self.summary_fields = summary_fields  # a fleet's own summary keys (its safety filter's), set at close
         # cpu_s: the process's CPU time for a run alone; in a fleet, the robot's own (the calls it made).
         self.cpu_of_thread = cpu_of_thread
         self._cpu = 0.0
@@ -425,6 +429,7 @@ class RunSession:
                 stop_requested=self.stop_requested,
                 remote_stop=self.endpoints.commands.stop_requested if self.endpoints else (lambda: False),
                 after_sense=self.after_sense,
+                command_gate=self.command_gate,
             )
             robot = self.prepared.config.robot
             self.loop = ControlLoop(
@@ -500,6 +505,8 @@ class RunSession:
             if options.mock:
                 summary.true_metrics, summary.true_metrics_error = _true_metrics(self.prepared)
             summary.zenoh = self.endpoints.summary_fields() if self.endpoints is not None else None
+            for name, value in (self.summary_fields() if self.summary_fields is not None else {}).items():
+                setattr(summary, name, value)
             if self.log is not None:
                 self.summary_error = self.log.write_summary(summary)
             self.summary = summary

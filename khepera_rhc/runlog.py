@@ -42,6 +42,8 @@ class StepRow:
     late_ms: float = 0.0  # how far after its deadline the step started
     t_sample: float | None = None  # s from the start: when the encoders were sampled (estimated); error's time
     delay_ms: float | None = None  # estimated sense-to-actuate delay: sampling to the command taking effect
+    safety: int | None = None  # a fleet with its safety filter on: 1 when the filter changed the command
+    nearest_m: float | None = None  # a fleet with [safety]: m, centre to the nearest other robot's centre
 
 
 COLUMNS = [f.name for f in fields(StepRow)]

@@ -64,9 +64,9 @@ class PacedClock(SimClock):
     until that much real time has passed since the start, then jumps there. The robot's motion stays
     exact (simulated time) while the points arrive in real time."""
 
-    def __init__(self) -> None:
+    def __init__(self, origin: float | None = None) -> None:
         super().__init__()
-        self._origin = time.monotonic()
+        self._origin = time.monotonic() if origin is None else origin  # several robots pace from one origin
 
     def sleep_until(self, deadline: float) -> None:
         remaining = self._origin + deadline - time.monotonic()

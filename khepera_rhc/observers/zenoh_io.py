@@ -173,3 +173,57 @@ class RobotEndpoints:
                 first_rejection=self.reference.first_rejection,
             )
         return fields
+
+
+STATE_FIELDS = ("x", "y", "theta", "cmd_left", "cmd_right")  # what a neighbour's state must hold
+
+
+class OtherRobots:
+    """The robots of other processes, as they publish on khepera/*/state: each one's latest state (the
+    fields of STATE_FIELDS, finite numbers) and when it came (time.monotonic()); a robot that published
+    its summary has ended. `own` names are this process's robots, never their own neighbours."""
+
+    def __init__(self, session: Any, own: set[str]):
+        self._own = set(own)
+        self._lock = threading.Lock()
+        self._latest: dict[str, tuple[dict[str, float], float]] = {}
+        self._ended: set[str] = set()
+        self.rejected = 0
+        self._subscribers = [
+            session.declare_subscriber(key("*", "state"), self._on_state),
+            session.declare_subscriber(key("*", "summary"), self._on_summary),
+        ]
+
+    def _name(self, sample: Any) -> str | None:
+        parts = str(sample.key_expr).split("/")
+        return parts[1] if len(parts) == 3 and parts[1] not in self._own else None
+
+    def _on_state(self, sample: Any) -> None:
+        import time
+
+        received = time.monotonic()
+        name = self._name(sample)
+        if name is None:
+            return
+        try:
+            message = json.loads(sample.payload.to_bytes())
+            state = {f: float(message[f]) for f in STATE_FIELDS}
+            good = all(math.isfinite(v) for v in state.values())
+        except (ValueError, UnicodeDecodeError, TypeError, KeyError):
+            good = False
+        with self._lock:
+            if good:
+                self._latest[name] = (state, received)
+            else:
+                self.rejected += 1
+
+    def _on_summary(self, sample: Any) -> None:
+        name = self._name(sample)
+        if name is not None:
+            with self._lock:
+                self._ended.add(name)
+
+    def latest(self) -> dict[str, tuple[dict[str, float], float, bool]]:
+        """name -> (state, when it came, whether that robot's run has ended)."""
+        with self._lock:
+            return {name: (state, at, name in self._ended) for name, (state, at) in self._latest.items()}
