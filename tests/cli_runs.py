@@ -303,3 +303,16 @@ def fleet(*args: str, timeout: float = 60.0) -> subprocess.CompletedProcess[str]
         timeout=timeout,
         stdin=subprocess.DEVNULL,
     )
+
+
+def benchmark(name: str) -> Any:  # Any: a benchmark script loaded as a module
+    """benchmarks/NAME.py as a module (the tests reuse its scenarios and measurements)."""
+    import importlib.util
+
+    path = Path(__file__).parents[1] / "benchmarks" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(f"{name}_benchmark", path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up
+    spec.loader.exec_module(module)
+    return module

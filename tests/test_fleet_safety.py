@@ -8,9 +8,7 @@ paper's controller, through the repo's ideal robot.
 
 from __future__ import annotations
 
-import importlib.util
 import math
-import sys
 from pathlib import Path
 
 import cvxpy as cp
@@ -35,6 +33,7 @@ from khepera_rhc.fleet_safety import (
 )
 from khepera_rhc.odometry import arc_step
 from khepera_rhc.params import DEFAULT_ROBOT, PRESETS
+from tests.cli_runs import benchmark
 
 ROOT = Path(__file__).parents[1]
 ARENA = Arena((-1.0, 1.0), (-1.0, 1.0))
@@ -357,18 +356,9 @@ def test_the_closest_approach_and_the_no_safety_warning():
 # --- lockstep simulation of the example scenarios ----------------------------------------------------
 
 
-def _benchmark():
-    spec = importlib.util.spec_from_file_location("fleet_safety_benchmark", ROOT / "benchmarks" / "fleet_safety.py")
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up
-    spec.loader.exec_module(module)
-    return module
-
-
 @pytest.fixture(scope="module")
 def lockstep():
-    return _benchmark()
+    return benchmark("fleet_safety")
 
 
 @pytest.mark.parametrize("name", ["swap", "crossing"])

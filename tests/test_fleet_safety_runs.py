@@ -12,7 +12,6 @@ from __future__ import annotations
 import json
 import math
 import re
-import socket
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +20,7 @@ import pytest
 from khepera_rhc.fleet_safety import closest_approach
 from khepera_rhc.runlog import read_log
 from khepera_rhc.truth import match_readings, read_mock_log
-from tests.cli_runs import fleet, write_fleet
+from tests.cli_runs import benchmark, fleet, write_fleet
 
 ROOT = Path(__file__).parents[1]
 EXAMPLES = ROOT / "examples"
@@ -194,7 +193,22 @@ def test_two_mock_robots_head_on_in_real_time_keep_apart(tmp_path):
     assert min(s["min_distance_m"] for s in summaries.values()) >= DIAMETER
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+@pytest.mark.realtime
+def test_two_fleet_processes_over_zenoh_keep_their_robots_apart(tmp_path):
+    """Two `fleet --simulate --zenoh` processes on the loopback, two robots each, on crossing lines; a
+    planner (this test) streams their references in real time. Each fleet's filter sees the other's
+    robots as neighbours: no two robots, of one process or of two, come within D = 0.14 m."""
+    pytest.importorskip("zenoh")
+    outcome = benchmark("fleet_safety").two_fleets(tmp_path, safety=True, hold=1.5, timeout=90.0)
+    assert outcome["returncodes"] == {"a": 0, "b": 0}, outcome["stderr"]
+    assert outcome["min_distance_across_m"] >= DIAMETER
+    assert outcome["min_distance_within_m"] >= DIAMETER
+    assert outcome["wheel_violations"] == 0
+    summaries = outcome["summaries"]
+    assert sorted(summaries) == ["k1", "k2", "k3", "k4"]
+    for summary in summaries.values():
+        assert summary["exit"] == "completed" and summary["safety_stops"] == 0
+        assert summary["min_distance_m"] >= DIAMETER
+    # the processes' robots do meet: the filter acted on the neighbours in each process
+    assert all(summaries[n]["safety_steps"] > 0 for n in ("k2", "k4"))
+    assert min(s["min_distance_m"] for s in summaries.values()) < 0.4
