@@ -12,9 +12,12 @@ paper's controller (rhc) on the eight and the circle in turn, and reports:
   of the same length, its period p99 (the fleet's jitter is judged against what one robot gets).
 
 Targets (issue 11): period p99 within 3 ms of 150 ms for every robot; the fleet's CPU under 25 % of
-one core.
+one core. With `--fleet-file examples/crossing.toml` the fleet is that file's (its mock robots, and its
+safety filter: issue 22's target is the same p99 with the filter on), run twice: as it is, and with
+`--no-safety` (the same robots without the filter, the baseline in the same run).
 
     python benchmarks/fleet.py [--robots 4] [--duration 30] [--controller rhc] [--json]
+    python benchmarks/fleet.py --fleet-file examples/crossing.toml [--duration 30]
 """
 
 from __future__ import annotations
@@ -62,18 +65,21 @@ def steady_cpu(
     return fleet, mock
 
 
-def run_fleet(robots: int, duration: float, controller: str, workdir: Path) -> dict:
-    spec = workdir / "fleet.toml"
-    trajectories = ("eight", "circle")
-    spec.write_text(
-        "".join(
-            f'[[robot]]\nname = "k{i + 1}"\nmock = true\ntrajectory = "{trajectories[i % 2]}"\n'
-            f'controller = "{controller}"\n\n'
-            for i in range(robots)
+def run_fleet(
+    robots: int, duration: float, controller: str, workdir: Path, spec: Path | None = None, *extra: str
+) -> dict:
+    if spec is None:
+        spec = workdir / "fleet.toml"
+        trajectories = ("eight", "circle")
+        spec.write_text(
+            "".join(
+                f'[[robot]]\nname = "k{i + 1}"\nmock = true\ntrajectory = "{trajectories[i % 2]}"\n'
+                f'controller = "{controller}"\n\n'
+                for i in range(robots)
+            )
         )
-    )
-    logs = workdir / "fleet"
-    argv = [*KHEPERA, "fleet", str(spec), "--duration", str(duration), "--log-dir", str(logs), "--no-live"]
+    logs = workdir / ("fleet" + "".join(extra))
+    argv = [*KHEPERA, "fleet", str(spec), "--duration", str(duration), "--log-dir", str(logs), "--no-live", *extra]
     process = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     fleet_cpu, mock_cpu = steady_cpu(process, [logs / f"k{i + 1}.csv" for i in range(robots)], duration)
     _, err = process.communicate(timeout=duration + 120)
@@ -89,6 +95,8 @@ def run_fleet(robots: int, duration: float, controller: str, workdir: Path) -> d
             "period_ms": summary["period_ms"],
             "deadline_misses": summary["deadline_misses"],
             "solve_ms_median": summary["solve_ms"]["median"],
+            "safety_solve_ms": summary.get("safety_solve_ms"),
+            "min_distance_m": summary.get("min_distance_m"),
         }
     return {"robots": per_robot, "fleet_cpu_pct": fleet_cpu, "mocks_cpu_pct": mock_cpu}
 
@@ -113,10 +121,21 @@ def main() -> None:
     parser.add_argument("--duration", type=float, default=30.0)
     parser.add_argument("--controller", default="rhc")
     parser.add_argument("--json", action="store_true")
+    parser.add_argument("--fleet-file", type=Path, help="a fleet file of mock robots (with [safety]: also --no-safety)")
     args = parser.parse_args()
+    unfiltered = None
     with tempfile.TemporaryDirectory() as tmp:
         workdir = Path(tmp)
-        fleet = run_fleet(args.robots, args.duration, args.controller, workdir)
+        if args.fleet_file is not None:
+            args.robots = args.fleet_file.read_text().count("[[robot]]")
+            names = [f"k{i + 1}" for i in range(args.robots)]
+            fleet = run_fleet(args.robots, args.duration, args.controller, workdir, args.fleet_file.resolve())
+            unfiltered = run_fleet(
+                args.robots, args.duration, args.controller, workdir, args.fleet_file.resolve(), "--no-safety"
+            )
+            assert sorted(fleet["robots"]) == names, "the fleet file's robots are named k1..kN"
+        else:
+            fleet = run_fleet(args.robots, args.duration, args.controller, workdir)
         baseline = run_baseline(args.duration, args.controller, workdir)
     worst_p99 = max(r["period_ms"]["p99"] for r in fleet["robots"].values())
     result = {
@@ -126,6 +145,7 @@ def main() -> None:
         **fleet,
         "worst_p99_ms": worst_p99,
         "baseline_single_robot": baseline,
+        "without_the_filter": unfiltered,
         "targets": {
             "p99_within_3ms": worst_p99 - TS_MS <= 3.0,
             "fleet_cpu_under_25pct": fleet["fleet_cpu_pct"] is not None and fleet["fleet_cpu_pct"] < 25.0,
@@ -144,6 +164,13 @@ def main() -> None:
     print(
         f"  fleet process CPU {_pct(fleet['fleet_cpu_pct'])} of one core; its mocks together {_pct(fleet['mocks_cpu_pct'])}"
     )
+    if unfiltered is not None:
+        worst = max(r["period_ms"]["p99"] for r in unfiltered["robots"].values())
+        solve = next(iter(fleet["robots"].values()))["safety_solve_ms"] or {}
+        print(
+            f"  the same fleet with --no-safety: worst period p99 {worst:.2f} ms, CPU {_pct(unfiltered['fleet_cpu_pct'])}; "
+            f"with the filter {worst_p99:.2f} ms, the filter's time p50 {solve.get('p50') or 0:.2f} p99 {solve.get('p99') or 0:.2f} ms"
+        )
     b = baseline["period_ms"]
     print(
         f"  baseline, one robot alone (track --mock): period p99 {b['p99']:.2f} max {b['max']:.2f} ms, "

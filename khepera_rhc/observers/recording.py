@@ -3,7 +3,8 @@ the Foxglove WebSocket protocol (`--foxglove [HOST:]PORT`), with the Foxglove SD
 
 Channels per robot NAME, one message per logged step (the summary once), all in frame `world`:
 `/NAME/state` (JSON, the CSV row), `/NAME/pose` and `/NAME/reference` (`foxglove.PoseInFrame`),
-`/NAME/scene` (`foxglove.SceneUpdate`: reference path, travelled path, 140 mm footprint, for `rhc` the
+`/NAME/scene` (`foxglove.SceneUpdate`: reference path, travelled path, 140 mm footprint (red in a step
+whose command a fleet's safety filter changed), for `rhc` the
 ellipsoid {xi : xi' Q_k^-1 xi <= 1} around r(k)), `/NAME/summary` (JSON). Log times are wall-clock
 nanoseconds, so the robots of a fleet line up.
 
@@ -291,6 +292,7 @@ class RobotChannels(RunObserver):
             "reference": m.Color(r=0.55, g=0.55, b=0.6, a=1.0),
             "travelled": m.Color(r=0.1, g=0.45, b=0.95, a=1.0),
             "robot": m.Color(r=0.95, g=0.55, b=0.1, a=0.85),
+            "filtered": m.Color(r=0.9, g=0.1, b=0.1, a=0.85),  # the safety filter changed this step's command
             "heading": m.Color(r=0.1, g=0.1, b=0.1, a=1.0),
             "ellipsoid": m.Color(r=0.2, g=0.75, b=0.3, a=0.25),
         }
@@ -373,7 +375,7 @@ class RobotChannels(RunObserver):
             size=m.Vector3(x=FOOTPRINT_DIAMETER, y=FOOTPRINT_DIAMETER, z=FOOTPRINT_HEIGHT),
             bottom_scale=1.0,
             top_scale=1.0,
-            color=self._colors["robot"],
+            color=self._colors["filtered" if row.safety == 1 else "robot"],
         )
         heading = m.ArrowPrimitive(
             pose=self._pose(row.x, row.y, row.theta, z=FOOTPRINT_HEIGHT + 0.002),
