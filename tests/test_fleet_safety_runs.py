@@ -212,3 +212,55 @@ def test_two_fleet_processes_over_zenoh_keep_their_robots_apart(tmp_path):
     # the processes' robots do meet: the filter acted on the neighbours in each process
     assert all(summaries[n]["safety_steps"] > 0 for n in ("k2", "k4"))
     assert min(s["min_distance_m"] for s in summaries.values()) < 0.4
+
+
+# --- the gate itself: one filter call a step, a late robot held ------------------------------------------
+
+
+def make_gate(window):
+    from khepera_rhc.fleet import SafetyGate
+    from khepera_rhc.fleet_safety import SafetyFilter, SafetyParams
+    from khepera_rhc.params import DEFAULT_ROBOT
+
+    params = SafetyParams()
+    robots = [DEFAULT_ROBOT, DEFAULT_ROBOT]
+    starts = [(-0.2, 0.0, 0.0), (0.2, 0.0, math.pi)]
+    return SafetyGate(["a", "b"], robots, starts, SafetyFilter(params, None, robots), window, params), starts
+
+
+def test_the_gate_waits_for_every_robot_and_filters_them_together():
+    import threading
+
+    gate, starts = make_gate(window=None)  # lockstep: no window
+    results = {}
+
+    def step(i, name):
+        results[name] = gate.decided(i, 0, np.array(starts[i]), (200, 200), True)
+
+    threads = [threading.Thread(target=step, args=(i, n)) for i, n in enumerate(["a", "b"])]
+    threads[0].start()
+    threads[0].join(timeout=0.3)
+    assert threads[0].is_alive() and not results  # a waits for b
+    threads[1].start()
+    for thread in threads:
+        thread.join(timeout=10)
+    # head-on 0.4 m apart at full speed: both commands changed in one call, each robot's own
+    assert results["a"].safety == results["b"].safety == 1
+    assert results["a"].target != (200, 200) and results["b"].target != (200, 200)
+    assert results["a"].nearest_m == pytest.approx(0.4)
+    assert gate.tally.solve_ms and len(gate.tally.solve_ms) == 1  # one filter call for the step
+
+
+def test_a_robot_that_misses_the_window_is_held_at_its_last_command():
+    gate, starts = make_gate(window=0.0)  # real time with the window already over: nobody waits
+    gate.start = -1.0
+    first = gate.decided(0, 0, np.array(starts[0]), (200, 200), True)
+    assert first.target is not None  # a went on without b
+    late = gate.decided(1, 0, np.array(starts[1]), (200, 200), True)
+    assert late.target == (0, 0) and late.safety == 1  # b keeps its command in force (none yet: stopped)
+    assert gate.summary_fields("b")["safety_steps"] == 1
+    # a robot whose run ended is dropped: nobody waits for it, and it stays an obstacle
+    gate.drop("b")
+    gate.window = None
+    moving = gate.decided(0, 1, np.array([-0.2, 0.0, 0.0]), (200, 200), True)
+    assert moving.safety == 1  # a does not drive into b, stopped 0.4 m ahead
