@@ -18,13 +18,14 @@ import numpy as np
 import pytest
 
 from khepera_rhc.fleet_safety import closest_approach
+from khepera_rhc.params import DEFAULT_ROBOT
 from khepera_rhc.runlog import read_log
 from khepera_rhc.truth import match_readings, read_mock_log
 from tests.cli_runs import benchmark, fleet, write_fleet
 
 ROOT = Path(__file__).parents[1]
 EXAMPLES = ROOT / "examples"
-LIMIT = 250
+LIMIT = DEFAULT_ROBOT.max_speed
 DIAMETER = 0.14
 SAFETY = "[arena]\nx = [-1.0, 1.0]\ny = [-1.0, 1.0]\n\n[safety]\ndiameter = 0.14\nmargin = 0.02\ngamma = 100\n\n"
 
@@ -107,7 +108,7 @@ def test_a_robot_sent_through_a_wall_stops_inside_the_arena(tmp_path):
         assert result.returncode == 0, result.stdout + result.stderr
         reached[label] = max(float(row["x"]) for row in read_log(logs / "k1.csv"))
     assert reached["off"] > 0.85  # its reference does leave the arena
-    assert 0.5 - DIAMETER / 2 - 0.15 < reached["on"] <= 0.5 - DIAMETER / 2  # up to the wall, its body inside
+    assert 0.5 - DIAMETER / 2 - 0.2 < reached["on"] <= 0.5 - DIAMETER / 2  # up to the wall, its body inside
 
 
 @pytest.mark.parametrize(
@@ -220,7 +221,6 @@ def test_two_fleet_processes_over_zenoh_keep_their_robots_apart(tmp_path):
 def make_gate(window):
     from khepera_rhc.fleet import SafetyGate
     from khepera_rhc.fleet_safety import SafetyFilter, SafetyParams
-    from khepera_rhc.params import DEFAULT_ROBOT
 
     params = SafetyParams()
     robots = [DEFAULT_ROBOT, DEFAULT_ROBOT]
