@@ -476,7 +476,7 @@ def fleet(
     no_safety: bool = typer.Option(
         False,
         "--no-safety",
-        help="turn the fleet file's [safety] filter off (a rehearsal); a warning says how close the robots came",
+        help="turn the fleet file's \\[safety] filter off (a rehearsal); a warning says how close the robots came",
     ),
     latency: float = typer.Option(
         0.0, "--latency", metavar="MS", help="with --simulate: each robot's link, one-way delay each way, ms"
@@ -490,7 +490,7 @@ def fleet(
     ),
 ) -> None:
     """Drive several robots from one process on one clock (every robot's step k at the same deadline).
-    With [safety] in the fleet file, one safety filter keeps the robots apart and inside [arena]. A robot
+    With \\[safety] in the fleet file, one safety filter keeps the robots apart and inside \\[arena]. A robot
     whose link fails is stopped and dropped while the others go on. Exit code: the worst of the robots'
     (2 bad input or a link too slow, 1 a run failed, 130 interrupted, 0); one line on stderr for each
     robot whose run did not end well."""
