@@ -1,8 +1,19 @@
 """A Khepera IV running kh4server, over any pyserial port: a device path, `socket://`, a pty.
 
-Strictly one request, one reply: the server discards its pending input before each reply, so a request
-written before the previous reply arrived would be lost. Every request method can be retried as a fresh
-request within a time budget (`deadline`, monotonic seconds) for the control loop.
+The server discards its pending input before each reply, so a request that reaches it before the
+previous one was served is lost. Replies carry no sequence number, but they come back in the order the
+requests were served. Every request written is kept in flight (`InFlight`) until its reply, or the reply
+to a later request (which proves it lost), has arrived; each reply line is paired with the oldest request
+in flight that its letter can answer, and never two requests of one letter are in flight, so no reply is
+ever paired with the wrong request, whatever was garbled, lost, late or held back.
+
+Two ways to use it:
+
+- strict request/reply (`request`, and every command method): waits until nothing is in flight, then one
+  request and its reply, retried as a fresh request within a time budget (`deadline`, monotonic seconds);
+- the control loop's one-round-trip schedule (firmware_protocol.md, "The link schedule"):
+  `send_speeds` writes a wheel command without waiting, `confirm_speeds` collects its `d` later, and
+  `fetch_encoders` reads the counts while that `d` may still be on its way.
 """
 
 from __future__ import annotations
@@ -12,6 +23,7 @@ import functools
 import logging
 import math
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol, TypeVar
@@ -24,7 +36,15 @@ except ImportError:  # pragma: no cover - Windows
     TermiosError = OSError  # type: ignore[assignment,misc]
 
 from drivers import protocol
-from drivers.errors import KheperaError, LinkError, MalformedReply, ReplyError, ReplyTimeout, ServerNotRunning
+from drivers.errors import (
+    KheperaError,
+    LinkError,
+    LinkTooSlowError,
+    MalformedReply,
+    ReplyError,
+    ReplyTimeout,
+    ServerNotRunning,
+)
 from drivers.protocol import FIRMWARE_MAX_SPEED, Battery, Reply, Version, WheelPair
 
 R = TypeVar("R", bound=Reply)
@@ -136,6 +156,29 @@ class LinkStats:
     retries: int = 0  # requests written again after a failed attempt
     errors: int = 0  # failed attempts: timeouts and bad replies
     last_error: str | None = None
+    late_replies: int = 0  # replies that came after their request had timed out (paired, then dropped)
+    lost: int = 0  # requests proven lost: a reply to a later request came first
+    slowest_ms: float | None = None  # the longest round trip of a reply that did come back
+
+
+@dataclass
+class InFlight:
+    """A request written whose reply has not been paired yet (or has: `resolved` is then set)."""
+
+    line: bytes
+    written: float  # when it was (last) written, on the device's clock
+    first_written: float  # when it was first written: a late reply's age counts from here
+    reply: Reply | None = None
+    error: ReplyError | None = None
+    resolved: float | None = None  # when its reply, or the proof that it was lost, arrived
+
+    @property
+    def letter(self) -> str:
+        return chr(self.line[0])
+
+    @property
+    def done(self) -> bool:
+        return self.resolved is not None
 
 
 class Khepera4:
@@ -161,6 +204,10 @@ class Khepera4:
         self.clock = clock if clock is not None else port_clock(port)
         self.stats = LinkStats()
         self._answered = False  # any line received since the port opened
+        self._flight: deque[InFlight] = deque()  # requests written, oldest first, until paired
+        self._partial = bytearray()  # received bytes of a line whose end has not arrived
+        self._command: InFlight | None = None  # the last D written by send_speeds
+        self.last_reading: tuple[float, float] | None = None  # fetch_encoders: (R written, r received)
 
     @classmethod
     def open(
@@ -184,71 +231,239 @@ class Khepera4:
     # --- the exchange ---------------------------------------------------------------------------
 
     def _settle(self) -> None:
-        # The server sometimes ignores the first request after the port opens: send a harmless one
-        # and drop whatever comes back (a reply, garbage or nothing), so the next request is clean.
-        request = protocol.encode_version()
-        sent_at = self.clock.monotonic()
-        self._write(request)
-        try:
-            line = self._read_line(sent_at + self.timeout, "B", sent_at)
-        except ReplyError as exc:
-            log.debug("%s: first request not answered (%s); going on", self.name, exc)
+        # The server sometimes ignores the first request after the port opens: send a harmless one and
+        # wait one timeout for its reply. Unanswered, it stays in flight, so that a late reply is paired
+        # with it and never read as the next request's.
+        entry = self._send(protocol.encode_version())
+        self._pump(entry.written + self.timeout, entry)
+        if entry.done:
+            log.debug("%s: first request answered (%s)", self.name, entry.error or entry.reply)
+            self._flight.clear()
+            self._discard_input()
         else:
-            self._check_echo(request, line)
-            log.debug("%s: first request answered %r", self.name, line)
-        self._discard_input()
-
-    def _check_echo(self, request: bytes, line: bytes) -> None:
-        # No server but the robot's tty open: its terminal echoes our request back (B\n as B\r\n).
-        if protocol.is_echo(request, line):
-            raise ServerNotRunning(self.name, line)
+            log.debug("%s: first request not answered; going on", self.name)
 
     def _io(self, action: Callable[[], T]) -> T:
         try:
             return action()
         except (serial.SerialException, OSError, TermiosError) as exc:
             hint = "is the robot on and in range, kh4server still running?"
-            raise LinkError(self.name, f"link lost: {exc}", hint) from exc
+            error = LinkError(self.name, f"link lost: {exc}", hint)
+            self.stats.errors += 1  # a dropped link is the run's last error
+            self.stats.last_error = str(error)
+            raise error from exc
 
     def _discard_input(self) -> None:
         waiting = self._io(lambda: self._port.in_waiting)
-        if waiting:
+        if waiting or self._partial:
             self._answered = True  # late, but something is there: the server does answer
-            log.debug("%s: discarding %d bytes of stale input", self.name, waiting)
+            log.debug("%s: discarding %d bytes of stale input", self.name, waiting + len(self._partial))
+        self._partial.clear()
         self._io(self._port.reset_input_buffer)
 
     def _write(self, line: bytes) -> None:
         self.stats.requests += 1
         self._io(lambda: self._port.write(line))
 
-    def _read_line(self, until: float, letter: str, started: float) -> bytes:
-        """Bytes up to and including the first `\\n`, or a ReplyError once `until` has passed.
-
-        `started`: when the request was written, for the timeout's message."""
-        line = bytearray()
-        while b"\n" not in line:
-            if len(line) > MAX_REPLY:
-                raise MalformedReply(letter, "no end of line", bytes(line[:80]))
-            if self.clock.monotonic() >= until:
-                if line:  # what has arrived meanwhile may complete the line (`$` then `\r\n`)
-                    line += self._io(lambda: self._port.read(self._port.in_waiting or 0))
-                if b"\n" in line:
-                    break
-                if line:
-                    raise MalformedReply(letter, "truncated (no end of line before the timeout)", bytes(line))
-                raise ReplyTimeout(letter, f"within {max(0.0, until - started):.2f} s")
-            waiting = self._io(lambda: self._port.in_waiting)
-            line += self._io(functools.partial(self._port.read, max(1, waiting)))
-        self._answered = True
-        return bytes(line[: line.index(b"\n") + 1])  # anything after it is flushed before the next request
-
     def _exchange(self, request: bytes, letter: str, until: float) -> Reply:
-        self._discard_input()  # a late reply to an earlier request must not be read as this one's
-        sent_at = self.clock.monotonic()
-        self._write(request)
-        line = self._read_line(until, letter, sent_at)
-        self._check_echo(request, line)
-        return protocol.parse_reply(line, letter)
+        self._quiesce(until, request)  # a late reply to an earlier request must not be read as this one's
+        self._discard_input()
+        entry = self._send(request)
+        self._pump(until, entry)
+        return self._outcome(entry, "strict")
+
+    # --- requests in flight -----------------------------------------------------------------------
+
+    def _unresolved(self) -> list[InFlight]:
+        return [entry for entry in self._flight if not entry.done]
+
+    def _send(self, line: bytes) -> InFlight:
+        """Write `line` and keep it in flight. The same line again (a retry) takes the place of the one
+        in flight: a reply to either answers both. Another line of a letter in flight is refused."""
+        now = self.clock.monotonic()
+        for entry in self._unresolved():
+            if entry.letter == chr(line[0]):
+                if entry.line != line:
+                    raise ReplyTimeout(entry.letter, "the previous request of this letter is still unanswered")
+                entry.written = now
+                self._write(line)
+                return entry
+        entry = InFlight(line, now, now)
+        self._flight.append(entry)
+        self._write(line)
+        return entry
+
+    def _take_lines(self, now: float) -> None:
+        """Pair every whole line received so far with the requests in flight."""
+        waiting = self._io(lambda: self._port.in_waiting)
+        if waiting:
+            self._partial += self._io(functools.partial(self._port.read, waiting))
+        while b"\n" in self._partial:
+            end = self._partial.index(b"\n") + 1
+            line = bytes(self._partial[:end])
+            del self._partial[:end]
+            self._pair(line, now)
+        if len(self._partial) > MAX_REPLY:  # garbage without an end of line: the oldest request's reply
+            line = bytes(self._partial[:80])
+            self._partial.clear()
+            self._pair(line + b"\n", now, MalformedReply("?", "no end of line", line))
+
+    def _pair(self, line: bytes, now: float, damaged: ReplyError | None = None) -> None:
+        """The reply `line` answers the oldest request in flight its letter can answer; every request
+        in flight before that one was lost (replies come back in order). A line without a reply letter
+        (`$`, garbage) answers the oldest one; a reply letter nothing in flight asked for is stale."""
+        self._answered = True
+        unresolved = self._unresolved()
+        for entry in unresolved:
+            if protocol.is_echo(entry.line, line):
+                raise ServerNotRunning(self.name, line)
+        first = line[:1].decode("latin-1")
+        if "a" <= first <= "z" and damaged is None:
+            match = next((e for e in unresolved if e.letter == first.upper()), None)
+            if match is None:
+                log.debug("%s: dropping a stale reply %r", self.name, line)
+                return
+        elif unresolved:
+            match = unresolved[0]
+        else:
+            log.debug("%s: dropping a stale line %r", self.name, line)
+            return
+        for entry in unresolved:
+            if entry is match:
+                break
+            entry.error, entry.resolved = ReplyTimeout(entry.letter, "lost: a later request was answered first"), now
+            self.stats.lost += 1
+        try:
+            if damaged is not None:
+                raise damaged
+            match.reply = protocol.parse_reply(line, match.letter)
+            age = now - match.first_written
+            self.stats.slowest_ms = max(self.stats.slowest_ms or 0.0, age * 1000)
+        except ReplyError as exc:
+            exc.request = match.letter
+            match.error = exc
+        match.resolved = now
+        for entry in (*unresolved[: unresolved.index(match)], match):
+            if entry is self._command and entry.error is not None:  # the loop's commands are counted here
+                entry.error.port = self.name
+                self.stats.errors += 1
+                self.stats.last_error = str(entry.error)
+        while self._flight and self._flight[0].done and self._flight[0] is not self._command:
+            self._flight.popleft()
+
+    def _pump(self, until: float, entry: InFlight | None = None) -> None:
+        """Read and pair replies until `entry` (None: everything in flight) is resolved or `until` passes."""
+        while True:
+            self._take_lines(self.clock.monotonic())
+            pending = not entry.done if entry is not None else bool(self._unresolved())
+            if not pending or self.clock.monotonic() >= until:
+                return
+            # pyserial returns at the first byte or after POLL: a reply is paired as soon as it is whole
+            self._partial += self._io(functools.partial(self._port.read, 1))
+
+    def _quiesce(self, until: float, retry: bytes = b"") -> None:
+        """Nothing in flight by `until` but an earlier attempt of `retry`, or ReplyTimeout. Requests
+        whose replies were lost are flushed out by a `B` (version) request: once its reply is in,
+        nothing written before it can still arrive."""
+
+        def others() -> list[InFlight]:
+            return [e for e in self._unresolved() if e.line != retry]
+
+        if not others():
+            return
+        self._pump(min(until, self.clock.monotonic() + self.timeout))
+        if others():
+            barrier = self._send(protocol.encode_version())
+            self._pump(until, barrier)
+        left = others()
+        if left:
+            raise ReplyTimeout(left[0].letter, "earlier requests are still unanswered (link stalled?)")
+        self._flight = deque(e for e in self._flight if not e.done)
+        self._command = None
+
+    def _outcome(self, entry: InFlight, how: str) -> Reply:
+        if not entry.done and how == "strict" and self._partial:  # nothing else in flight: its reply, cut short
+            cut = bytes(self._partial)
+            self._partial.clear()
+            entry.error = MalformedReply(entry.letter, "truncated (no end of line before the timeout)", cut)
+            entry.resolved = self.clock.monotonic()
+        if entry.error is not None:
+            raise entry.error
+        if entry.reply is None:
+            raise ReplyTimeout(entry.letter, f"within {max(0.0, self.clock.monotonic() - entry.written):.2f} s")
+        return entry.reply
+
+    # --- the control loop's schedule --------------------------------------------------------------
+
+    def send_speeds(self, left: int, right: int) -> tuple[int, int]:
+        """Write a wheel command now and return what was sent, without waiting for its `d`
+        (`confirm_speeds` collects it). ReplyTimeout if the previous command is still unconfirmed."""
+        sent = (
+            protocol.clamp_speed(protocol.as_int(left, "wheel speeds"), self.max_speed),
+            protocol.clamp_speed(protocol.as_int(right, "wheel speeds"), self.max_speed),
+        )
+        self._take_lines(self.clock.monotonic())
+        if self._command is not None and not self._command.done:
+            raise ReplyTimeout("D", "the previous wheel command is still unconfirmed")
+        self._forget_command()
+        self._command = InFlight(protocol.encode_set_speeds(*sent), 0.0, 0.0)
+        self._command = self._send(self._command.line)
+        return sent
+
+    def _forget_command(self) -> None:
+        command, self._command = self._command, None
+        if command is not None and command.done and command in self._flight:
+            self._flight.remove(command)
+
+    def confirm_speeds(self, until: float) -> float | None:
+        """The instant the last `send_speeds` command's `d` arrived, waiting for it until `until`; None
+        if it is still on its way then (ask again later). Raises its ReplyError if it failed or was lost."""
+        command = self._command
+        if command is None:
+            raise ReplyTimeout("D", "no wheel command in flight")
+        while True:
+            self._pump(until, command)
+            if not command.done:
+                return None
+            if command.error is None:
+                return command.resolved
+            if self.clock.monotonic() >= until:
+                raise command.error
+            # `$` or a garbled or lost d: the same command again, afresh (speeds are absolute)
+            self.stats.retries += 1
+            command = self._command = self._send(command.line)
+
+    def fetch_encoders(self, deadline: float) -> WheelPair:
+        """Encoder counts, read while a wheel command's `d` may still be in flight; retried afresh after
+        a bad reply while `deadline` allows. `last_reading` holds when the answered R was written and
+        when its reply came. A reply to an R of an earlier step (late) is paired and dropped."""
+        previous: ReplyError | None = None
+        while True:
+            old = next((e for e in self._unresolved() if e.letter == "R"), None)
+            if old is not None:  # an earlier step's R: its reply, if it comes, is not this step's reading
+                self._pump(deadline, old)
+                if old.done and old.reply is not None:
+                    self.stats.late_replies += 1
+                if not old.done:
+                    raise ReplyTimeout("R", "the previous reading is still unanswered")
+            if self.clock.monotonic() >= deadline:
+                raise previous or ReplyTimeout("R", "the deadline has passed")
+            entry = self._send(protocol.encode_read_encoders())
+            self._pump(deadline, entry)
+            try:
+                reply = self._outcome(entry, "reading")
+            except ReplyError as exc:
+                exc.port = self.name
+                self.stats.errors += 1
+                self.stats.last_error = str(exc)
+                if not entry.done or self.clock.monotonic() >= deadline:
+                    raise
+                previous = exc
+                self.stats.retries += 1
+                continue
+            assert isinstance(reply, WheelPair) and entry.resolved is not None
+            self.last_reading = (entry.written, entry.resolved)
+            return reply
 
     def request(self, line: bytes, expect: type[R], deadline: float | None = None, retries: int | None = None) -> R:
         """Send one encoded request and return its parsed reply, retrying a failed attempt afresh.
@@ -281,15 +496,19 @@ class Khepera4:
                 self.stats.last_error = str(exc)
                 if attempt >= allowed or (deadline is not None and self.clock.monotonic() >= deadline):
                     log.info("%s: giving up on %s: %s", self.name, letter, exc)
+                    slowest = self.stats.slowest_ms
+                    if isinstance(exc, ReplyTimeout) and slowest is not None and slowest > self.timeout * 1000:
+                        raise LinkTooSlowError(self.name, slowest / 1000) from exc
                     if cut_short and isinstance(exc, ReplyTimeout) and previous is not None:
                         # The deadline, not the robot, ended the last attempt: the one before says why.
                         raise previous from None
                     raise
                 log.info("%s: retrying %s after: %s", self.name, letter, exc)
                 previous = exc
-            except LinkError as exc:  # counted too: a dropped link is the run's last error
-                self.stats.errors += 1
-                self.stats.last_error = str(exc)
+            except LinkError as exc:  # counted where it was raised, unless it is no I/O error
+                if str(exc) != self.stats.last_error:
+                    self.stats.errors += 1
+                    self.stats.last_error = str(exc)
                 raise
             attempt += 1
             self.stats.retries += 1
@@ -329,8 +548,18 @@ class Khepera4:
         return sent
 
     def stop(self, deadline: float | None = None, retries: int | None = None) -> None:
-        """D,0,0: the robot has no watchdog and keeps its last speed until told otherwise."""
-        self.set_speeds(0, 0, deadline, retries)
+        """D,0,0: kh4server alone keeps the last speed until told otherwise.
+
+        With requests still in flight (a stalled link), D,0,0 is written at once as well, unpaired, and
+        once more if the acknowledged stop fails: a link that comes back then stops the robot."""
+        stop = protocol.encode_set_speeds(0, 0)
+        if self._unresolved():
+            self._write(stop)
+        try:
+            self.set_speeds(0, 0, deadline, retries)
+        except ReplyError:
+            self._io(lambda: self._port.write(stop))
+            raise
 
     def set_ultrasound(self, mask: int, deadline: float | None = None, retries: int | None = None) -> None:
         self.request(protocol.encode_ultrasound(mask), protocol.Ack, deadline, retries)

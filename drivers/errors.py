@@ -37,6 +37,18 @@ class LinkError(KheperaError):
         return _one_line(text)
 
 
+class LinkTooSlowError(LinkError):
+    """The robot answers, but later than the driver's timeout: the link is too slow, not dead."""
+
+    def __init__(self, port: str, round_trip: float) -> None:
+        super().__init__(
+            port,
+            f"link too slow: the robot answers, but a reply took {round_trip * 1000:.0f} ms",
+            "a Bluetooth link in range answers within tens of ms: move the robot closer, check for interference",
+        )
+        self.round_trip = round_trip
+
+
 class ServerNotRunning(LinkError):
     """The request came back as it was sent: the robot's tty is open and echoing, no kh4server reads it."""
 

@@ -12,12 +12,12 @@ import time
 import traceback
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, Protocol, cast
 
 import numpy as np
 
 from drivers.device import Clock, WallClock
-from drivers.errors import ReplyTimeout
+from drivers.errors import LinkTooSlowError, ReplyError, ReplyTimeout
 from drivers.protocol import clamp_speed
 from khepera_rhc.compensation import LinkTiming, WheelModel, shape
 from khepera_rhc.controllers.base import Command, Controller
@@ -27,11 +27,9 @@ from khepera_rhc.params import RobotParams
 from khepera_rhc.reference import ReferenceSource, ReferenceWindow
 from khepera_rhc.results import RunExit, RunSummary, StepStatus
 from khepera_rhc.runlog import LogWriteError, RunLog, StepRow
+from khepera_rhc.schedule import LinkSchedule, pipelined, smallest_workable_ts
 
-SENSE_SHARE = 0.45  # of Ts: the encoder read and its retries end by then (later on a slow link, see below)
-ACTUATE_SHARE = 0.97  # of Ts: the wheel command and its retries end by then; the rest logs the step
 ROUND_TRIP_PROBES = 5  # B requests timed at connect
-COMPUTE_ALLOWANCE = 0.005  # s of computation per step assumed by the round-trip check (rhc p99: 3 ms)
 STOP_BUDGET = 1.0  # s of retries for the final D,0,0: a stalled robot costs ~3 timeouts, a flaky one many tries
 
 
@@ -39,6 +37,13 @@ class Device(Protocol):
     def read_encoders(self, deadline: float | None = None) -> tuple[int, int]: ...
     def set_speeds(self, left: int, right: int, deadline: float | None = None) -> tuple[int, int]: ...
     def stop(self, deadline: float | None = None) -> None: ...
+
+
+class PipelinedDevice(Device, Protocol):
+    """A device on the one-round-trip schedule (schedule.py): a command's `d` is collected later."""
+
+    def send_speeds(self, left: int, right: int) -> tuple[int, int]: ...
+    def confirm_speeds(self, until: float) -> float | None: ...
 
 
 def link_errors() -> tuple[type[BaseException], ...]:
@@ -84,12 +89,17 @@ class InvalidCommand(Exception):
 
 
 class LinkTooSlow(Exception):
-    """Two round trips and the step's computation do not fit in Ts: refused before anything moves."""
+    """One round trip and the step's computation do not fit in Ts: refused before anything moves."""
 
 
-def smallest_workable_ts(round_trip: float) -> float:
-    """s: the shortest Ts in which a read, the computation and a command fit in the actuation share."""
-    return (2 * round_trip + COMPUTE_ALLOWANCE) / ACTUATE_SHARE
+def too_slow_message(ts: float, round_trip: float, how: str) -> str:
+    """The connect check's refusal, naming a Ts that would work."""
+    needed = smallest_workable_ts(round_trip)
+    workable = f"{math.ceil(needed * 1000) / 1000:.3f} s" if needed < 1e6 else "none: the link never answers in time"
+    return (
+        f"link too slow for Ts = {ts:g} s: round trip {round_trip * 1000:.1f} ms ({how}); the smallest workable Ts "
+        f"is {workable} ([robot] sample_time in --config)"
+    )
 
 
 # Inside a step, a numeric overflow or an invalid operation (inf - inf, 0 * inf) anywhere upstream of
@@ -191,6 +201,8 @@ class ControlLoop:
         self.timing = LinkTiming()
         self.wheels = WheelModel(robot, robot.motor_lag)
         self.round_trip = 0.0  # s, measured at connect
+        self.schedule = LinkSchedule(robot.sample_time, pipelined(device))
+        self.written = (0, 0)  # the last command written (acknowledged or not): the step's keep-alive
         self.last_sampled = 0.0  # when the encoders behind the odometry pose were sampled (loop clock)
         self.start = 0.0  # step 0's deadline: t = 0 of the log
 
@@ -247,7 +259,8 @@ class ControlLoop:
         except (InvalidCommand, FloatingPointError, OverflowError) as exc:  # also at the start, before step 0
             stats.exit, stats.error = RunExit.invalid_command, _invalid_reason(exc)
         except self.link_errors as exc:
-            stats.exit, stats.error = RunExit.link_lost, str(exc)
+            slow = isinstance(exc, LinkTooSlowError)  # the robot answers, too late for any Ts that works
+            stats.exit, stats.error = (RunExit.link_too_slow if slow else RunExit.link_lost), str(exc)
         except LogWriteError as exc:  # disk full, I/O error: the log has kept every whole row
             stats.exit, stats.error = RunExit.error, str(exc)
         except LinkTooSlow as exc:
@@ -271,12 +284,16 @@ class ControlLoop:
             self.last_sensed = self.last_actuated = deadline
             self.start = self.last_sampled = deadline
             self.wheels.advance(deadline)
-        self.clock.sleep_until(deadline)
+        wake = self.schedule.sense_at(deadline)  # the step's R leaves ahead of its deadline (schedule.py)
+        asleep = self.clock.monotonic() < wake
+        self.clock.sleep_until(wake)
         self._check_stop_request()
         if getattr(self.source, "ended", False):  # a streamed reference said {"end": true}
             self.stats.exit = RunExit.completed
             return False
         step_start = self.clock.monotonic()
+        if asleep:  # how late the operating system woke us: the R must leave that much earlier
+            self.schedule.observe_wake(step_start - wake)
         row = self._step(k, deadline, step_start, self.previous_start)
         self.previous_start = step_start
         self.log.write(row)
@@ -315,41 +332,40 @@ class ControlLoop:
         probe = getattr(self.device, "version", None)
         if probe is None:
             return
+        ts = self.robot.sample_time
+        configured = getattr(self.device, "nominal_round_trip", None)  # a simulated link says what it is
+        if configured is not None and smallest_workable_ts(configured) > ts:
+            raise LinkTooSlow(too_slow_message(ts, configured, "the simulated link's 2 x latency + jitter"))
         trips = []
         for _ in range(ROUND_TRIP_PROBES):
             sent = self.clock.monotonic()
             probe(deadline=sent + self.config.dead_time)
             trips.append(self.clock.monotonic() - sent)
-        self.round_trip = float(np.median(trips))
+        self.round_trip = self.schedule.round_trip = float(np.median(trips))
         self.stats.round_trip_ms = self.round_trip * 1000
-        ts = self.robot.sample_time
-        needed = smallest_workable_ts(self.round_trip)
-        if needed > ts:
-            raise LinkTooSlow(
-                f"link too slow for Ts = {ts:g} s: round trip {self.round_trip * 1000:.1f} ms (median of "
-                f"{ROUND_TRIP_PROBES} B requests); the smallest workable Ts is {math.ceil(needed * 1000) / 1000:.3f} s "
-                "([robot] sample_time in --config)"
-            )
-
-    def _sense_by(self, deadline: float) -> float:
-        # The read may run until the command still has one round trip and the computation left: on a slow
-        # link the fixed share would cut off reads that are merely delayed.
-        ts = self.robot.sample_time
-        return deadline + max(SENSE_SHARE * ts, ACTUATE_SHARE * ts - self.round_trip - COMPUTE_ALLOWANCE)
+        if smallest_workable_ts(self.round_trip) > ts:
+            raise LinkTooSlow(too_slow_message(ts, self.round_trip, f"median of {ROUND_TRIP_PROBES} B requests"))
 
     def _step(self, k: int, deadline: float, step_start: float, previous_start: float | None) -> StepRow:
         stats, robot, limit = self.stats, self.robot, self.robot.max_speed
         delay_ms: float | None = None
         # Retries of a request end within its share of the step, so a stalled read still leaves time
         # to send the command, and the step ends before the next one is due.
-        sense_by = self._sense_by(deadline)
-        actuate_by = deadline + ACTUATE_SHARE * robot.sample_time
+        schedule = self.schedule
+        sense_by = schedule.sense_by(deadline)
+        actuate_by = schedule.actuate_by(deadline)
         status: str = StepStatus.ok
         enc: tuple[int, int] | None = None
+        t_command: float | None = None
         asked = self.clock.monotonic()
+        fetch = getattr(self.device, "fetch_encoders", None)  # the serial driver: read with a d in flight
         try:
-            enc = self.device.read_encoders(deadline=sense_by)
+            enc = fetch(sense_by) if fetch is not None else self.device.read_encoders(deadline=sense_by)
             self.last_sensed = replied = self.clock.monotonic()
+            reading = getattr(self.device, "last_reading", None) if fetch is not None else None
+            if reading is not None:
+                asked, replied = reading  # the answered attempt's own times
+            schedule.observe_reading(asked, replied)
             sampled = self.last_sampled = self.timing.served_at(asked, replied)
         except self.link_errors:
             status = StepStatus.sense_fail  # the robot keeps its last command; odometry catches up next read
@@ -360,7 +376,7 @@ class ControlLoop:
         if self.config.after_sense is not None:
             self.config.after_sense(k)
         pose = self.odometry.update(enc) if enc is not None else self.odometry.pose
-        actuation = self.timing.actuation_time(replied)
+        actuation = schedule.actuation_time(deadline, replied, self.timing.gap, self.timing.one_way)
         ref = np.full(2, math.nan)  # until the window is known to be finite
         solve_ms, clamped = None, 0
         demand: tuple[float | None, float | None] = (None, None)
@@ -405,24 +421,27 @@ class ControlLoop:
                 stats.clamps += clamped
                 stats.violations += any(d is not None and math.isfinite(d) and abs(d) > limit + 0.5 for d in demand)
                 stats.fallbacks += status == StepStatus.fallback
+                computed = self.clock.monotonic()
+                schedule.observe_compute(computed - replied)
+                if schedule.pipelined:
+                    self.clock.sleep_until(deadline)  # the command leaves on the deadline
                 written = self.clock.monotonic()
                 if written >= actuate_by:
                     status = StepStatus.overrun  # the computation used up the command's slot: not the link's fault
                 else:
                     stats.commanded = True  # from here the robot may have received it, acknowledged or not
-                    self.timing.observe_gap(written - replied)
+                    self.timing.observe_gap(computed - replied)
+                    t_command = written - self.start
                     try:
-                        self.sent = self.device.set_speeds(*target, deadline=actuate_by)
-                        self.last_actuated = acked = self.clock.monotonic()
-                        effect = self.timing.served_at(written, acked)
-                        self.wheels.commanded(effect, self.sent)
-                        delay_ms = (effect - sampled) * 1000
+                        delay_ms = self._actuate(target, written, sampled, actuate_by, deadline)
                     except self.link_errors as exc:
                         status = StepStatus.actuate_fail
                         if isinstance(exc, ReplyTimeout):
                             # On a delayed link a timeout is mostly a late acknowledgement of a command the
                             # robot did carry out: predict with it (the log's cmd columns stay acknowledged-only).
                             self.wheels.commanded(written + self.timing.one_way, target)
+        if status == StepStatus.sense_fail and schedule.pipelined:
+            self._keep_alive(deadline)
         stats.failed_steps += status in (StepStatus.sense_fail, StepStatus.actuate_fail)
         stats.max_abs_cmd = max(stats.max_abs_cmd, abs(self.sent[0]), abs(self.sent[1]))
         # A miss: this step's work ran into the next step's slot.
@@ -448,10 +467,53 @@ class ControlLoop:
             demand_left=demand[0],
             demand_right=demand[1],
             clamped=clamped,
-            late_ms=(step_start - deadline) * 1000,
+            late_ms=max(0.0, step_start - self.schedule.sense_at(deadline)) * 1000,
             t_sample=sampled - self.start,
             delay_ms=delay_ms,
+            t_command=t_command,
         )
+
+    def _actuate(
+        self, target: tuple[int, int], written: float, sampled: float, actuate_by: float, deadline: float
+    ) -> float | None:
+        """Write the step's command (and, on the one-round-trip schedule, wait for its `d` until the next
+        step's R is due); the estimated sense-to-actuate delay, ms. Raises the link's error."""
+        if not self.schedule.pipelined:
+            self.sent = self.written = self.device.set_speeds(*target, deadline=actuate_by)
+            acked: float | None = self.clock.monotonic()
+        else:
+            self._settle_command()
+            self.written = cast(PipelinedDevice, self.device).send_speeds(*target)
+            acked = cast(PipelinedDevice, self.device).confirm_speeds(self.schedule.confirm_by(deadline))
+        if acked is None:  # its d is still on the way: it arrives during the next step's read
+            effect = written + self.timing.one_way
+            self.wheels.commanded(effect, self.written)
+            self.sent = self.written
+            return (effect - sampled) * 1000
+        self.sent = self.written
+        self.last_actuated = acked
+        effect = self.timing.served_at(written, acked)
+        self.wheels.commanded(effect, self.sent)
+        return (effect - sampled) * 1000
+
+    def _settle_command(self) -> None:
+        """The previous command's `d`, if it came in after its step: the dead time counts from it."""
+        try:
+            acked = cast(PipelinedDevice, self.device).confirm_speeds(self.clock.monotonic())
+        except ReplyError:  # none in flight, or its d came back bad: the next command replaces it anyway
+            return
+        if acked is not None:
+            self.last_actuated = max(self.last_actuated, acked)
+
+    def _keep_alive(self, deadline: float) -> None:
+        """A step without a reading sends the command in force again, on its deadline: the request after
+        a lost R that resolves it (its reply proves the R lost), so the next step can read again."""
+        self.clock.sleep_until(deadline)
+        try:
+            self._settle_command()
+            cast(PipelinedDevice, self.device).send_speeds(*self.written)
+        except self.link_errors:
+            pass  # the previous command is still unconfirmed: that one does the same
 
     def _window(self, k: int, offset: float) -> ReferenceWindow | None:
         if offset and hasattr(self.source, "position_at"):  # a known trajectory: its window can be shifted

@@ -343,7 +343,8 @@ def execute(
         except KeyboardInterrupt:  # while connecting or starting the mock: nothing moved yet
             stats.exit = RunExit.interrupted
         except link_errors() as exc:  # the link failed while connecting: nothing moved yet
-            stats.exit, stats.error = RunExit.link_lost, str(exc)
+            slow = type(exc).__name__ == "LinkTooSlowError"  # the robot answers, too late for any Ts
+            stats.exit, stats.error = (RunExit.link_too_slow if slow else RunExit.link_lost), str(exc)
         finally:
             interrupts.disarm()  # also when connecting failed
             close_error = log.close()

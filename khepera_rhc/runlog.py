@@ -42,6 +42,7 @@ class StepRow:
     late_ms: float = 0.0  # how far after its deadline the step started
     t_sample: float | None = None  # s from the start: when the encoders were sampled (estimated); error's time
     delay_ms: float | None = None  # estimated sense-to-actuate delay: sampling to the command taking effect
+    t_command: float | None = None  # s from the start: when the step's wheel command was written
 
 
 COLUMNS = [f.name for f in fields(StepRow)]

@@ -102,16 +102,35 @@ class IdealRobot:
         self._speeds = (0, 0)  # the command in force, speed units
         self._wheels = np.zeros(2)  # the wheels' actual speeds, speed units (differ from the command under lag)
         self._last = clock.monotonic()
+        self._arrived = self._last  # the last request's arrival: requests never overtake each other
+        self._effects: list[tuple[float, tuple[int, int]]] = []  # commands in flight, by arrival
+        self._deferred = False  # inside send_speeds: the command's reply is not waited for
+        self._ack: float | None = None  # when the last sent command's reply arrives (send_speeds)
         self.commands: list[tuple[int, int]] = []
         self.command_times: list[float] = []  # when each command took effect on the robot (s, simulated)
         self.sample_times: list[float] = []  # when each encoder reading was sampled on the robot
+
+    @property
+    def nominal_round_trip(self) -> float:
+        """s: the median round trip of the simulated link (two latencies, and two jitter draws' sum)."""
+        return 2 * self.link.latency + self.link.jitter
 
     def _one_way(self) -> float:
         link = self.link
         return link.latency + (self._random.uniform(0.0, link.jitter) if link.jitter > 0 else 0.0)
 
     def _advance(self, until: float | None = None) -> None:
+        """Move the robot to `until` (default now), switching to each command in flight as it arrives."""
         now = self.clock.monotonic() if until is None else until
+        while self._effects and self._effects[0][0] <= now:
+            arrival, sent = self._effects.pop(0)
+            self._integrate(arrival)
+            self._speeds = sent
+            self.commands.append(sent)
+            self.command_times.append(arrival)
+        self._integrate(now)
+
+    def _integrate(self, now: float) -> None:
         dt = now - self._last
         if dt <= 0:
             return
@@ -133,7 +152,7 @@ class IdealRobot:
 
     def _exchange(self, letter: str, act: Callable[[], T], deadline: float | None) -> T:
         """One request and its reply over the link: `act` runs on the robot when the request arrives."""
-        arrival = self.clock.monotonic() + self._one_way()
+        arrival = self._arrived = max(self.clock.monotonic() + self._one_way(), self._arrived)
         self._advance(arrival)
         result = act()
         replied = arrival + self._one_way()
@@ -176,7 +195,33 @@ class IdealRobot:
             self.command_times.append(self._last)
             return sent
 
+        if self._deferred:  # send_speeds: the command arrives later, its reply is collected by confirm_speeds
+            arrival = self._arrived = max(self.clock.monotonic() + self._one_way(), self._arrived)
+            self._effects.append((arrival, sent))
+            self._ack = arrival + self._one_way()
+            self._advance(self.clock.monotonic())
+            return sent
         return self._exchange("D", apply, deadline)
+
+    def send_speeds(self, left: int, right: int) -> tuple[int, int]:
+        """The loop's schedule: the command leaves now, its reply is not waited for (`confirm_speeds`)."""
+        self._deferred = True
+        try:
+            return self.set_speeds(left, right)
+        finally:
+            self._deferred = False
+
+    def confirm_speeds(self, until: float) -> float | None:
+        """When the last sent command's reply arrives, if by `until` (the clock moves there); else None."""
+        if self._ack is None:
+            from drivers.errors import ReplyTimeout
+
+            raise ReplyTimeout("D", "no wheel command in flight")
+        if self._ack > until:
+            self._wait_until(until)
+            return None
+        self._wait_until(self._ack)
+        return self._ack
 
     def stop(self, deadline: float | None = None) -> None:
         self.set_speeds(0, 0, deadline)

@@ -13,9 +13,10 @@ The query holds mock-robot's own options by their long names (`-` or `_`), e.g.
   a 44 s run takes as long as its computation. `clock=wall` (the default) runs in real time.
 - `log=PATH`: the mock's JSON line per request, as `mock-robot --log PATH` writes it.
 
-The server answers within the client's `write()` (after the reply delay has passed on the port's
-clock); a reply is then waiting to be read. A drop fault hangs the port up: like a closed pty, every
-later read or write raises SerialException.
+A request written reaches the server, and its reply the client, as the link's delays pass on the
+port's clock: `write()` returns at once, and the reply is there to read once its time has come (a read
+waits for it, up to the read timeout). So requests can be in flight together, as on the wire. A drop
+fault hangs the port up: like a closed pty, every later read or write raises SerialException.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ from serial.serialutil import PortNotOpenError, SerialBase, SerialException
 from mock_robot import cli
 from mock_robot.faults import Faults
 from mock_robot.kh4server import Kh4Server
-from mock_robot.serve import Channel, RequestLog, Session
+from mock_robot.serve import RequestLog, Session
 
 SCHEME = "kh4mock"
 _OWN_OPTIONS = ("clock", "log")
@@ -70,25 +71,6 @@ class VirtualClock:
 
 
 Clock = WallClock | VirtualClock
-
-
-class _Wire(Channel):
-    """The server's side of the port: its replies go straight into the client's input."""
-
-    def __init__(self, received: bytearray) -> None:
-        self.received = received
-
-    def fileno(self) -> int:
-        return -1
-
-    def read(self) -> bytes | None:
-        return None  # the client's bytes are fed to the server as they are written: none wait unread
-
-    def write(self, data: bytes) -> None:
-        self.received += data
-
-    def close(self) -> None:
-        pass
 
 
 def _raise(message: str) -> NoReturn:
@@ -186,20 +168,35 @@ class Serial(SerialBase):
     @property
     def in_waiting(self) -> int:
         self._check()
+        self._deliver()
         return len(self._received)
+
+    def _deliver(self) -> None:
+        """Let the link and the server run up to the port's now."""
+        assert self._session is not None
+        out = self._session.advance(self.clock.monotonic())
+        self._received += out
+        if self._session.close_requested:
+            self._hang_up()  # a drop fault: the device closes as the request arrives
+            self._check()
 
     def read(self, size: int = 1) -> bytes:
         """Up to `size` bytes; waits (on the port's clock) up to the timeout for the first of them."""
         self._check()
+        self._deliver()
         timeout = self.timeout
         if not self._received and timeout != 0:
             until = None if timeout is None else self.clock.monotonic() + timeout
-            drop_at = self._drop_time()
-            wake = until if drop_at is None else drop_at if until is None else min(until, drop_at)
-            if wake is None:
-                raise SerialException(f"{SCHEME}: a read without timeout would wait forever: nothing will arrive")
-            self.clock.sleep_until(wake)  # nothing arrives while the client waits: replies come with writes
-            self._check()
+            while not self._received:
+                assert self._session is not None
+                wake = min((t for t in (until, self._session.due(), self._drop_time()) if t is not None), default=None)
+                if wake is None:
+                    raise SerialException(f"{SCHEME}: a read without timeout would wait forever: nothing will arrive")
+                self.clock.sleep_until(wake)
+                self._check()
+                self._deliver()
+                if until is not None and self.clock.monotonic() >= until:
+                    break
         data = bytes(self._received[:size])
         del self._received[:size]
         return data
@@ -208,8 +205,8 @@ class Serial(SerialBase):
         self._check()
         payload = bytes(data)
         assert self._session is not None
-        if not self._session.feed(_Wire(self._received), payload):
-            self._hang_up()  # a drop fault: the device closes as the request arrives
+        self._session.receive(payload, self.clock.monotonic())
+        self._deliver()
         return len(payload)
 
     def reset_input_buffer(self) -> None:

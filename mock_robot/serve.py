@@ -295,18 +295,6 @@ class Session:
         if self.faults.config.hangup:
             self.dead = True  # kh4server's read returns 0 forever: it never serves the port again
 
-    def feed(self, channel: Channel, data: bytes) -> bool:
-        """Blocking form for a transport that answers within its write: receive `data` now, wait (on
-        the session's clock) until nothing is in flight, writing what reaches the PC to `channel`.
-        False if the device must now close (a drop fault)."""
-        self.receive(data, self.clock())
-        while (due := self.due()) is not None and not self.close_requested:
-            self.sleep(max(0.0, due - self.clock()))
-            out = self.advance(max(due, self.clock()))
-            if out:
-                channel.write(out)
-        return not self.close_requested
-
     # --- the robot ----------------------------------------------------------------------------------
 
     def _send(self, now: float, data: bytes) -> float:

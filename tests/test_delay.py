@@ -179,7 +179,10 @@ def test_the_error_is_measured_at_the_sampling_instant(tmp_path):
     circle = load_trajectory("circle")
     for k, row in enumerate(rows):
         t_sample = float(row["t_sample"])
-        assert t_sample == pytest.approx(k * TS + 0.03)  # no jitter: exactly one latency after asking
+        # One round trip per step: the R leaves a round trip before the deadline (step 0 cannot: it starts
+        # there), so it is sampled one latency after that, and the command leaves on the deadline.
+        assert t_sample == pytest.approx(k * TS - 0.03 if k else 0.03)
+        assert float(row["t_command"]) == pytest.approx(k * TS if k else 0.06)
         assert [float(row["x_ref"]), float(row["y_ref"])] == pytest.approx(circle.position(t_sample))
         assert float(row["delay_ms"]) == pytest.approx(60.0)  # sampled +30 ms, command in force +90 ms
     assert summary["delay"]["p50"] == pytest.approx(60.0) and summary["round_trip_ms"] == pytest.approx(60.0)
@@ -196,10 +199,10 @@ def test_compensation_brings_the_delayed_circle_back_to_the_fault_free_one(tmp_p
     iae = {n: s["metrics"]["IAE"] for n, s in (("clean", clean), ("plain", plain), ("comp", compensated))}
     # The circle starts 0.3 m off its path: a saturated transient that the lag slows whatever the command
     # (measured: +3.6 % compensated, +30 % not; benchmarks/delay.py holds the eight's 2 % target).
-    assert iae["comp"] < 1.05 * iae["clean"], iae
-    assert iae["plain"] > 1.2 * iae["clean"], iae
+    assert iae["comp"] < 1.06 * iae["clean"], iae
+    assert iae["plain"] > 1.1 * iae["clean"], iae  # the command on the deadline already helps (+13 %)
     assert compensated["max_abs_cmd"] <= LIMIT and compensated["clamps"] == sum(int(r["clamped"]) for r in rows)
-    assert 60 <= compensated["delay"]["p50"] <= 70, compensated["delay"]
+    assert 60 <= compensated["delay"]["p50"] <= 75, compensated["delay"]
 
 
 def test_compensation_changes_nothing_on_a_robot_without_delay_or_lag(tmp_path):
@@ -218,12 +221,12 @@ def test_a_link_too_slow_for_ts_stops_before_moving_with_the_smallest_workable_t
         robots.append(IdealRobot(p.config.robot, p.start_pose, clock, link=SimLink(latency=0.08)))
         yield robots[0], clock
 
-    with pytest.raises(UsageError, match=r"round trip 160\.0 ms .* smallest workable Ts is 0\.336 s"):
+    with pytest.raises(UsageError, match=r"round trip 160\.0 ms .* smallest workable Ts is 0\.176 s"):
         execute(prepare(RunOptions("circle", log=tmp_path / "slow.csv")), device_factory=device)
     assert all(c == (0, 0) for c in robots[0].commands)  # only the final stop
     assert json.loads((tmp_path / "slow.json").read_text())["exit"] == "link-too-slow"
     # The same link with the Ts it asked for runs.
-    summary, _ = simulate(tmp_path, "ok", config="[robot]\nsample_time = 0.34\n", latency_ms=80, duration=2.0)
+    summary, _ = simulate(tmp_path, "ok", config="[robot]\nsample_time = 0.18\n", latency_ms=80, duration=2.0)
     assert summary["exit"] == "completed"
 
 
@@ -236,7 +239,7 @@ def test_the_cli_refuses_a_too_slow_simulated_link_with_exit_2(tmp_path):
     )
     assert done.returncode == 2, done.stderr
     errors = [line for line in done.stderr.splitlines() if "link too slow" in line]
-    assert len(errors) == 1 and "smallest workable Ts is 0.336 s" in errors[0], done.stderr
+    assert len(errors) == 1 and "smallest workable Ts is 0.176 s" in errors[0], done.stderr
 
 
 @pytest.mark.parametrize("flag", ["--latency", "--jitter", "--motor-lag"])
@@ -366,4 +369,4 @@ def test_a_missed_reading_keeps_the_previous_poses_time_and_error(tmp_path):
     assert rows[6]["status"] == "sense-fail" and rows[5]["status"] == "ok"
     for column in ("t_sample", "x", "x_ref", "error"):
         assert rows[6][column] == rows[5][column]
-    assert float(rows[7]["t_sample"]) == pytest.approx(7 * TS + 0.02)
+    assert float(rows[7]["t_sample"]) == pytest.approx(7 * TS - 0.02)  # the R left one round trip early

@@ -22,10 +22,10 @@ from drivers.device import Khepera4, open_failure
 from drivers.errors import (
     ErrorReply,
     LinkError,
+    LinkTooSlowError,
     MalformedReply,
     ReplyTimeout,
     ServerNotRunning,
-    UnexpectedReply,
 )
 from drivers.protocol import FIRMWARE_MAX_SPEED, Version, encoder_delta
 from khepera_rhc import link
@@ -189,10 +189,36 @@ def test_a_server_that_never_answers_says_to_restart_kh4server(kh4mock: Open) ->
 
 def test_replies_that_come_too_late_are_no_hang_up(kh4mock: Open) -> None:
     device = kh4mock(latency=400)  # the server answers, after the 0.3 s timeout
-    with pytest.raises(ReplyTimeout) as info:
-        device.version(retries=1)
-    assert "no reply to B: within 0.30 s" in str(info.value)
+    with pytest.raises(LinkTooSlowError) as info:  # the late b is paired with its B, and timed
+        device.read_encoders(deadline=device.clock.monotonic() + 1.0)
+    assert "link too slow" in str(info.value) and "took 800 ms" in str(info.value)
     assert "restart kh4server" not in str(info.value)
+
+
+def test_a_late_reply_is_paired_with_its_own_request_never_the_next() -> None:
+    """Pipelined requests over the mock: replies are paired in order, a lost or late one never shifts them."""
+
+    device = Khepera4.open(kh4mock_url(latency=30, clock="virtual"), max_speed=250)
+    clock = device.clock
+    device.reset_encoders(deadline=clock.monotonic() + 1)
+    device.send_speeds(100, 100)  # its d comes 60 ms later; the R goes 10 ms after it
+    clock.sleep_until(clock.monotonic() + 0.01)
+    counts = device.fetch_encoders(clock.monotonic() + 0.2)
+    assert device.confirm_speeds(clock.monotonic()) is not None  # paired on the way, before the r
+    assert counts[0] > 0  # the R reached the robot after the D: it was already moving
+    written, replied = device.last_reading
+    assert replied - written == pytest.approx(0.06, abs=0.01)
+    # An R whose reply is late: the next reading waits for it and drops it, never reads it as its own.
+    device.send_speeds(0, 0)
+    with pytest.raises(ReplyTimeout):
+        device.fetch_encoders(clock.monotonic() + 0.03)
+    late = device.stats.late_replies
+    clock.sleep_until(clock.monotonic() + 0.2)
+    fresh = device.fetch_encoders(clock.monotonic() + 0.2)
+    assert device.stats.late_replies == late + 1
+    assert device.last_reading[0] > written + 0.2  # the reading is the fresh R's
+    assert fresh[0] >= counts[0]
+    device.close()
 
 
 def test_drop_after_requests_is_a_link_error(kh4mock: Open) -> None:
@@ -243,13 +269,11 @@ def test_link_events_are_logged_for_verbose_runs(kh4mock: Open, caplog: pytest.L
     caplog.set_level(logging.DEBUG, logger="drivers.device")
     device = kh4mock(latency=400)  # every reply later than the 0.3 s timeout
     with pytest.raises(ReplyTimeout):
-        device.version(retries=1)
+        device.version(retries=0)
+    assert device.version(retries=1) == Version("C", 2)  # the late reply answers the retry of the same line
     events = [(r.levelno, r.getMessage()) for r in caplog.records if r.name == "drivers.device"]
     assert any(level == logging.DEBUG and m.endswith(": opened") for level, m in events)
-    assert any(level == logging.INFO and "retrying B after: " in m and "no reply to B" in m for level, m in events)
-    assert any(level == logging.INFO and "giving up on B" in m for level, m in events)
-    # The late reply was still waiting when the retry went out: dropped, and said so.
-    assert any(level == logging.DEBUG and "discarding 7 bytes of stale input" in m for level, m in events)
+    assert any(level == logging.INFO and "giving up on B" in m and "no reply to B" in m for level, m in events)
 
 
 # --- an echoing tty: no kh4server (issue 14, section 1) ----------------------------------------
@@ -362,20 +386,18 @@ def test_tcp_drop_is_a_link_error(tmp_path: Path) -> None:
 
 @pytest.mark.realtime
 def test_late_replies_are_not_taken_for_the_next_request(tmp_path: Path) -> None:
-    # 200 ms each way (a 0.4 s round trip), the driver waits 0.25 s after connecting: each late reply
-    # lands during a later request, which still reaches the robot (the server discards only the input
-    # that has arrived when it replies).
+    # 200 ms each way (a 0.4 s round trip), the driver waits 0.25 s: each late reply is paired with its
+    # own request (never read as the next one's), and the link is said to be too slow, not dead.
     with faulty(tmp_path, "--latency", "200") as port:
         device = Khepera4.open(port, timeout=0.3)  # B at 0 s, its reply due at 0.4 s: missed
         device.timeout = 0.25
-        with pytest.raises(UnexpectedReply, match="got 'b'"):  # R at 0.3 s meets B's reply at 0.4 s
-            device.read_encoders()
-        with pytest.raises(ReplyTimeout):  # E at 0.4 s: R's reply is due at 0.7 s, past 0.65 s
-            device.read_speeds()
-        with pytest.raises(UnexpectedReply, match="got 'r'"):  # E again at 0.65 s meets R's reply at 0.7 s
-            device.read_speeds()
+        with pytest.raises(LinkTooSlowError, match="link too slow"):  # waits for b, then R is late too
+            device.read_encoders(retries=0)
+        with pytest.raises(LinkTooSlowError):
+            device.read_speeds(retries=0)
+        assert device.stats.slowest_ms is not None and device.stats.slowest_ms > 390
         device.close(stop=False)
-    assert [e["rx"] for e in mock_entries(tmp_path / "mock.jsonl")][:3] == ["B", "R", "E"]  # all served
+    assert [e["rx"] for e in mock_entries(tmp_path / "mock.jsonl")][:2] == ["B", "R"]  # both served
 
 
 # --- ports that cannot be opened --------------------------------------------------------------

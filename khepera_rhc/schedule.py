@@ -1,0 +1,101 @@
+"""The loop's link schedule: one round trip and the computation per step (firmware_protocol.md, "The link
+schedule"). Pure timing, no I/O: the loop asks it when to write each request and how long to wait.
+
+A device that can write a wheel command without waiting for its `d` (`send_speeds`/`confirm_speeds`: the
+serial driver, the simulated robot) is driven ahead of the deadline: the `R` leaves `lead` before the
+deadline (the recent round trip, computation and wake-up lateness, each at its highest of the last
+`KEPT` steps), so that the counts are in and the command computed when the deadline comes, and the `D`
+leaves ON the deadline. Its `d` comes back while the next step's `R` may already be on its way; replies
+are paired in order by the driver. The next `R` leaves at least `SPACING` after the `D`, because
+kh4server discards whatever reached it before it replied: an `R` arriving while the `D` is being served
+would be lost.
+
+A device without them (a test double) keeps the old schedule: `R` on the deadline, then the command and
+its `d` within the step, two round trips.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+
+KEPT = 15  # recent steps the lead's maxima are taken over
+SPACING = 0.005  # s between a command and the next R on the wire (kh4server's flush before each reply)
+COMPUTE_ALLOWANCE = 0.005  # s of computation per step assumed by the connect check (rhc p99: 3 ms)
+LINK_SHARE = 0.97  # of Ts: one round trip, the computation and the spacing must fit in it
+SENSE_SHARE = 0.45  # of Ts, the old schedule: the encoder read and its retries end by then
+ACTUATE_SHARE = 0.97  # of Ts, the old schedule: the wheel command and its retries end by then
+
+
+def smallest_workable_ts(round_trip: float) -> float:
+    """s: the shortest Ts in which one round trip, the computation and the spacing fit."""
+    return (round_trip + COMPUTE_ALLOWANCE + SPACING) / LINK_SHARE
+
+
+def pipelined(device: object) -> bool:
+    return callable(getattr(device, "send_speeds", None)) and callable(getattr(device, "confirm_speeds", None))
+
+
+class LinkSchedule:
+    """When step k writes its R and its D, and how long it waits for each reply (times on the loop's clock)."""
+
+    def __init__(self, sample_time: float, pipelined: bool, round_trip: float = 0.0) -> None:
+        self.ts = sample_time
+        self.pipelined = pipelined
+        self.round_trip = round_trip  # measured at connect: the estimate until the steps have their own
+        self._trips: deque[float] = deque(maxlen=KEPT)
+        self._computes: deque[float] = deque(maxlen=KEPT)
+        self._wakes: deque[float] = deque(maxlen=KEPT)
+
+    # --- what the steps saw ---------------------------------------------------------------------
+
+    def observe_reading(self, written: float, replied: float) -> None:
+        self._trips.append(max(0.0, replied - written))
+
+    def observe_compute(self, seconds: float) -> None:
+        self._computes.append(max(0.0, seconds))
+
+    def observe_wake(self, late: float) -> None:
+        self._wakes.append(max(0.0, late))
+
+    @property
+    def compute(self) -> float:
+        return max(self._computes, default=0.0)
+
+    @property
+    def lead(self) -> float:
+        """s before the deadline that the step's R is written (0 on the old schedule)."""
+        if not self.pipelined:
+            return 0.0
+        trip = max(self._trips) if self._trips else self.round_trip
+        need = trip + self.compute + max(self._wakes, default=0.0)
+        return max(0.0, min(need, self.ts - SPACING)) if math.isfinite(need) else self.ts - SPACING
+
+    # --- when -------------------------------------------------------------------------------------
+
+    def sense_at(self, deadline: float) -> float:
+        return deadline - self.lead
+
+    def sense_by(self, deadline: float) -> float:
+        """The latest reply to the step's R that still leaves the computation and the command in time."""
+        ts = self.ts
+        if not self.pipelined:
+            # The read may run until the command still has one round trip and the computation left.
+            return deadline + max(SENSE_SHARE * ts, ACTUATE_SHARE * ts - self.round_trip - COMPUTE_ALLOWANCE)
+        return max(self.sense_at(deadline) + 0.5 * self.lead, self.actuate_by(deadline) - self.compute)
+
+    def actuate_by(self, deadline: float) -> float:
+        """The latest instant the step's command may be written: SPACING before the next step's R."""
+        if not self.pipelined:
+            return deadline + ACTUATE_SHARE * self.ts
+        return deadline + max(0.0, self.ts - self.lead - SPACING)
+
+    def confirm_by(self, deadline: float) -> float:
+        """How long the step waits for its command's `d`: until the next step's R is due."""
+        return max(deadline, self.sense_at(deadline + self.ts))
+
+    def actuation_time(self, deadline: float, replied: float, gap: float, one_way: float) -> float:
+        """When the command computed after a reply at `replied` is expected to take effect."""
+        if not self.pipelined:
+            return replied + gap + one_way
+        return max(deadline, replied + gap) + one_way
