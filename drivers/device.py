@@ -37,6 +37,7 @@ except ImportError:  # pragma: no cover - Windows
 
 from drivers import protocol
 from drivers.errors import (
+    ErrorReply,
     KheperaError,
     LinkError,
     LinkTooSlowError,
@@ -524,6 +525,15 @@ class Khepera4:
         if isinstance(value, float) != (index == protocol.TEMPERATURE_INDEX):
             raise MalformedReply("V", f"battery value {value!r} has the wrong form for index {index}")
         return value
+
+    def watchdog_timeout(self, deadline: float | None = None, retries: int | None = None) -> float | None:
+        """s: the timeout of robot_side/kh4watchdog.py in front of kh4server, None if there is none
+        (kh4server answers its query `W` with `$`)."""
+        try:
+            reply = self.request(protocol.encode_watchdog_query(), protocol.Values, deadline, retries)
+        except ErrorReply:
+            return None
+        return reply.values[0] / 1000.0
 
     def reset_encoders(self, deadline: float | None = None, retries: int | None = None) -> None:
         self.request(protocol.encode_reset_encoders(), protocol.Ack, deadline, retries)

@@ -117,6 +117,11 @@ def encode_ultrasound(mask: int) -> bytes:
     return encode("U", mask)
 
 
+def encode_watchdog_query() -> bytes:
+    """`W`, which kh4server does not define: robot_side/kh4watchdog.py answers it, with its timeout."""
+    return encode("W")
+
+
 def encode_battery(index: int) -> bytes:
     if index not in BATTERY_INDICES:
         raise ValueError(f"battery index must be 0..7, got {index!r}")
@@ -221,6 +226,7 @@ _PARSERS: dict[str, Callable[[str, list[str]], Reply]] = {
     "G": _sensors(5),
     "S": _sensors(30),
     "T": _sensors(30),
+    "W": _sensors(1),  # robot_side/kh4watchdog.py's own request: w,<timeout ms> (kh4server alone: $)
     **{letter: _ack for letter in "DFHIJKLMPUZ"},
 }
 

@@ -540,6 +540,7 @@ def ping(
         else:
             info = link.ping(port)
         typer.echo(f"firmware {info['version']}, battery {info['battery_v']:.2f} V ({info['port']})")
+        typer.echo(link.describe_watchdog(info.get("watchdog_s")))
 
     _guarded(action)
 

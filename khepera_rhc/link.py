@@ -144,11 +144,20 @@ def open_device(port: str, max_speed: int, timeout: float = 0.3) -> Khepera4:
 
 
 def ping(port: str) -> dict[str, object]:
-    """Firmware version and battery voltage: {"port", "version" (e.g. "C.2"), "battery_v"}."""
+    """Firmware version, battery voltage and the robot-side watchdog:
+    {"port", "version" (e.g. "C.2"), "battery_v", "watchdog_s" (None: no watchdog)}."""
     device = open_device(port, max_speed=1)
     try:
         version = device.version(retries=1)
         millivolts = device.battery(0, retries=1)
+        watchdog = device.watchdog_timeout(retries=1)
     finally:
         device.close(stop=False)  # ping commands nothing, so it sends nothing that moves or stops
-    return {"port": port, "version": str(version), "battery_v": millivolts / 1000.0}
+    return {"port": port, "version": str(version), "battery_v": millivolts / 1000.0, "watchdog_s": watchdog}
+
+
+def describe_watchdog(timeout: object) -> str:
+    """ping's line on the robot-side watchdog (robot_side/kh4watchdog.py)."""
+    if timeout is None:
+        return "no watchdog on the robot: if the PC goes silent it keeps its last speed (firmware_protocol.md)"
+    return f"watchdog on the robot: it stops after {timeout:g} s of PC silence"

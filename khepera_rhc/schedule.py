@@ -23,6 +23,7 @@ KEPT = 15  # recent steps the lead's maxima are taken over
 SPACING = 0.005  # s between a command and the next R on the wire (kh4server's flush before each reply)
 COMPUTE_ALLOWANCE = 0.005  # s of computation per step assumed by the connect check (rhc p99: 3 ms)
 LINK_SHARE = 0.97  # of Ts: one round trip, the computation and the spacing must fit in it
+LEAD_SHARE = 0.95  # of Ts, less SPACING: the most the R leads; the rest is the command's slack after the deadline
 SENSE_SHARE = 0.45  # of Ts, the old schedule: the encoder read and its retries end by then
 ACTUATE_SHARE = 0.97  # of Ts, the old schedule: the wheel command and its retries end by then
 
@@ -69,7 +70,8 @@ class LinkSchedule:
             return 0.0
         trip = max(self._trips) if self._trips else self.round_trip
         need = trip + self.compute + max(self._wakes, default=0.0)
-        return max(0.0, min(need, self.ts - SPACING)) if math.isfinite(need) else self.ts - SPACING
+        most = LEAD_SHARE * self.ts - SPACING  # a late reply still leaves the command a slot after the deadline
+        return max(0.0, min(need, most)) if math.isfinite(need) else most
 
     # --- when -------------------------------------------------------------------------------------
 

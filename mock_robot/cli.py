@@ -21,7 +21,7 @@ from pathlib import Path
 from mock_robot.faults import FaultConfig, Faults
 from mock_robot.kh4server import Kh4Server
 from mock_robot.kinematics import GEOMETRIES, WheelRobot
-from mock_robot.serve import PtyChannel, RequestLog, Session, Stopper, serve_pty, serve_tcp
+from mock_robot.serve import PtyChannel, RequestLog, Session, Stopper, TtyChannel, serve_pty, serve_tcp
 
 
 def _floats(count: int, kind: type = float) -> Callable[[str], tuple[float, ...]]:
@@ -114,6 +114,12 @@ def build_parser() -> argparse.ArgumentParser:
     where = p.add_mutually_exclusive_group()
     where.add_argument("--pty", action="store_true", help="serve a raw pseudo-terminal (the default)")
     where.add_argument("--tcp", type=_host_port, metavar="HOST:PORT", help="serve TCP, for socket://HOST:PORT")
+    where.add_argument(
+        "--tty",
+        type=Path,
+        metavar="PATH",
+        help="serve an existing tty, opened as kh4server opens its port (e.g. the pty kh4watchdog.py starts it on)",
+    )
     p.add_argument("--link", type=Path, metavar="PATH", help="with --pty: also make PATH a symlink to the device")
     p.add_argument("--log", type=Path, metavar="PATH", help="JSON line per request: t, rx, tx, true pose")
     p.add_argument("--robot", choices=sorted(GEOMETRIES), default="khepera4", help="geometry preset (default khepera4)")
@@ -186,7 +192,7 @@ def _ready(target: str) -> None:
 def main(argv: Sequence[str] | None = None) -> None:
     parser = build_parser()
     args = parser.parse_args(argv)
-    if args.link and args.tcp:
+    if args.link and (args.tcp or args.tty):
         parser.error("--link applies to --pty only")
     faults_config = fault_config(args)
     try:
@@ -210,6 +216,11 @@ def main(argv: Sequence[str] | None = None) -> None:
                 host, port = listener.getsockname()[:2]
                 _ready(f"socket://{host}:{port}")
                 serve_tcp(listener, session, stopper)
+            elif args.tty:
+                tty_channel = TtyChannel(args.tty)
+                stack.callback(tty_channel.close)
+                _ready(tty_channel.path)
+                serve_pty(tty_channel, session, stopper)
             else:
                 channel = PtyChannel(args.link, hold_slave=not faults_config.hangup)
                 stack.callback(channel.close)

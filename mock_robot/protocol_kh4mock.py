@@ -34,7 +34,7 @@ from mock_robot.serve import RequestLog, Session
 
 SCHEME = "kh4mock"
 _OWN_OPTIONS = ("clock", "log")
-_REFUSED = ("pty", "tcp", "link", "help")  # mock-robot options that make no sense in-process
+_REFUSED = ("pty", "tcp", "tty", "link", "help")  # mock-robot options that make no sense in-process
 
 
 class WallClock:

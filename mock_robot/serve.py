@@ -23,6 +23,7 @@ import os
 import select
 import signal
 import socket
+import termios
 import time
 import tty
 from abc import ABC, abstractmethod
@@ -121,6 +122,43 @@ class PtyChannel(Channel):
                 pass
         if self.link is not None and self.link.is_symlink():
             self.link.unlink()
+
+
+class TtyChannel(Channel):
+    """An existing tty, opened as kh4server opens its port (`open(O_RDWR | O_NOCTTY | O_NDELAY)`):
+    `mock-robot --tty PATH`, e.g. the pseudo-terminal robot_side/kh4watchdog.py starts the server on.
+    Set raw, as the pty is: the Session emulates the canonical framing and the flush itself."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = str(path)
+        self.master = os.open(self.path, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+        try:
+            tty.setraw(self.master)
+        except termios.error:
+            pass  # not a terminal after all (a FIFO in a test): bytes pass as they are
+
+    def fileno(self) -> int:
+        return self.master
+
+    def read(self) -> bytes | None:
+        try:
+            return os.read(self.master, READ_CHUNK)
+        except BlockingIOError:
+            return None
+        except OSError:  # EIO: the other end of the tty is gone
+            return b""
+
+    def write(self, data: bytes) -> None:
+        try:
+            os.write(self.master, data)
+        except (BlockingIOError, OSError):
+            pass  # nobody reads the other end: the reply is lost, as on a tty
+
+    def close(self) -> None:
+        try:
+            os.close(self.master)
+        except OSError:
+            pass
 
 
 class TcpChannel(Channel):
@@ -374,7 +412,7 @@ def _earliest(*times: float | None) -> float | None:
 HUNG_UP_POLL = 0.02  # s: how often a pty that no client holds open is looked at (it always polls readable)
 
 
-def serve_pty(channel: PtyChannel, session: Session, stopper: Stopper) -> None:
+def serve_pty(channel: PtyChannel | TtyChannel, session: Session, stopper: Stopper) -> None:
     """Serve until stopped. After a drop the pty is gone for good; the process waits for its signal."""
     is_open = True
     connected = False  # a client wrote since the port was last hung up (seen only if the slave is not held)

@@ -135,7 +135,7 @@ def test_encoder_wrap_through_the_link(kh4mock: Open) -> None:
 
 def test_ping_in_process() -> None:
     port = kh4mock_url(robot="paper")
-    assert link.ping(port) == {"port": port, "version": "C.2", "battery_v": pytest.approx(7.412)}
+    assert link.ping(port) == {"port": port, "version": "C.2", "battery_v": pytest.approx(7.412), "watchdog_s": None}
 
 
 def test_a_bad_kh4mock_option_is_one_line_at_open() -> None:
@@ -358,7 +358,12 @@ def test_tcp_link(tmp_path: Path) -> None:
 @pytest.mark.realtime
 def test_ping_and_start_mock_cleanup() -> None:
     with link.start_mock() as port:
-        assert link.ping(port) == {"port": port, "version": "C.2", "battery_v": pytest.approx(7.412)}
+        assert link.ping(port) == {
+            "port": port,
+            "version": "C.2",
+            "battery_v": pytest.approx(7.412),
+            "watchdog_s": None,
+        }
     deadline = time.monotonic() + 2
     while os.path.exists(port) and time.monotonic() < deadline:
         time.sleep(0.02)
