@@ -150,7 +150,7 @@ def ping(port: str) -> dict[str, object]:
     try:
         version = device.version(retries=1)
         millivolts = device.battery(0, retries=1)
-        watchdog = device.watchdog_timeout(retries=1)
+        watchdog = device.watchdog_timeout(retries=0)  # kh4server alone answers `$` at once
     finally:
         device.close(stop=False)  # ping commands nothing, so it sends nothing that moves or stops
     return {"port": port, "version": str(version), "battery_v": millivolts / 1000.0, "watchdog_s": watchdog}

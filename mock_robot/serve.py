@@ -66,7 +66,24 @@ class Channel(ABC):
         return b"".join(chunks)
 
 
-class PtyChannel(Channel):
+class TerminalChannel(Channel):
+    """A terminal's file descriptor (`master`), non-blocking."""
+
+    master: int
+
+    def fileno(self) -> int:
+        return self.master
+
+    def read(self) -> bytes | None:
+        try:
+            return os.read(self.master, READ_CHUNK)
+        except BlockingIOError:
+            return None
+        except OSError:  # EIO: nobody holds the other end open (a pty without hold_slave, a hung-up tty)
+            return b""
+
+
+class PtyChannel(TerminalChannel):
     """The master side of a raw pseudo-terminal; clients open the slave (`path`).
 
     The robot's tty itself (line framing, ICRNL, the echo) is emulated by the Session: this pty is
@@ -91,16 +108,6 @@ class PtyChannel(Channel):
                 link.unlink()
             link.symlink_to(self.path)
 
-    def fileno(self) -> int:
-        return self.master
-
-    def read(self) -> bytes | None:
-        try:
-            return os.read(self.master, READ_CHUNK)
-        except BlockingIOError:
-            return None
-        except OSError:  # EIO: no client holds the slave open (only possible without hold_slave)
-            return b""
 
     def write(self, data: bytes) -> None:
         try:
@@ -124,7 +131,7 @@ class PtyChannel(Channel):
             self.link.unlink()
 
 
-class TtyChannel(Channel):
+class TtyChannel(TerminalChannel):
     """An existing tty, opened as kh4server opens its port (`open(O_RDWR | O_NOCTTY | O_NDELAY)`):
     `mock-robot --tty PATH`, e.g. the pseudo-terminal robot_side/kh4watchdog.py starts the server on.
     Set raw, as the pty is: the Session emulates the canonical framing and the flush itself."""
@@ -137,16 +144,6 @@ class TtyChannel(Channel):
         except termios.error:
             pass  # not a terminal after all (a FIFO in a test): bytes pass as they are
 
-    def fileno(self) -> int:
-        return self.master
-
-    def read(self) -> bytes | None:
-        try:
-            return os.read(self.master, READ_CHUNK)
-        except BlockingIOError:
-            return None
-        except OSError:  # EIO: the other end of the tty is gone
-            return b""
 
     def write(self, data: bytes) -> None:
         try:

@@ -198,7 +198,7 @@ def test_replies_that_come_too_late_are_no_hang_up(kh4mock: Open) -> None:
 def test_a_late_reply_is_paired_with_its_own_request_never_the_next() -> None:
     """Pipelined requests over the mock: replies are paired in order, a lost or late one never shifts them."""
 
-    device = Khepera4.open(kh4mock_url(latency=30, clock="virtual"), max_speed=250)
+    device = Khepera4.open(kh4mock_url(latency=30, clock="virtual"))
     clock = device.clock
     device.reset_encoders(deadline=clock.monotonic() + 1)
     device.send_speeds(100, 100)  # its d comes 60 ms later; the R goes 10 ms after it
