@@ -37,6 +37,17 @@ def _floats(count: int, kind: type = float) -> Callable[[str], tuple[float, ...]
     return parse
 
 
+def _span(text: str) -> tuple[float, float]:
+    low, sep, high = text.partition(":")
+    try:
+        values = (float(low), float(high)) if sep else ()
+    except ValueError:
+        values = ()
+    if len(values) != 2:
+        raise argparse.ArgumentTypeError(f"expected MIN:MAX in ms, e.g. 100:300, got {text!r}")
+    return values[0], values[1]
+
+
 def _host_port(text: str) -> tuple[str, int]:
     host, sep, port = text.rpartition(":")
     if not sep or not port.isdigit() or not 0 <= int(port) < 65536:
@@ -70,6 +81,21 @@ def _add_fault_options(f: argparse._ActionsContainer) -> None:
         default=0.0,
         metavar="MS",
         help="plus a uniform random 0..MS, drawn per direction (seeded)",
+    )
+    f.add_argument(
+        "--stall-rate",
+        type=float,
+        default=0.0,
+        metavar="PER_S",
+        help="Bluetooth-like stalls: each direction now and then holds its bytes, then delivers them all at "
+        "once; PER_S stalls per second and direction on average (seeded)",
+    )
+    f.add_argument(
+        "--stall-ms",
+        type=_span,
+        default=(100.0, 500.0),
+        metavar="MIN:MAX",
+        help="a stall's length, uniform in MIN..MAX ms (default 100:500)",
     )
     f.add_argument("--ignore-first", action="store_true", help="ignore the first request (the real quirk)")
     f.add_argument("--motor-lag", type=float, default=0.0, metavar="TAU", help="wheel speed lag time constant, s")

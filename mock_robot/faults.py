@@ -10,6 +10,7 @@ parsed with the rest here, and so are the server behaviours (raw tty, hang-up, n
 
 from __future__ import annotations
 
+import math
 import random
 from dataclasses import dataclass
 
@@ -37,6 +38,8 @@ class FaultConfig:
     raw_tty: bool = False  # the robot's port with raw input flags (rfcomm -r): a lone \r ends no line
     hangup: bool = False  # once the link is hung up the server never answers again (kh4server's way)
     no_server: bool = False  # kh4server is not running: the robot's tty echoes what it receives
+    stall_rate: float = 0.0  # stalls per second and direction (a Poisson process, seeded)
+    stall_ms: tuple[float, float] = (100.0, 500.0)  # a stall's length, uniform in [min, max] ms
 
     def validate(self) -> None:
         for name in ("garble", "truncate", "error_rate"):
@@ -50,6 +53,11 @@ class FaultConfig:
             value = getattr(self, name)
             if value is not None and not 0 < value <= top:
                 raise ValueError(f"--{name.replace('_', '-')} is in metres, in (0, {top:g}]; got {value:g}")
+        low, high = self.stall_ms
+        if not (math.isfinite(self.stall_rate) and 0.0 <= self.stall_rate <= 100.0):
+            raise ValueError(f"--stall-rate is stalls per second, 0 to 100; got {self.stall_rate:g}")
+        if not (math.isfinite(low) and math.isfinite(high) and 0.0 <= low <= high <= 60000.0):
+            raise ValueError(f"--stall-ms is MIN:MAX ms with 0 <= MIN <= MAX <= 60000; got {low:g}:{high:g}")
         for name in ("drop_after_requests", "stall_after_requests"):
             value = getattr(self, name)
             if value is not None and value < 0:
@@ -78,8 +86,10 @@ class Faults:
         self._fresh_connection = True
         self._streams = {
             name: random.Random(f"{config.seed}:{name}")
-            for name in ("error", "garble", "truncate", "jitter-up", "jitter-down")
+            for name in ("error", "garble", "truncate", "jitter-up", "jitter-down", "stall-up", "stall-down")
         }
+        self._stalls: dict[str, list[tuple[float, float]]] = {"up": [], "down": []}  # (start, end), in order
+        self._stall_horizon = {"up": start, "down": start}  # stalls are drawn up to here
 
     def _chance(self, name: str, probability: float) -> bool:
         # Always draw, so each stream advances once per request whatever the other faults do.
@@ -117,6 +127,24 @@ class Faults:
             self._streams[f"jitter-{direction}"].uniform(0.0, self.config.jitter_ms) if self.config.jitter_ms else 0.0
         )
         return (self.config.latency_ms + extra) / 1000.0
+
+    def held_until(self, direction: str, t: float) -> float:
+        """When bytes due at `t` in `direction` (`up`, `down`) are delivered: `t`, or the end of the stall
+        covering it (a Bluetooth retransmission or sniff-mode wake-up holds a direction, then delivers
+        everything at once). Stalls start as a Poisson process of `stall_rate` per second."""
+        rate = self.config.stall_rate
+        if rate <= 0:
+            return t
+        stream, stalls = self._streams[f"stall-{direction}"], self._stalls[direction]
+        low, high = self.config.stall_ms
+        while self._stall_horizon[direction] <= t:
+            begin = self._stall_horizon[direction] + stream.expovariate(rate)
+            end = begin + stream.uniform(low, high) / 1000.0
+            stalls.append((begin, end))
+            self._stall_horizon[direction] = end
+        while stalls and stalls[0][1] < t - 60.0:  # long past: nothing can be due then any more
+            stalls.pop(0)
+        return next((end for begin, end in stalls if begin <= t < end), t)
 
     def corrupt(self, reply: bytes) -> tuple[bytes, str | None]:
         """The reply as it reaches the client, and the fault's name if it was damaged."""

@@ -108,7 +108,6 @@ class PtyChannel(TerminalChannel):
                 link.unlink()
             link.symlink_to(self.path)
 
-
     def write(self, data: bytes) -> None:
         try:
             os.write(self.master, data)
@@ -143,7 +142,6 @@ class TtyChannel(TerminalChannel):
             tty.setraw(self.master)
         except termios.error:
             pass  # not a terminal after all (a FIFO in a test): bytes pass as they are
-
 
     def write(self, data: bytes) -> None:
         try:
@@ -298,7 +296,8 @@ class Session:
         if not data:
             return
         last = self._uplink[-1][0] if self._uplink else now
-        self._uplink.append((max(now + self.faults.link_delay("up"), last), now, data))
+        arrival = max(self.faults.held_until("up", now + self.faults.link_delay("up")), last)
+        self._uplink.append((arrival, now, data))
 
     def due(self) -> float | None:
         """When the next byte reaches the robot or the PC (None: nothing in flight)."""
@@ -315,6 +314,8 @@ class Session:
                 out += self._downlink.popleft()[1]
             elif up is not None and up <= now and not self.close_requested:
                 arrival, written, data = self._uplink.popleft()
+                while self._uplink and self._uplink[0][0] == arrival:  # delivered together (after a stall)
+                    data += self._uplink.popleft()[2]
                 self._arrive(arrival, written, data)
             else:
                 return bytes(out)
@@ -334,7 +335,7 @@ class Session:
 
     def _send(self, now: float, data: bytes) -> float:
         last = self._downlink[-1][0] if self._downlink else now
-        at = max(now + self.faults.link_delay("down"), last)
+        at = max(self.faults.held_until("down", now + self.faults.link_delay("down")), last)
         self._downlink.append((at, data))
         return at
 

@@ -206,3 +206,49 @@ def test_slip_makes_odometry_overestimate_the_travel(tmp_path: Path) -> None:
     assert ratio == pytest.approx(1.05, abs=0.01), ratio
     assert math.dist(odometry[-1], truth[-1][:2]) > 5e-3  # the estimate has drifted from the robot
     assert_left_stopped(run.mock_entries)
+
+
+def test_stalls_cost_only_the_steps_they_cover_and_the_loop_resyncs(tmp_path: Path) -> None:
+    """Bluetooth-like stalls (issue 18): each direction now and then holds its bytes for 100-300 ms, then
+    delivers them all. Each stall costs the steps it covers (and at most the one after, to resync), never
+    a reading paired with the wrong request: every ok row's counts are the reply to an R of its own step."""
+    from mock_robot.faults import FaultConfig, Faults
+
+    seed, rate, span = 5, 0.5, (100.0, 300.0)
+    run = run_in_process(
+        tmp_path, "stalls", "eight", duration=30.0, latency=30, jitter=5, stall_rate=rate, stall_ms="100:300", seed=seed
+    )
+    assert run.returncode == 0, run.describe()
+    rows = assert_log_complete(run)
+    statuses = [r["status"] for r in rows]
+    failed = [k for k, s in enumerate(statuses) if s != "ok"]
+    stalls = Faults(FaultConfig(seed=seed, stall_rate=rate, stall_ms=span), 0.0)
+    covered = 0.0  # s of the run under a stall of either direction
+    for direction in ("up", "down"):
+        t = 0.0
+        while t < 30.0:
+            end = stalls.held_until(direction, t)
+            covered += end - t
+            t = max(end, t + 0.001)
+    assert failed, "no stall struck"
+    # Runs of failed steps: each as long as a stall (at most 300 ms, two steps) and one step to resync.
+    runs, length = [], 0
+    for status in [*statuses, "ok"]:
+        if status != "ok":
+            length += 1
+        elif length:
+            runs.append(length)
+            length = 0
+    assert max(runs) <= 4, runs
+    assert len(failed) <= covered / TS + 2 * len(runs), (len(failed), covered)
+    # No desync: an ok row's counts are the reply to an R written in its own step (on the mock's clock).
+    replies: dict[str, list[float]] = {}
+    for entry in run.mock_entries:
+        if entry["rx"] == "R" and entry["tx"]:
+            replies.setdefault(entry["tx"], []).append(entry["t_write"])
+    first_r = next(e["t_reply"] for e in run.mock_entries if e["rx"] == "R")  # begin()'s: step 0 starts then
+    for k, row in enumerate(rows):
+        answered = replies[f"r,{row['enc_left']},{row['enc_right']}"] if row["status"] == "ok" else []
+        if k > 0 and len(answered) == 1:  # counts that tell the R apart (not the robot at rest)
+            written = answered[0] - first_r
+            assert k * TS - TS <= written <= k * TS + TS / 3, (k, written)  # not the next step's, nor an older one
