@@ -120,6 +120,26 @@ def start_mock(
 MOCK_URL_SCHEME = "kh4mock://"  # the mock in-process (mock_robot/protocol_kh4mock.py)
 
 
+def configured_round_trip(mock_args: Sequence[str] = (), port: str | None = None) -> float | None:
+    """s: the median round trip a mock is configured with (`--mock-args`, or a kh4mock:// port's
+    query): 2 x latency + jitter, known before connecting; None for any other link."""
+    if not mock_args and not (port or "").startswith(MOCK_URL_SCHEME):
+        return None
+    import urllib.parse
+
+    from mock_robot import cli, protocol_kh4mock
+
+    try:
+        if mock_args:
+            config = cli.parse_fault_args(mock_args)
+        else:
+            argv, _ = protocol_kh4mock.mock_argv(urllib.parse.urlsplit(str(port)).query)
+            config = cli.fault_config(cli.build_parser().parse_args(argv))
+    except (ValueError, SystemExit):
+        return None  # a bad option is refused elsewhere, with its own message
+    return (2 * config.latency_ms + config.jitter_ms) / 1000.0
+
+
 def enable_mock_urls() -> None:
     """Let pyserial open `kh4mock://` ports: it then looks for mock_robot.protocol_kh4mock.
 

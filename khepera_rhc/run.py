@@ -289,7 +289,16 @@ def execute(
     """Run to the end; returns the summary (also written beside the log). Raises KeyboardInterrupt on
     Ctrl-C/SIGTERM after stopping the robot and writing the summary; RunFailed when the run failed."""
     from khepera_rhc.controllers import make_controller
-    from khepera_rhc.loop import LoopConfig, LoopStats, link_errors, run_loop, start_controller, summarize
+    from khepera_rhc.loop import (
+        LinkTooSlow,
+        LoopConfig,
+        LoopStats,
+        link_errors,
+        run_loop,
+        start_controller,
+        summarize,
+        too_slow_message,
+    )
 
     options = prepared.options
     robot = prepared.config.robot
@@ -343,8 +352,13 @@ def execute(
         except KeyboardInterrupt:  # while connecting or starting the mock: nothing moved yet
             stats.exit = RunExit.interrupted
         except link_errors() as exc:  # the link failed while connecting: nothing moved yet
-            slow = type(exc).__name__ == "LinkTooSlowError"  # the robot answers, too late for any Ts
-            stats.exit, stats.error = (RunExit.link_too_slow if slow else RunExit.link_lost), str(exc)
+            stats.exit, stats.error = RunExit.link_lost, str(exc)
+            round_trip = getattr(exc, "round_trip", None)  # LinkTooSlowError: the robot answers, late
+            if round_trip is not None:
+                stats.exit = RunExit.link_too_slow
+                stats.error = too_slow_message(robot.sample_time, round_trip, "a reply after the driver's timeout")
+        except LinkTooSlow as exc:  # known before connecting: the configured mock
+            stats.exit, stats.error = RunExit.link_too_slow, str(exc)
         finally:
             interrupts.disarm()  # also when connecting failed
             close_error = log.close()
@@ -425,7 +439,13 @@ def _default_device(
         yield IdealRobot(robot, prepared.start_pose, clock, robot.max_speed, delayed, options.motor_lag), clock
         return
     from khepera_rhc import link
+    from khepera_rhc.loop import LinkTooSlow, too_slow_message
+    from khepera_rhc.schedule import smallest_workable_ts
 
+    # A mock whose configured delay is too long for Ts (even absurdly so): refused before it starts.
+    configured = link.configured_round_trip(options.mock_args, None if options.mock else options.port)
+    if configured is not None and smallest_workable_ts(configured) > robot.sample_time:
+        raise LinkTooSlow(too_slow_message(robot.sample_time, configured, "the mock's 2 x latency + jitter"))
     with contextlib.ExitStack() as stack:
         port = options.port
         if options.mock:

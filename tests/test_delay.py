@@ -370,3 +370,24 @@ def test_a_missed_reading_keeps_the_previous_poses_time_and_error(tmp_path):
     for column in ("t_sample", "x", "x_ref", "error"):
         assert rows[6][column] == rows[5][column]
     assert float(rows[7]["t_sample"]) == pytest.approx(7 * TS - 0.02)  # the R left one round trip early
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["track", "circle", "--mock", "--mock-args", "--latency 600"],
+        ["track", "circle", "--mock", "--mock-args", "--jitter 1e9"],
+        ["simulate", "circle", "--latency", "2000"],
+        ["simulate", "circle", "--jitter", "1e9"],
+        ["simulate", "circle", "--latency", "1e308"],
+    ],
+)
+def test_a_link_too_slow_of_any_size_is_link_too_slow_never_a_desync(tmp_path, args):
+    log = tmp_path / "slow.csv"
+    done = subprocess.run([*KHEPERA, *args, "--no-live", "--log", str(log)], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2, done.stderr
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("khepera-rhc: link too slow for Ts = 0.15 s"), done.stderr
+    assert "smallest workable Ts is" in lines[0] and "reply for another request" not in lines[0]
+    summary = json.loads(log.with_suffix(".json").read_text())
+    assert summary["exit"] == "link-too-slow" and not summary["steps"]
