@@ -437,16 +437,19 @@ class Khepera4:
     def fetch_encoders(self, deadline: float) -> WheelPair:
         """Encoder counts, read while a wheel command's `d` may still be in flight; retried afresh after
         a bad reply while `deadline` allows. `last_reading` holds when the answered R was written and
-        when its reply came. A reply to an R of an earlier step (late) is paired and dropped."""
+        when its reply came: an R of an earlier step answered late is this reading then (no new R is
+        written behind it, which would be late too), so the schedule is back in phase at the next step."""
         previous: ReplyError | None = None
         while True:
             old = next((e for e in self._unresolved() if e.letter == "R"), None)
-            if old is not None:  # an earlier step's R: its reply, if it comes, is not this step's reading
+            if old is not None:  # an earlier step's R, answered late: its reading, with its own times
                 self._pump(deadline, old)
-                if old.done and old.reply is not None:
-                    self.stats.late_replies += 1
                 if not old.done:
                     raise ReplyTimeout("R", "the previous reading is still unanswered")
+                if isinstance(old.reply, WheelPair) and old.resolved is not None:
+                    self.stats.late_replies += 1
+                    self.last_reading = (old.written, old.resolved)
+                    return old.reply
             if self.clock.monotonic() >= deadline:
                 raise previous or ReplyTimeout("R", "the deadline has passed")
             entry = self._send(protocol.encode_read_encoders())

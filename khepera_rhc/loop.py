@@ -210,7 +210,8 @@ class ControlLoop:
         """Steps at start + k Ts until the last step or whatever ends the run; the robot is stopped."""
         try:
             if self.begin():
-                start = self.clock.monotonic()
+                # Step 0's R leaves now, the lead before its deadline, as every later step's does.
+                start = self.clock.monotonic() + self.schedule.lead
                 k = 0
                 while self.step(k, start + k * self.robot.sample_time):
                     k += 1
@@ -483,6 +484,7 @@ class ControlLoop:
             acked: float | None = self.clock.monotonic()
         else:
             self._settle_command()
+            self.schedule.command_written = self.clock.monotonic()
             self.written = cast(PipelinedDevice, self.device).send_speeds(*target)
             acked = cast(PipelinedDevice, self.device).confirm_speeds(self.schedule.confirm_by(deadline))
         if acked is None:  # its d is still on the way: it arrives during the next step's read
@@ -511,6 +513,7 @@ class ControlLoop:
         self.clock.sleep_until(deadline)
         try:
             self._settle_command()
+            self.schedule.command_written = self.clock.monotonic()
             cast(PipelinedDevice, self.device).send_speeds(*self.written)
         except self.link_errors:
             pass  # the previous command is still unconfirmed: that one does the same

@@ -23,7 +23,9 @@ KEPT = 15  # recent steps the lead's maxima are taken over
 SPACING = 0.005  # s between a command and the next R on the wire (kh4server's flush before each reply)
 COMPUTE_ALLOWANCE = 0.005  # s of computation per step assumed by the connect check (rhc p99: 3 ms)
 LINK_SHARE = 0.97  # of Ts: one round trip, the computation and the spacing must fit in it
-LEAD_SHARE = 0.95  # of Ts, less SPACING: the most the R leads; the rest is the command's slack after the deadline
+LEAD_SHARE = 0.95  # of Ts, less SPACING: the most the R leads
+LATE_SHARE = 0.3  # of Ts after the deadline: counts that came late still get their command until then (the
+# next R is pushed back by as much, and the lead's slack takes it up again over the next steps)
 SENSE_SHARE = 0.45  # of Ts, the old schedule: the encoder read and its retries end by then
 ACTUATE_SHARE = 0.97  # of Ts, the old schedule: the wheel command and its retries end by then
 
@@ -47,6 +49,7 @@ class LinkSchedule:
         self._trips: deque[float] = deque(maxlen=KEPT)
         self._computes: deque[float] = deque(maxlen=KEPT)
         self._wakes: deque[float] = deque(maxlen=KEPT)
+        self.command_written = -math.inf  # when the last D was written: the next R leaves SPACING after it
 
     # --- what the steps saw ---------------------------------------------------------------------
 
@@ -76,7 +79,11 @@ class LinkSchedule:
     # --- when -------------------------------------------------------------------------------------
 
     def sense_at(self, deadline: float) -> float:
-        return deadline - self.lead
+        """When the step's R is written: the lead before the deadline, and never within SPACING of the
+        previous command (a late command pushes the next R back; the lead's slack takes it up again)."""
+        if not self.pipelined:
+            return deadline
+        return max(deadline - self.lead, self.command_written + SPACING)
 
     def sense_by(self, deadline: float) -> float:
         """The latest reply to the step's R that still leaves the computation and the command in time."""
@@ -84,17 +91,19 @@ class LinkSchedule:
         if not self.pipelined:
             # The read may run until the command still has one round trip and the computation left.
             return deadline + max(SENSE_SHARE * ts, ACTUATE_SHARE * ts - self.round_trip - COMPUTE_ALLOWANCE)
-        return max(self.sense_at(deadline) + 0.5 * self.lead, self.actuate_by(deadline) - self.compute)
+        return self.actuate_by(deadline) - self.compute
 
     def actuate_by(self, deadline: float) -> float:
-        """The latest instant the step's command may be written: SPACING before the next step's R."""
+        """The latest instant the step's command may be written: SPACING before the next step's R is
+        due, or LATE_SHARE of Ts after the deadline if that is later. Counts later than that are not
+        waited for: the late reply, when it comes, is the next step's reading."""
         if not self.pipelined:
             return deadline + ACTUATE_SHARE * self.ts
-        return deadline + max(0.0, self.ts - self.lead - SPACING)
+        return deadline + max(LATE_SHARE * self.ts, self.ts - self.lead - SPACING)
 
     def confirm_by(self, deadline: float) -> float:
         """How long the step waits for its command's `d`: until the next step's R is due."""
-        return max(deadline, self.sense_at(deadline + self.ts))
+        return max(deadline, deadline + self.ts - self.lead)
 
     def actuation_time(self, deadline: float, replied: float, gap: float, one_way: float) -> float:
         """When the command computed after a reply at `replied` is expected to take effect."""

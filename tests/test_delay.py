@@ -179,10 +179,10 @@ def test_the_error_is_measured_at_the_sampling_instant(tmp_path):
     circle = load_trajectory("circle")
     for k, row in enumerate(rows):
         t_sample = float(row["t_sample"])
-        # One round trip per step: the R leaves a round trip before the deadline (step 0 cannot: it starts
-        # there), so it is sampled one latency after that, and the command leaves on the deadline.
-        assert t_sample == pytest.approx(k * TS - 0.03 if k else 0.03)
-        assert float(row["t_command"]) == pytest.approx(k * TS if k else 0.06)
+        # One round trip per step: the R leaves a round trip before the deadline, so it is sampled one
+        # latency before it, and the command leaves on the deadline.
+        assert t_sample == pytest.approx(k * TS - 0.03)
+        assert float(row["t_command"]) == pytest.approx(k * TS)
         assert [float(row["x_ref"]), float(row["y_ref"])] == pytest.approx(circle.position(t_sample))
         assert float(row["delay_ms"]) == pytest.approx(60.0)  # sampled +30 ms, command in force +90 ms
     assert summary["delay"]["p50"] == pytest.approx(60.0) and summary["round_trip_ms"] == pytest.approx(60.0)

@@ -208,16 +208,16 @@ def test_a_late_reply_is_paired_with_its_own_request_never_the_next() -> None:
     assert counts[0] > 0  # the R reached the robot after the D: it was already moving
     written, replied = device.last_reading
     assert replied - written == pytest.approx(0.06, abs=0.01)
-    # An R whose reply is late: the next reading waits for it and drops it, never reads it as its own.
-    device.send_speeds(0, 0)
+    # An R whose reply comes after its step gave up on it: the next reading is that reply, with the
+    # times of its own R (no R is written behind it); the one after is a fresh R's.
+    clock.sleep_until(clock.monotonic() + 0.01)
     with pytest.raises(ReplyTimeout):
         device.fetch_encoders(clock.monotonic() + 0.03)
-    late = device.stats.late_replies
-    clock.sleep_until(clock.monotonic() + 0.2)
+    late_written = device._unresolved()[0].written
+    late = device.fetch_encoders(clock.monotonic() + 0.2)
+    assert device.stats.late_replies == 1 and device.last_reading[0] == late_written
     fresh = device.fetch_encoders(clock.monotonic() + 0.2)
-    assert device.stats.late_replies == late + 1
-    assert device.last_reading[0] > written + 0.2  # the reading is the fresh R's
-    assert fresh[0] >= counts[0]
+    assert device.last_reading[0] > late_written + 0.05 and fresh[0] > late[0] > counts[0]
     device.close()
 
 

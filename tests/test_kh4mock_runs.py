@@ -241,14 +241,21 @@ def test_stalls_cost_only_the_steps_they_cover_and_the_loop_resyncs(tmp_path: Pa
             length = 0
     assert max(runs) <= 4, runs
     assert len(failed) <= covered / TS + 2 * len(runs), (len(failed), covered)
-    # No desync: an ok row's counts are the reply to an R written in its own step (on the mock's clock).
-    replies: dict[str, list[float]] = {}
+    # No desync: an ok row's counts answer the R its t_sample says they do. On the mock's clock
+    # (origin `offset` away) that R was written no later than t_sample, and answered no earlier: a
+    # reply paired with the wrong R would be a step (150 ms) off. The offset comes from the rows whose
+    # R was neither held nor late, served at t_sample give or take the jitter.
+    served: dict[str, list[dict]] = {}
     for entry in run.mock_entries:
         if entry["rx"] == "R" and entry["tx"]:
-            replies.setdefault(entry["tx"], []).append(entry["t_write"])
-    first_r = next(e["t_reply"] for e in run.mock_entries if e["rx"] == "R")  # begin()'s: step 0 starts then
-    for k, row in enumerate(rows):
-        answered = replies[f"r,{row['enc_left']},{row['enc_right']}"] if row["status"] == "ok" else []
-        if k > 0 and len(answered) == 1:  # counts that tell the R apart (not the robot at rest)
-            written = answered[0] - first_r
-            assert k * TS - TS <= written <= k * TS + TS / 3, (k, written)  # not the next step's, nor an older one
+            served.setdefault(entry["tx"], []).append(entry)
+    pairs = []
+    for row in rows:
+        found = served.get(f"r,{row['enc_left']},{row['enc_right']}", []) if row["status"] == "ok" else []
+        if len(found) == 1:  # counts that tell the R apart (not the robot at rest)
+            pairs.append((float(row["t_sample"]), found[0]))
+    assert len(pairs) > len(rows) / 2
+    clean = sorted(e["t"] - t for t, e in pairs if e["t_reply"] - e["t_write"] < 0.075)
+    offset = clean[len(clean) // 2]
+    for t, entry in pairs:
+        assert entry["t_write"] - 0.01 <= t + offset <= entry["t_reply"] + 0.01, (t, entry)
