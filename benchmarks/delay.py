@@ -230,7 +230,11 @@ def watchdog_figures(workdir: Path, runs: int = 5) -> dict[str, Any]:
         folder.mkdir(exist_ok=True)
         with harness.watchdog_and_mock(folder, (0.6, 0.0, 3.141592653589793)) as (link, mock_log, _):
             tracker = harness._track(link.pc_path, "eight", folder / "run.csv")
-            time.sleep(3.0)
+            until = time.monotonic() + 60
+            while sum(e["rx"].startswith("D,") and e["rx"] != "D,0,0" for e in harness._entries(mock_log)) < 10:
+                if time.monotonic() > until:
+                    raise RuntimeError("the tracker did not start moving the robot")
+                time.sleep(0.1)
             tracker.kill()
             tracker.wait()
             time.sleep(1.5)
@@ -319,12 +323,13 @@ def main() -> None:
     parser.add_argument("--keep", type=Path, help="keep every run's log and summary in this directory")
     parser.add_argument("--links", action="store_true", help="issue 18's link table (and the watchdog's figures)")
     parser.add_argument("--no-watchdog", action="store_true", help="with --links: leave the watchdog's figures out")
+    parser.add_argument("--watchdog-only", action="store_true", help="with --links: the watchdog's figures alone")
     args = parser.parse_args()
     if args.links:
         with tempfile.TemporaryDirectory(prefix="khepera-links-") as tmp:
             workdir = args.keep or Path(tmp)
             workdir.mkdir(parents=True, exist_ok=True)
-            text, results = links_report(workdir, mock=not args.no_mock)
+            text, results = ("", []) if args.watchdog_only else links_report(workdir, mock=not args.no_mock)
             if not args.no_watchdog:
                 figures = watchdog_figures(workdir)
                 results.append({"watchdog": figures})
