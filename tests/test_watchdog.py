@@ -203,3 +203,54 @@ def test_a_whole_eight_through_the_watchdog_has_the_indices_of_one_without(tmp_p
         assert summary["exit"] == "completed" and summary["steps"] == 294 and summary["failed_steps"] <= 3
     iae = [s["metrics"]["IAE"] for s in summaries]
     assert iae[0] == pytest.approx(iae[1], rel=0.03), iae
+
+
+def _python27() -> str | None:
+    """A Python 2.7 interpreter that runs, if this machine has one (the robot's image ships 2.7)."""
+    import glob
+    import shutil
+
+    candidates = [shutil.which("python2.7"), shutil.which("python2")]
+    candidates += sorted(glob.glob(os.path.expanduser("~/.pyenv/versions/2.7*/bin/python2.7")))
+    for candidate in filter(None, candidates):
+        done = subprocess.run([candidate, "-c", "import sys; print(sys.version_info[0])"], capture_output=True)
+        if done.returncode == 0 and done.stdout.strip() == b"2":
+            return candidate
+    return None
+
+
+@pytest.mark.skipif(_python27() is None, reason="no Python 2.7 interpreter on this machine")
+def test_the_watchdog_runs_on_python_2_7(tmp_path: Path) -> None:
+    """The same file under the robot's Python 2.7: it answers W itself and stops a silent PC's robot."""
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    mock_log = tmp_path / "robot.jsonl"
+    server = f"{sys.executable} -P -m mock_robot --log {mock_log} --tty"
+    process = subprocess.Popen(
+        [_python27(), str(WATCHDOG), "--device", os.ttyname(slave), "--timeout", "0.3", "--server", server],
+        stdout=subprocess.DEVNULL,
+    )
+
+    def ask(line: bytes, wait: float = 10.0) -> bytes:
+        os.write(master, line)
+        reply, until = b"", time.monotonic() + wait
+        while not reply.endswith(b"\n") and time.monotonic() < until:
+            if select.select([master], [], [], 0.1)[0]:
+                reply += os.read(master, 100)
+        return reply
+
+    try:
+        until = time.monotonic() + 30
+        while ask(b"B\n", 1.0) != b"b,C,2\r\n":  # the mock is up
+            assert time.monotonic() < until and process.poll() is None
+        assert ask(b"W\n") == b"w,300\r\n"
+        assert ask(b"D,50,50\n") == b"d\r\n"
+        time.sleep(0.8)  # silence: the watchdog stops the robot, and swallows the d
+        assert ask(b"R\n").startswith(b"r,")
+        stops = [e for e in _entries(mock_log) if e["rx"] == "D,0,0"]
+        assert len(stops) == 1 and not any(e["rx"] == "W" for e in _entries(mock_log))
+    finally:
+        process.send_signal(signal.SIGTERM)
+        process.wait(10)
+        os.close(master)
+        os.close(slave)
