@@ -153,9 +153,11 @@ def test_the_scene_has_the_paths_the_footprint_and_the_ellipsoid(mock_run) -> No
         assert len(travelled) == int(row["k"]) + 1
         assert math.isclose(travelled[-1].x, float(row["x"]), abs_tol=1e-8)
         # rhc: the ellipse is centred on the reference the law used (delay compensation moves it ahead of
-        # the logged r(k) by the link's delay: a few mm) and holds about the logged error.
+        # the logged r(t_sample) by the sense-to-actuate delay, at most 0.2 m/s on the eight) and holds
+        # about the logged error.
         inside, centre = ellipse_measure(entities["ellipsoid"], row)
-        assert np.hypot(*(centre - [float(row["x_ref"]), float(row["y_ref"])])) < 0.005, (row["k"], centre)
+        ahead = 0.002 + 0.2 * float(row["delay_ms"] or 0.0) / 1000
+        assert np.hypot(*(centre - [float(row["x_ref"]), float(row["y_ref"])])) < ahead, (row["k"], centre)
         assert inside <= 1.05, (row["k"], inside)
 
 
