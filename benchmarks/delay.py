@@ -39,6 +39,8 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
+from khepera_rhc.params import PRESETS  # noqa: E402 - after the docstring's run instructions
+
 CONTROLLERS = ["rhc", "rhc-offline", "fl-pd", "blazic", "kuhne-mpc", "klancar-mpc"]
 TRAJECTORIES = ["eight", "circle"]
 CONDITIONS = ["fault-free", "delayed", "compensated"]
@@ -214,7 +216,7 @@ def stall_steps(rows: list[dict[str, str]], mock_log: Path) -> int:
         up = e["t"] - e["t_write"]
         down = e["t_reply"] - e["t"] if e["t_reply"] is not None else 0.0
         if up > 0.036 or down > 0.036:
-            held.add(int((e["t_write"] - first) // 0.15) + 1)
+            held.add(int((e["t_write"] - first) // PRESETS["paper"].sample_time) + 1)
     return len([k for k in held if 0 <= k < len(rows)])
 
 

@@ -279,7 +279,7 @@ class Session:
     sleep: Callable[[float], None] = time.sleep
     close_requested: bool = False  # a drop fault struck: the transport must close the device
     dead: bool = False  # hung up with --hangup: the server reads nothing, ever again
-    _uplink: deque[tuple[float, float, bytes]] = field(default_factory=deque, init=False, repr=False)
+    _uplink: deque[tuple[float, float, bytes, bool]] = field(default_factory=deque, init=False, repr=False)
     _downlink: deque[tuple[float, bytes]] = field(default_factory=deque, init=False, repr=False)
     _tty: RobotTty | None = field(default=None, init=False, repr=False)
 
@@ -296,8 +296,9 @@ class Session:
         if not data:
             return
         last = self._uplink[-1][0] if self._uplink else now
-        arrival = max(self.faults.held_until("up", now + self.faults.link_delay("up")), last)
-        self._uplink.append((arrival, now, data))
+        due = now + self.faults.link_delay("up")
+        held = self.faults.held_until("up", due)
+        self._uplink.append((max(held, last), now, data, held > due))
 
     def due(self) -> float | None:
         """When the next byte reaches the robot or the PC (None: nothing in flight)."""
@@ -313,8 +314,8 @@ class Session:
             if down is not None and down <= now and (up is None or down <= up):
                 out += self._downlink.popleft()[1]
             elif up is not None and up <= now and not self.close_requested:
-                arrival, written, data = self._uplink.popleft()
-                while self._uplink and self._uplink[0][0] == arrival:  # delivered together (after a stall)
+                arrival, written, data, held = self._uplink.popleft()
+                while held and self._uplink and self._uplink[0][0] == arrival:  # a stall delivers them at once
                     data += self._uplink.popleft()[2]
                 self._arrive(arrival, written, data)
             else:
