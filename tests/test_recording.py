@@ -158,7 +158,9 @@ def test_the_scene_has_the_paths_the_footprint_and_the_ellipsoid(mock_run) -> No
         inside, centre = ellipse_measure(entities["ellipsoid"], row)
         ahead = 0.002 + 0.2 * float(row["delay_ms"] or 0.0) / 1000
         assert np.hypot(*(centre - [float(row["x_ref"]), float(row["y_ref"])])) < ahead, (row["k"], centre)
-        assert inside <= 1.05, (row["k"], inside)
+        # The law's error is the predicted pose's against the shifted reference: the logged one may lie
+        # outside its ellipse by as much as the span predicted over moves it (about 1 % per 10 ms here).
+        assert inside <= 1.05 + float(row["delay_ms"] or 0.0) / 1000, (row["k"], inside)
 
 
 def ellipse_measure(entity, row) -> tuple[float, np.ndarray]:
