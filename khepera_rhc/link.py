@@ -120,6 +120,26 @@ def start_mock(
 MOCK_URL_SCHEME = "kh4mock://"  # the mock in-process (mock_robot/protocol_kh4mock.py)
 
 
+def configured_round_trip(mock_args: Sequence[str] = (), port: str | None = None) -> float | None:
+    """s: the median round trip a mock is configured with (`--mock-args`, or a kh4mock:// port's
+    query): 2 x latency + jitter, known before connecting; None for any other link."""
+    if not mock_args and not (port or "").startswith(MOCK_URL_SCHEME):
+        return None
+    import urllib.parse
+
+    from mock_robot import cli, protocol_kh4mock
+
+    try:
+        if mock_args:
+            config = cli.parse_fault_args(mock_args)
+        else:
+            argv, _ = protocol_kh4mock.mock_argv(urllib.parse.urlsplit(str(port)).query)
+            config = cli.fault_config(cli.build_parser().parse_args(argv))
+    except (ValueError, SystemExit):
+        return None  # a bad option is refused elsewhere, with its own message
+    return (2 * config.latency_ms + config.jitter_ms) / 1000.0
+
+
 def enable_mock_urls() -> None:
     """Let pyserial open `kh4mock://` ports: it then looks for mock_robot.protocol_kh4mock.
 
@@ -144,11 +164,20 @@ def open_device(port: str, max_speed: int, timeout: float = 0.3) -> Khepera4:
 
 
 def ping(port: str) -> dict[str, object]:
-    """Firmware version and battery voltage: {"port", "version" (e.g. "C.2"), "battery_v"}."""
+    """Firmware version, battery voltage and the robot-side watchdog:
+    {"port", "version" (e.g. "C.2"), "battery_v", "watchdog_s" (None: no watchdog)}."""
     device = open_device(port, max_speed=1)
     try:
         version = device.version(retries=1)
         millivolts = device.battery(0, retries=1)
+        watchdog = device.watchdog_timeout(retries=0)  # kh4server alone answers `$` at once
     finally:
         device.close(stop=False)  # ping commands nothing, so it sends nothing that moves or stops
-    return {"port": port, "version": str(version), "battery_v": millivolts / 1000.0}
+    return {"port": port, "version": str(version), "battery_v": millivolts / 1000.0, "watchdog_s": watchdog}
+
+
+def describe_watchdog(timeout: object) -> str:
+    """ping's line on the robot-side watchdog (robot_side/kh4watchdog.py)."""
+    if timeout is None:
+        return "no watchdog on the robot: if the PC goes silent it keeps its last speed (firmware_protocol.md)"
+    return f"watchdog on the robot: it stops after {timeout:g} s of PC silence"

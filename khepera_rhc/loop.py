@@ -12,12 +12,12 @@ import time
 import traceback
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, Protocol, cast, runtime_checkable
 
 import numpy as np
 
 from drivers.device import Clock, LinkStats, WallClock
-from drivers.errors import ReplyTimeout
+from drivers.errors import LinkTooSlowError, ReplyError, ReplyTimeout
 from drivers.protocol import Version
 from khepera_rhc.compensation import LinkTiming, WheelModel
 from khepera_rhc.controllers.base import Command, Controller
@@ -40,19 +40,18 @@ from khepera_rhc.params import RobotParams
 from khepera_rhc.reference import Reference, ReferenceWindow
 from khepera_rhc.results import RunExit, RunSummary, StepStatus
 from khepera_rhc.runlog import LogWriteError, RunLog, StepRow
+from khepera_rhc.schedule import LinkSchedule, pipelined, smallest_workable_ts
 
 __all__ = [  # the decision's helpers, long imported from here
     "InvalidCommand",
     "checked",
     "checked_point",
     "clamp_units",
+    "smallest_workable_ts",
     "to_wheel_units",
 ]
 
-SENSE_SHARE = 0.45  # of Ts: the encoder read and its retries end by then (later on a slow link, see below)
-ACTUATE_SHARE = 0.97  # of Ts: the wheel command and its retries end by then; the rest logs the step
 ROUND_TRIP_PROBES = 5  # B requests timed at connect
-COMPUTE_ALLOWANCE = 0.005  # s of computation per step assumed by the round-trip check (rhc p99: 3 ms)
 STOP_BUDGET = 1.0  # s of retries for the final D,0,0: a stalled robot costs ~3 timeouts, a flaky one many tries
 
 
@@ -71,6 +70,13 @@ class RobotDevice(Protocol):
     def version(self, deadline: float | None = None) -> Version: ...
     def reset_encoders(self, deadline: float | None = None) -> None: ...
     def close(self) -> bool: ...
+
+
+class PipelinedDevice(RobotDevice, Protocol):
+    """A device on the one-round-trip schedule (schedule.py): a command's `d` is collected later."""
+
+    def send_speeds(self, left: int, right: int) -> tuple[int, int]: ...
+    def confirm_speeds(self, until: float) -> float | None: ...
 
 
 def link_errors() -> tuple[type[BaseException], ...]:
@@ -116,12 +122,17 @@ class RemoteStop(Exception):
 
 
 class LinkTooSlow(Exception):
-    """Two round trips and the step's computation do not fit in Ts: refused before anything moves."""
+    """One round trip and the step's computation do not fit in Ts: refused before anything moves."""
 
 
-def smallest_workable_ts(round_trip: float) -> float:
-    """s: the shortest Ts in which a read, the computation and a command fit in the actuation share."""
-    return (2 * round_trip + COMPUTE_ALLOWANCE) / ACTUATE_SHARE
+def too_slow_message(ts: float, round_trip: float, how: str) -> str:
+    """The connect check's refusal, naming a Ts that would work."""
+    needed = smallest_workable_ts(round_trip)
+    workable = f"{math.ceil(needed * 1000) / 1000:.3f} s" if needed < 1e6 else "none: the link never answers in time"
+    return (
+        f"link too slow for Ts = {ts:g} s: round trip {round_trip * 1000:.1f} ms ({how}); the smallest workable Ts "
+        f"is {workable} ([robot] sample_time in --config)"
+    )
 
 
 def start_controller(controller: Controller, source: Reference, start_pose: Sequence[float]) -> Controller:
@@ -251,6 +262,8 @@ class ControlLoop:
         self.timing = LinkTiming()
         self.wheels = WheelModel(robot, robot.motor_lag)
         self.round_trip = 0.0  # s, measured at connect
+        self.schedule = LinkSchedule(robot.sample_time, pipelined(device))
+        self.written = (0, 0)  # the last command written (acknowledged or not): the step's keep-alive
         self.last_sampled = 0.0  # when the encoders behind the odometry pose were sampled (loop clock)
         self.start = 0.0  # step 0's deadline: t = 0 of the log
         self.last_sensed = self.last_actuated = 0.0  # when the robot last acknowledged a read, a command
@@ -260,7 +273,8 @@ class ControlLoop:
         """Steps at start + k Ts until the last step or whatever ends the run; the robot is stopped."""
         try:
             if self.begin():
-                start = self.clock.monotonic()
+                # Step 0's R leaves now, the lead before its deadline, as every later step's does.
+                start = self.clock.monotonic() + self.schedule.lead
                 k = 0
                 while self.step(k, start + k * self.robot.sample_time):
                     k += 1
@@ -309,7 +323,8 @@ class ControlLoop:
         except (InvalidCommand, FloatingPointError, OverflowError) as exc:  # also at the start, before step 0
             stats.exit, stats.error = RunExit.invalid_command, invalid_reason(exc)
         except self.link_errors as exc:
-            stats.exit, stats.error = RunExit.link_lost, str(exc)
+            slow = isinstance(exc, LinkTooSlowError)  # the robot answers, too late for any Ts that works
+            stats.exit, stats.error = (RunExit.link_too_slow if slow else RunExit.link_lost), str(exc)
         except LogWriteError as exc:  # disk full, I/O error: the log has kept every whole row
             stats.exit, stats.error = RunExit.error, str(exc)
         except LinkTooSlow as exc:
@@ -333,12 +348,16 @@ class ControlLoop:
             self.last_sensed = self.last_actuated = deadline
             self.start = self.last_sampled = deadline
             self.wheels.advance(deadline)
-        self.clock.sleep_until(deadline)
+        wake = self.schedule.sense_at(deadline)  # the step's R leaves ahead of its deadline (schedule.py)
+        asleep = self.clock.monotonic() < wake
+        self.clock.sleep_until(wake)
         self._check_stop_request()
         if self.source.ended:  # a streamed reference said {"end": true}
             self.stats.exit = RunExit.completed
             return False
         step_start = self.clock.monotonic()
+        if asleep:  # how late the operating system woke us: the R must leave that much earlier
+            self.schedule.observe_wake(step_start - wake)
         row, command = self._step(k, deadline, step_start, self.previous_start)
         self.previous_start = step_start
         self.log.write(row)
@@ -369,31 +388,20 @@ class ControlLoop:
         return True
 
     def _check_round_trip(self) -> None:
-        """A few B requests: when a read, the computation and a command cannot fit in Ts, stop now.
-
-        Strict request/reply costs two round trips per step; on a slower link every step would fail.
-        """
+        """A few B requests: when one round trip and the computation cannot fit in Ts, stop now."""
+        ts = self.robot.sample_time
+        configured = getattr(self.device, "nominal_round_trip", None)  # a simulated link says what it is
+        if configured is not None and smallest_workable_ts(configured) > ts:
+            raise LinkTooSlow(too_slow_message(ts, configured, "the simulated link's 2 x latency + jitter"))
         trips = []
         for _ in range(ROUND_TRIP_PROBES):
             sent = self.clock.monotonic()
             self.device.version(deadline=sent + self.config.dead_time)
             trips.append(self.clock.monotonic() - sent)
-        self.round_trip = float(np.median(trips))
+        self.round_trip = self.schedule.round_trip = float(np.median(trips))
         self.stats.round_trip_ms = self.round_trip * 1000
-        ts = self.robot.sample_time
-        needed = smallest_workable_ts(self.round_trip)
-        if needed > ts:
-            raise LinkTooSlow(
-                f"link too slow for Ts = {ts:g} s: round trip {self.round_trip * 1000:.1f} ms (median of "
-                f"{ROUND_TRIP_PROBES} B requests); the smallest workable Ts is {math.ceil(needed * 1000) / 1000:.3f} s "
-                "([robot] sample_time in --config)"
-            )
-
-    def _sense_by(self, deadline: float) -> float:
-        # The read may run until the command still has one round trip and the computation left: on a slow
-        # link the fixed share would cut off reads that are merely delayed.
-        ts = self.robot.sample_time
-        return deadline + max(SENSE_SHARE * ts, ACTUATE_SHARE * ts - self.round_trip - COMPUTE_ALLOWANCE)
+        if smallest_workable_ts(self.round_trip) > ts:
+            raise LinkTooSlow(too_slow_message(ts, self.round_trip, f"median of {ROUND_TRIP_PROBES} B requests"))
 
     def _step(
         self, k: int, deadline: float, step_start: float, previous_start: float | None
@@ -402,18 +410,19 @@ class ControlLoop:
         stats, robot = self.stats, self.robot
         # Retries of a request end within its share of the step, so a stalled read still leaves time
         # to send the command, and the step ends before the next one is due.
-        actuate_by = deadline + ACTUATE_SHARE * robot.sample_time
-        enc, replied, sampled = self._sense(self._sense_by(deadline))
+        schedule = self.schedule
+        enc, replied, sampled = self._sense(schedule.sense_by(deadline))
         status: str = StepStatus.ok if enc is not None else StepStatus.sense_fail
         if self.config.after_sense is not None:
             self.config.after_sense(k)
         pose = self.odometry.update(enc) if enc is not None else self.odometry.pose
-        actuation = self.timing.actuation_time(replied)
+        actuation = schedule.actuation_time(deadline, replied, self.timing.gap, self.timing.one_way)
         ref = np.full(2, math.nan)  # until the window is known to be finite
         solve_ms: float | None = None
         decision: Decision | None = None
         target: tuple[int, int] | None = None  # set once a command has passed every check
         delay_ms: float | None = None
+        t_command: float | None = None
         try:
             with float_errors_raise():
                 # The window is computed every step, so Experiment 2's differences see every point. With
@@ -448,7 +457,9 @@ class ControlLoop:
         if self.config.command_gate is not None:  # every step, so the fleet never waits for this robot
             gated = self.config.command_gate(k, pose, target, enc is not None)
         if gated.target is not None:
-            status, delay_ms = self._actuate(gated.target, status, replied, sampled, actuate_by)
+            status, delay_ms, t_command = self._actuate(gated.target, status, replied, sampled, deadline)
+        if status == StepStatus.sense_fail and schedule.pipelined:
+            self._keep_alive(deadline)
         stats.failed_steps += status in (StepStatus.sense_fail, StepStatus.actuate_fail)
         stats.max_abs_cmd = max(stats.max_abs_cmd, abs(self.sent[0]), abs(self.sent[1]))
         # A miss: this step's work ran into the next step's slot.
@@ -475,49 +486,95 @@ class ControlLoop:
             demand_left=demand[0],
             demand_right=demand[1],
             clamped=int(decision is not None and decision.clamped and status != StepStatus.invalid),
-            late_ms=(step_start - deadline) * 1000,
+            late_ms=max(0.0, step_start - schedule.sense_at(deadline)) * 1000,
             t_sample=sampled - self.start,
             delay_ms=delay_ms,
+            t_command=t_command,
             safety=gated.safety,
             nearest_m=gated.nearest_m,
         )
         return row, None if decision is None else decision.command
 
     def _sense(self, sense_by: float) -> tuple[tuple[int, int] | None, float, float]:
-        """The encoder read: (counts or None when it failed, when the reply came, when they were sampled)."""
+        """The encoder read: (counts or None when it failed, when the reply came, when they were sampled).
+        On the one-round-trip schedule the read goes out with the previous command's `d` still in flight."""
         asked = self.clock.monotonic()
+        fetch = getattr(self.device, "fetch_encoders", None)  # the serial driver: read with a d in flight
         try:
-            enc = self.device.read_encoders(deadline=sense_by)
+            enc = fetch(sense_by) if fetch is not None else self.device.read_encoders(deadline=sense_by)
         except self.link_errors:
             # The robot keeps its last command; odometry catches up next read. The row's pose is still the
             # last reading's: its time too, so a missed reading is no error sample (a stale pose against a
             # newer reference) and adds nothing to the indices.
             return None, self.clock.monotonic(), self.last_sampled
         self.last_sensed = replied = self.clock.monotonic()
+        reading = getattr(self.device, "last_reading", None) if fetch is not None else None
+        if reading is not None:
+            asked, replied = reading  # the answered attempt's own times
+        self.schedule.observe_reading(asked, replied)
         self.last_sampled = self.timing.served_at(asked, replied)
         return enc, replied, self.last_sampled
 
     def _actuate(
-        self, target: tuple[int, int], status: str, replied: float, sampled: float, actuate_by: float
-    ) -> tuple[str, float | None]:
-        """The wheel command, unless the computation used up its slot: (the step's status, its delay ms)."""
+        self, target: tuple[int, int], status: str, replied: float, sampled: float, deadline: float
+    ) -> tuple[str, float | None, float | None]:
+        """The wheel command, on the deadline on the one-round-trip schedule, unless the computation used
+        up its slot: (the step's status, its sense-to-actuate delay ms, t_command)."""
+        schedule = self.schedule
+        actuate_by = schedule.actuate_by(deadline)
+        computed = self.clock.monotonic()
+        schedule.observe_compute(computed - replied)
+        if schedule.pipelined:
+            self.clock.sleep_until(deadline)  # the command leaves on the deadline
         written = self.clock.monotonic()
         if written >= actuate_by:
-            return StepStatus.overrun, None  # the computation used up the command's slot: not the link's fault
+            return StepStatus.overrun, None, None  # the computation used up the command's slot: not the link's
         self.stats.commanded = True  # from here the robot may have received it, acknowledged or not
-        self.timing.observe_gap(written - replied)
+        self.timing.observe_gap(computed - replied)
+        t_command = written - self.start
         try:
-            self.sent = self.device.set_speeds(*target, deadline=actuate_by)
+            if not schedule.pipelined:
+                self.written = self.device.set_speeds(*target, deadline=actuate_by)
+                acked: float | None = self.clock.monotonic()
+            else:
+                self._settle_command()
+                schedule.command_written = self.clock.monotonic()
+                self.written = cast(PipelinedDevice, self.device).send_speeds(*target)
+                acked = cast(PipelinedDevice, self.device).confirm_speeds(schedule.confirm_by(deadline))
         except self.link_errors as exc:
             if isinstance(exc, ReplyTimeout):
                 # On a delayed link a timeout is mostly a late acknowledgement of a command the robot did
                 # carry out: predict with it (the log's cmd columns stay acknowledged-only).
                 self.wheels.commanded(written + self.timing.one_way, target)
-            return StepStatus.actuate_fail, None
-        self.last_actuated = acked = self.clock.monotonic()
-        effect = self.timing.served_at(written, acked)
+            return StepStatus.actuate_fail, None, t_command
+        self.sent = self.written
+        if acked is None:  # its d is still on the way: it arrives during the next step's read
+            effect = written + self.timing.one_way
+        else:
+            self.last_actuated = acked
+            effect = self.timing.served_at(written, acked)
         self.wheels.commanded(effect, self.sent)
-        return status, (effect - sampled) * 1000
+        return status, (effect - sampled) * 1000, t_command
+
+    def _settle_command(self) -> None:
+        """The previous command's `d`, if it came in after its step: the dead time counts from it."""
+        try:
+            acked = cast(PipelinedDevice, self.device).confirm_speeds(self.clock.monotonic())
+        except ReplyError:  # none in flight, or its d came back bad: the next command replaces it anyway
+            return
+        if acked is not None:
+            self.last_actuated = max(self.last_actuated, acked)
+
+    def _keep_alive(self, deadline: float) -> None:
+        """A step without a reading sends the command in force again, on its deadline: the request after
+        a lost R that resolves it (its reply proves the R lost), so the next step can read again."""
+        self.clock.sleep_until(deadline)
+        try:
+            self._settle_command()
+            self.schedule.command_written = self.clock.monotonic()
+            cast(PipelinedDevice, self.device).send_speeds(*self.written)
+        except self.link_errors:
+            pass  # the previous command is still unconfirmed: that one does the same
 
     def _reference_at(self, t: float, window: ReferenceWindow) -> np.ndarray:
         """r at the sampling instant: the error measures the pose against the reference of its own moment."""

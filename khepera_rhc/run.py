@@ -500,7 +500,7 @@ class RunSession:
     def connect(self) -> bool:
         """Open the device (start the mock; the set-up's D,0,0 and encoder reset). False, with the exit
         recorded, when a stop was asked for or the link failed: nothing moved yet."""
-        from khepera_rhc.loop import ControlLoop, LoopConfig, link_errors
+        from khepera_rhc.loop import ControlLoop, LinkTooSlow, LoopConfig, link_errors, too_slow_message
 
         assert self.log is not None, "open() first"
         with self._counting_cpu():
@@ -513,8 +513,16 @@ class RunSession:
             except KeyboardInterrupt:
                 self._exit = RunExit.interrupted
                 return False
+            except LinkTooSlow as exc:  # known before connecting: the configured mock's delay
+                self._exit, self._error = RunExit.link_too_slow, str(exc)
+                return False
             except link_errors() as exc:
                 self._exit, self._error = RunExit.link_lost, str(exc)
+                round_trip = getattr(exc, "round_trip", None)  # LinkTooSlowError: the robot answers, late
+                if round_trip is not None:
+                    self._exit = RunExit.link_too_slow
+                    sample_time = self.prepared.config.robot.sample_time
+                    self._error = too_slow_message(sample_time, round_trip, "a reply after the driver's timeout")
                 return False
             self.device = device
             options = self.prepared.options
@@ -556,7 +564,9 @@ class RunSession:
         try:
             if self.connect() and self.begin():
                 assert self.loop is not None
-                start, ts = self.loop.clock.monotonic(), self.prepared.config.robot.sample_time
+                # Step 0's R leaves now, the schedule's lead before its deadline, as every later step's does.
+                start = self.loop.clock.monotonic() + self.loop.schedule.lead
+                ts = self.prepared.config.robot.sample_time
                 k = 0
                 while self.step(k, start + k * ts):
                     k += 1
@@ -730,7 +740,13 @@ def _default_device(
         yield IdealRobot(robot, prepared.start_pose, clock, robot.max_speed, delayed, options.motor_lag), clock
         return
     from khepera_rhc import link
+    from khepera_rhc.loop import LinkTooSlow, too_slow_message
+    from khepera_rhc.schedule import smallest_workable_ts
 
+    # A mock whose configured delay is too long for Ts (even absurdly so): refused before it starts.
+    configured = link.configured_round_trip(options.mock_args, None if options.mock else options.port)
+    if configured is not None and smallest_workable_ts(configured) > robot.sample_time:
+        raise LinkTooSlow(too_slow_message(robot.sample_time, configured, "the mock's 2 x latency + jitter"))
     with contextlib.ExitStack() as stack:
         port = options.port
         if options.mock:

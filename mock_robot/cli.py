@@ -22,7 +22,7 @@ from pathlib import Path
 from mock_robot.faults import FaultConfig, Faults
 from mock_robot.kh4server import Kh4Server
 from mock_robot.kinematics import GEOMETRIES, WheelRobot
-from mock_robot.serve import PtyChannel, RequestLog, Session, Stopper, serve_pty, serve_tcp
+from mock_robot.serve import PtyChannel, RequestLog, Session, Stopper, TtyChannel, serve_pty, serve_tcp
 
 
 def _floats(count: int, kind: type = float) -> Callable[[str], tuple[float, ...]]:
@@ -36,6 +36,17 @@ def _floats(count: int, kind: type = float) -> Callable[[str], tuple[float, ...]
         return values
 
     return parse
+
+
+def _span(text: str) -> tuple[float, float]:
+    low, sep, high = text.partition(":")
+    try:
+        values = (float(low), float(high)) if sep else ()
+    except ValueError:
+        values = ()
+    if len(values) != 2:
+        raise argparse.ArgumentTypeError(f"expected MIN:MAX in ms, e.g. 100:300, got {text!r}")
+    return values[0], values[1]
 
 
 def _host_port(text: str) -> tuple[str, int]:
@@ -85,6 +96,21 @@ def _add_fault_options(f: argparse._ActionsContainer) -> None:
         default=0.0,
         metavar="MS",
         help="plus a uniform random 0..MS, drawn per direction (seeded)",
+    )
+    f.add_argument(
+        "--stall-rate",
+        type=float,
+        default=0.0,
+        metavar="PER_S",
+        help="Bluetooth-like stalls: each direction now and then holds its bytes, then delivers them all at "
+        "once; PER_S stalls per second and direction on average (seeded)",
+    )
+    f.add_argument(
+        "--stall-ms",
+        type=_span,
+        default=(100.0, 500.0),
+        metavar="MIN:MAX",
+        help="a stall's length, uniform in MIN..MAX ms (default 100:500)",
     )
     f.add_argument("--ignore-first", action="store_true", help="ignore the first request (the real quirk)")
     f.add_argument("--motor-lag", type=float, default=0.0, metavar="TAU", help="wheel speed lag time constant, s")
@@ -141,6 +167,12 @@ def build_parser() -> argparse.ArgumentParser:
     where = p.add_mutually_exclusive_group()
     where.add_argument("--pty", action="store_true", help="serve a raw pseudo-terminal (the default)")
     where.add_argument("--tcp", type=_host_port, metavar="HOST:PORT", help="serve TCP, for socket://HOST:PORT")
+    where.add_argument(
+        "--tty",
+        type=Path,
+        metavar="PATH",
+        help="serve an existing tty, opened as kh4server opens its port (e.g. the pty kh4watchdog.py starts it on)",
+    )
     p.add_argument("--link", type=Path, metavar="PATH", help="with --pty: also make PATH a symlink to the device")
     p.add_argument("--log", type=Path, metavar="PATH", help="JSON line per request: t, rx, tx, true pose")
     p.add_argument("--robot", choices=sorted(GEOMETRIES), default="khepera4", help="geometry preset (default khepera4)")
@@ -218,7 +250,7 @@ def _ready(target: str) -> None:
 def main(argv: Sequence[str] | None = None) -> None:
     parser = build_parser()
     args = parser.parse_args(argv)
-    if args.link and args.tcp:
+    if args.link and (args.tcp or args.tty):
         parser.error("--link applies to --pty only")
     faults_config = fault_config(args)
     try:
@@ -242,6 +274,11 @@ def main(argv: Sequence[str] | None = None) -> None:
                 host, port = listener.getsockname()[:2]
                 _ready(f"socket://{host}:{port}")
                 serve_tcp(listener, session, stopper)
+            elif args.tty:
+                tty_channel = TtyChannel(args.tty)
+                stack.callback(tty_channel.close)
+                _ready(tty_channel.path)
+                serve_pty(tty_channel, session, stopper)
             else:
                 channel = PtyChannel(args.link, hold_slave=not faults_config.hangup)
                 stack.callback(channel.close)

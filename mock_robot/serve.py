@@ -23,6 +23,7 @@ import os
 import select
 import signal
 import socket
+import termios
 import time
 import tty
 from abc import ABC, abstractmethod
@@ -65,7 +66,24 @@ class Channel(ABC):
         return b"".join(chunks)
 
 
-class PtyChannel(Channel):
+class TerminalChannel(Channel):
+    """A terminal's file descriptor (`master`), non-blocking."""
+
+    master: int
+
+    def fileno(self) -> int:
+        return self.master
+
+    def read(self) -> bytes | None:
+        try:
+            return os.read(self.master, READ_CHUNK)
+        except BlockingIOError:
+            return None
+        except OSError:  # EIO: nobody holds the other end open (a pty without hold_slave, a hung-up tty)
+            return b""
+
+
+class PtyChannel(TerminalChannel):
     """The master side of a raw pseudo-terminal; clients open the slave (`path`).
 
     The robot's tty itself (line framing, ICRNL, the echo) is emulated by the Session: this pty is
@@ -90,17 +108,6 @@ class PtyChannel(Channel):
                 link.unlink()
             link.symlink_to(self.path)
 
-    def fileno(self) -> int:
-        return self.master
-
-    def read(self) -> bytes | None:
-        try:
-            return os.read(self.master, READ_CHUNK)
-        except BlockingIOError:
-            return None
-        except OSError:  # EIO: no client holds the slave open (only possible without hold_slave)
-            return b""
-
     def write(self, data: bytes) -> None:
         try:
             os.write(self.master, data)
@@ -121,6 +128,32 @@ class PtyChannel(Channel):
                 pass
         if self.link is not None and self.link.is_symlink():
             self.link.unlink()
+
+
+class TtyChannel(TerminalChannel):
+    """An existing tty, opened as kh4server opens its port (`open(O_RDWR | O_NOCTTY | O_NDELAY)`):
+    `mock-robot --tty PATH`, e.g. the pseudo-terminal robot_side/kh4watchdog.py starts the server on.
+    Set raw, as the pty is: the Session emulates the canonical framing and the flush itself."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = str(path)
+        self.master = os.open(self.path, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+        try:
+            tty.setraw(self.master)
+        except termios.error:
+            pass  # not a terminal after all (a FIFO in a test): bytes pass as they are
+
+    def write(self, data: bytes) -> None:
+        try:
+            os.write(self.master, data)
+        except (BlockingIOError, OSError):
+            pass  # nobody reads the other end: the reply is lost, as on a tty
+
+    def close(self) -> None:
+        try:
+            os.close(self.master)
+        except OSError:
+            pass
 
 
 class TcpChannel(Channel):
@@ -246,7 +279,7 @@ class Session:
     sleep: Callable[[float], None] = time.sleep
     close_requested: bool = False  # a drop fault struck: the transport must close the device
     dead: bool = False  # hung up with --hangup: the server reads nothing, ever again
-    _uplink: deque[tuple[float, float, bytes]] = field(default_factory=deque, init=False, repr=False)
+    _uplink: deque[tuple[float, float, bytes, bool]] = field(default_factory=deque, init=False, repr=False)
     _downlink: deque[tuple[float, bytes]] = field(default_factory=deque, init=False, repr=False)
     _tty: RobotTty | None = field(default=None, init=False, repr=False)
 
@@ -263,7 +296,9 @@ class Session:
         if not data:
             return
         last = self._uplink[-1][0] if self._uplink else now
-        self._uplink.append((max(now + self.faults.link_delay("up"), last), now, data))
+        due = now + self.faults.link_delay("up")
+        held = self.faults.held_until("up", due)
+        self._uplink.append((max(held, last), now, data, held > due))
 
     def due(self) -> float | None:
         """When the next byte reaches the robot or the PC (None: nothing in flight)."""
@@ -279,7 +314,9 @@ class Session:
             if down is not None and down <= now and (up is None or down <= up):
                 out += self._downlink.popleft()[1]
             elif up is not None and up <= now and not self.close_requested:
-                arrival, written, data = self._uplink.popleft()
+                arrival, written, data, held = self._uplink.popleft()
+                while held and self._uplink and self._uplink[0][0] == arrival:  # a stall delivers them at once
+                    data += self._uplink.popleft()[2]
                 self._arrive(arrival, written, data)
             else:
                 return bytes(out)
@@ -295,23 +332,11 @@ class Session:
         if self.faults.config.hangup:
             self.dead = True  # kh4server's read returns 0 forever: it never serves the port again
 
-    def feed(self, channel: Channel, data: bytes) -> bool:
-        """Blocking form for a transport that answers within its write: receive `data` now, wait (on
-        the session's clock) until nothing is in flight, writing what reaches the PC to `channel`.
-        False if the device must now close (a drop fault)."""
-        self.receive(data, self.clock())
-        while (due := self.due()) is not None and not self.close_requested:
-            self.sleep(max(0.0, due - self.clock()))
-            out = self.advance(max(due, self.clock()))
-            if out:
-                channel.write(out)
-        return not self.close_requested
-
     # --- the robot ----------------------------------------------------------------------------------
 
     def _send(self, now: float, data: bytes) -> float:
         last = self._downlink[-1][0] if self._downlink else now
-        at = max(now + self.faults.link_delay("down"), last)
+        at = max(self.faults.held_until("down", now + self.faults.link_delay("down")), last)
         self._downlink.append((at, data))
         return at
 
@@ -386,7 +411,7 @@ def _earliest(*times: float | None) -> float | None:
 HUNG_UP_POLL = 0.02  # s: how often a pty that no client holds open is looked at (it always polls readable)
 
 
-def serve_pty(channel: PtyChannel, session: Session, stopper: Stopper) -> None:
+def serve_pty(channel: PtyChannel | TtyChannel, session: Session, stopper: Stopper) -> None:
     """Serve until stopped. After a drop the pty is gone for good; the process waits for its signal."""
     is_open = True
     connected = False  # a client wrote since the port was last hung up (seen only if the slave is not held)

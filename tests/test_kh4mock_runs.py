@@ -206,3 +206,56 @@ def test_slip_makes_odometry_overestimate_the_travel(tmp_path: Path) -> None:
     assert ratio == pytest.approx(1.05, abs=0.01), ratio
     assert math.dist(odometry[-1], truth[-1][:2]) > 5e-3  # the estimate has drifted from the robot
     assert_left_stopped(run.mock_entries)
+
+
+def test_stalls_cost_only_the_steps_they_cover_and_the_loop_resyncs(tmp_path: Path) -> None:
+    """Bluetooth-like stalls (issue 18): each direction now and then holds its bytes for 100-300 ms, then
+    delivers them all. Each stall costs the steps it covers (and at most the one after, to resync), never
+    a reading paired with the wrong request: every ok row's counts are the reply to an R of its own step."""
+    from mock_robot.faults import FaultConfig, Faults
+
+    seed, rate, span = 5, 0.5, (100.0, 300.0)
+    run = run_in_process(
+        tmp_path, "stalls", "eight", duration=30.0, latency=30, jitter=5, stall_rate=rate, stall_ms="100:300", seed=seed
+    )
+    assert run.returncode == 0, run.describe()
+    rows = assert_log_complete(run)
+    statuses = [r["status"] for r in rows]
+    failed = [k for k, s in enumerate(statuses) if s != "ok"]
+    stalls = Faults(FaultConfig(seed=seed, stall_rate=rate, stall_ms=span), 0.0)
+    covered = 0.0  # s of the run under a stall of either direction
+    for direction in ("up", "down"):
+        t = 0.0
+        while t < 30.0:
+            end = stalls.held_until(direction, t)
+            covered += end - t
+            t = max(end, t + 0.001)
+    assert failed, "no stall struck"
+    # Runs of failed steps: each as long as a stall (at most 300 ms, two steps) and one step to resync.
+    runs, length = [], 0
+    for status in [*statuses, "ok"]:
+        if status != "ok":
+            length += 1
+        elif length:
+            runs.append(length)
+            length = 0
+    assert max(runs) <= 4, runs
+    assert len(failed) <= covered / TS + 2 * len(runs), (len(failed), covered)
+    # No desync: an ok row's counts answer the R its t_sample says they do. On the mock's clock
+    # (origin `offset` away) that R was written no later than t_sample, and answered no earlier: a
+    # reply paired with the wrong R would be a step (150 ms) off. The offset comes from the rows whose
+    # R was neither held nor late, served at t_sample give or take the jitter.
+    served: dict[str, list[dict]] = {}
+    for entry in run.mock_entries:
+        if entry["rx"] == "R" and entry["tx"]:
+            served.setdefault(entry["tx"], []).append(entry)
+    pairs = []
+    for row in rows:
+        found = served.get(f"r,{row['enc_left']},{row['enc_right']}", []) if row["status"] == "ok" else []
+        if len(found) == 1:  # counts that tell the R apart (not the robot at rest)
+            pairs.append((float(row["t_sample"]), found[0]))
+    assert len(pairs) > len(rows) / 2
+    clean = sorted(e["t"] - t for t, e in pairs if e["t_reply"] - e["t_write"] < 0.075)
+    offset = clean[len(clean) // 2]
+    for t, entry in pairs:
+        assert entry["t_write"] - 0.01 <= t + offset <= entry["t_reply"] + 0.01, (t, entry)
