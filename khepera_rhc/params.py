@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
+import stat
 import tomllib
 from collections.abc import Collection, Mapping
 from dataclasses import dataclass, field
@@ -80,7 +82,32 @@ ROBOT_BOUNDS: dict[str, tuple[float, float, str]] = {
     "pulses_per_rev": (100, 1_000_000, "pulses"),
     "speed_unit": (1e-5, 1e-2, "m/s per speed unit"),
     "sample_time": (0.01, 2.0, "s"),
+    "motor_lag": (0.0, 2.0, "s"),  # the Khepera IV's motors settle in tens of ms
 }
+
+
+def check_range(where: str, value: float, low: float, high: float, unit: str = "", *, above: bool = False) -> None:
+    """The one range check of a tuning value: low <= value <= high (low < value with `above`), finite.
+    UsageError naming the key and the range."""
+    ok = math.isfinite(value) and (low < value if above else low <= value) and value <= high
+    if not ok:
+        lower = f"> {low:g}" if above else f"from {low:g}"
+        upper = f"<= {high:g}" if above else f"to {high:g}"
+        raise UsageError(f"{where} must be {lower} {upper}{f' {unit}' if unit else ''}, got {value:g}")
+
+
+def check_weight(matrix: Any, where: str, low: float, high: float) -> None:
+    """A weight matrix: symmetric positive definite, its eigenvalues from `low` to `high` (a weight
+    outside makes the solver's numbers overflow or the robot ignore the error)."""
+    import numpy as np
+
+    check_positive_definite(matrix, where)
+    eigenvalues = np.linalg.eigvalsh(np.array(matrix, dtype=float))
+    if not (low <= eigenvalues.min() and eigenvalues.max() <= high):
+        raise UsageError(
+            f"{where} must have its eigenvalues from {low:g} to {high:g}, "
+            f"got {eigenvalues.min():g} to {eigenvalues.max():g}"
+        )
 
 
 def check_max_speed(value: object, where: str) -> int:
@@ -111,10 +138,22 @@ def robot_preset(name: str) -> RobotParams:
         raise UsageError(f"unknown robot preset {name!r}; choose one of: {', '.join(PRESETS)}") from None
 
 
+CONFIG_MAX_BYTES = 64 * 1024  # a config is a few dozen lines; anything larger is not one
+CONFIG_MAX_DEPTH = 5  # the file, [controller], [controller.NAME], a matrix, its rows
+
+
 def load_toml(path: Path) -> dict[str, Any]:
+    """The file's tables, refused up front when too large or too deeply nested to be a config."""
     try:
+        if not stat.S_ISREG(os.stat(path).st_mode):  # a FIFO would block the open itself
+            raise UsageError(f"config file {path} is not a regular file")
         with open(path, "rb") as f:
-            return tomllib.load(f)
+            data = f.read(CONFIG_MAX_BYTES + 1)
+        if len(data) > CONFIG_MAX_BYTES:
+            raise UsageError(f"config file {path} is over {CONFIG_MAX_BYTES // 1024} KiB: not a config file")
+        sections = tomllib.loads(data.decode("utf-8"))
+    except RecursionError:
+        raise UsageError(f"config file {path} is nested too deeply to be a config") from None
     except FileNotFoundError:
         raise UsageError(f"config file {path} does not exist") from None
     except OSError as exc:
@@ -123,6 +162,17 @@ def load_toml(path: Path) -> dict[str, Any]:
         raise UsageError(f"config file {path} is not valid TOML: {' '.join(str(exc).split())}") from None
     except UnicodeDecodeError as exc:
         raise UsageError(f"config file {path} is not UTF-8 text (byte {exc.start}): TOML must be UTF-8") from None
+    if _depth(sections) > CONFIG_MAX_DEPTH:
+        raise UsageError(f"config file {path} nests values deeper than a config does ({CONFIG_MAX_DEPTH} levels)")
+    return sections
+
+
+def _depth(value: Any) -> int:
+    if isinstance(value, Mapping):
+        return 1 + max(map(_depth, value.values()), default=0)
+    if isinstance(value, list):
+        return 1 + max(map(_depth, value), default=0)
+    return 0
 
 
 def override(instance: Any, values: Mapping[str, Any], section: str) -> Any:

@@ -17,7 +17,7 @@ from typing import Any
 from khepera_rhc.errors import Interrupted, RunFailed, UsageError
 from khepera_rhc.interrupts import interrupts, signal_name
 from khepera_rhc.observers import DEFAULT_NAME, Observers, RunInfo, RunObserver
-from khepera_rhc.params import FIRMWARE_MAX_SPEED, Config, load_config
+from khepera_rhc.params import FIRMWARE_MAX_SPEED, ROBOT_BOUNDS, Config, load_config
 from khepera_rhc.results import RunExit, RunMode, RunSummary
 from khepera_rhc.runlog import RunLog, check_log_target, default_log_path, summary_path_of
 from khepera_rhc.trajectories import DEFAULT_WORKSPACE, Trajectory, check_reachable, load_trajectory, parse_pose
@@ -54,6 +54,8 @@ class RunOptions:
 
 STREAMED = "zenoh"  # the trajectory argument of a reference streamed on khepera/NAME/reference
 STREAMED_DURATION = 3600.0  # s: a streamed run's length unless --duration, {"end": true} or a stop ends it
+MAX_DELAY_MS = 60_000.0  # simulate --latency/--jitter: as the mock's own cap
+MAX_DURATION = STREAMED_DURATION  # s: any run's cap, so that what a run keeps in memory stays bounded
 
 
 @dataclass
@@ -86,13 +88,14 @@ def prepare(options: RunOptions) -> Prepared:
         trajectory = _streamed_trajectory(options)
     else:
         trajectory = load_trajectory(options.trajectory)
-    from khepera_rhc.controllers import REGISTRY  # the registry imports no controller module
+    from khepera_rhc.controllers import REGISTRY, check_sections  # the registry imports no controller module
 
     config = load_config(options.robot, options.config, options.max_speed, known_controllers=REGISTRY)
+    check_sections(config.controllers)
     if options.start is not None:
-        start_pose = parse_pose(options.start)
+        start_pose = _start_heading_wrapped(parse_pose(options.start))
     elif trajectory.start_pose is not None:
-        start_pose = trajectory.start_pose
+        start_pose = _start_heading_wrapped(trajectory.start_pose)
     else:
         raise UsageError(
             f"trajectory {options.trajectory} sets no start pose: pass --start x,y,theta "
@@ -101,19 +104,27 @@ def prepare(options: RunOptions) -> Prepared:
     duration = trajectory.duration if options.duration is None else options.duration
     if not (math.isfinite(duration) and duration > 0):
         raise UsageError(f"--duration must be a positive number of seconds, got {duration}")
+    if duration > MAX_DURATION:
+        raise UsageError(
+            f"--duration {duration:g} s is over the cap of {MAX_DURATION:g} s (one hour) for one run"
+            if options.duration is not None
+            else f"trajectory {trajectory.name} lasts {duration:g} s, over the cap of {MAX_DURATION:g} s (one hour) "
+            "for one run (times in s?); pass --duration S to run its first S seconds"
+        )
     if not (math.isfinite(options.dead_time) and options.dead_time > 0):
         raise UsageError(f"--dead-time must be a positive number of seconds, got {options.dead_time}")
     if not (math.isfinite(options.workspace) and options.workspace > 0):
         raise UsageError(f"--workspace must be a positive number of metres, got {options.workspace}")
     _check_mock_args(options)
+    _check_mock_url(options)
     _check_zenoh(options)
-    for value, flag, unit in (
-        (options.latency_ms, "--latency", "ms"),
-        (options.jitter_ms, "--jitter", "ms"),
-        (options.motor_lag, "--motor-lag", "s"),
+    for value, flag, unit, top in (
+        (options.latency_ms, "--latency", "ms", MAX_DELAY_MS),
+        (options.jitter_ms, "--jitter", "ms", MAX_DELAY_MS),
+        (options.motor_lag, "--motor-lag", "s", ROBOT_BOUNDS["motor_lag"][1]),
     ):
-        if not (math.isfinite(value) and value >= 0):
-            raise UsageError(f"{flag} must be a number >= 0 ({unit}), got {value}")
+        if not (math.isfinite(value) and 0 <= value <= top):
+            raise UsageError(f"{flag} must be a number from 0 to {top:g} ({unit}), got {value}")
         if value and options.mode == RunMode.track:
             raise UsageError(f"{flag} is for simulate; on the mock use --mock-args '{flag} ...'")
         if value and flag != "--motor-lag" and options.trajectory == STREAMED:
@@ -264,6 +275,35 @@ def split_mock_args(text: str | None) -> tuple[str, ...]:
         return tuple(shlex.split(text))
     except ValueError as exc:  # an unbalanced quote
         raise UsageError(f"--mock-args {text!r}: {exc}") from None
+
+
+def _start_heading_wrapped(pose: tuple[float, float, float]) -> tuple[float, float, float]:
+    from khepera_rhc.odometry import wrap_heading
+
+    x, y, theta = pose
+    if abs(theta) > 2 * math.pi:
+        import logging
+
+        logging.getLogger(__name__).warning(
+            "--start heading %g rad is beyond +-2 pi (degrees?); taken as %.4f rad", theta, wrap_heading(theta)
+        )
+    return x, y, wrap_heading(theta)
+
+
+def _check_mock_url(options: RunOptions) -> None:
+    """A `kh4mock://` port's options are checked as mock-robot checks its own: a bad one is bad input."""
+    from khepera_rhc.link import MOCK_URL_SCHEME
+
+    if options.mode != RunMode.track or options.mock or not (options.port or "").startswith(MOCK_URL_SCHEME):
+        return
+    import urllib.parse
+
+    from mock_robot.protocol_kh4mock import check_query
+
+    try:
+        check_query(urllib.parse.urlsplit(str(options.port)).query)
+    except ValueError as exc:
+        raise UsageError(f"--port {options.port}: {exc}") from None
 
 
 def _check_mock_args(options: RunOptions) -> None:

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from khepera_rhc.errors import UsageError
+from khepera_rhc.outputs import check_parent, new_temporary, publish
 from khepera_rhc.results import RunExit, RunSummary, StepStatus
 
 
@@ -85,6 +86,7 @@ def summary_path_of(path: Path) -> Path:
 def check_log_target(path: Path, overwrite: bool) -> None:
     """Refuse, before anything moves, a log that is not a regular file or that would replace files
     without --overwrite (the CSV and its JSON summary)."""
+    check_parent(path, "--log")
     for target in (Path(path), summary_path_of(path)):
         if not os.path.lexists(target):
             continue
@@ -107,55 +109,86 @@ class RunLog:
     def __init__(self, path: Path, overwrite: bool = False):
         self.path = Path(path)
         self.summary_path = summary_path_of(self.path)
-        self._reserve = self.summary_path.with_name(self.summary_path.name + ".tmp")
+        self._reserve: Path | None = None  # the summary's space, under a name nobody chose (mkstemp)
         self.rows = 0
         self.failed: str | None = None  # why the log stopped taking rows
         self._fd: int | None = None
         self._size = 0
+        self._created: list[Path] = []  # what this run made, removed again if it ends before it starts
         check_log_target(self.path, overwrite)
-        flags = os.O_WRONLY | os.O_CREAT | os.O_CLOEXEC | (0 if overwrite else os.O_EXCL)
-        created = False
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            fd = os.open(self.path, flags, 0o644)
-            created = not overwrite
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                os.close(fd)
-                created = False
-                raise UsageError(f"--log {self.path} is being written by another run right now") from None
-            if not stat.S_ISREG(os.fstat(fd).st_mode):
-                os.close(fd)
-                raise UsageError(f"--log {self.path} is not a regular file; give a .csv file path")
-            self._fd = fd
-            os.ftruncate(fd, 0)
+            self._fd = self._open_csv(overwrite)
             self._write_bytes(_csv_line(COLUMNS))
             # A valid placeholder until the run ends: a run killed outright still leaves parseable JSON.
-            _write_atomically(
-                self._reserve,
-                self.summary_path,
-                json.dumps({"exit": RunExit.running, "log": str(self.path)}) + "\n",
-            )
-            with open(self._reserve, "wb") as f:
-                f.write(b" " * SUMMARY_RESERVE)
-                f.flush()
-                os.fsync(f.fileno())  # its blocks allocated now, while there is room
+            placeholder = json.dumps({"exit": RunExit.running, "log": str(self.path)}) + "\n"
+            fd, tmp = new_temporary(self.summary_path)
+            _fill(fd, placeholder.encode("utf-8"))
+            publish(tmp, self.summary_path, overwrite)
+            self._created.append(self.summary_path)
+            fd, self._reserve = new_temporary(self.summary_path)
+            _fill(fd, b" " * SUMMARY_RESERVE)  # its blocks allocated now, while there is room
         except FileExistsError:
+            self.discard()
             raise UsageError(
-                f"--log {self.path} exists; pass --overwrite to replace it, or choose another path"
+                f"--log {self.path}: {self.summary_path} appeared meanwhile; pass --overwrite to replace it"
             ) from None
+        except UsageError:
+            self.discard()
+            raise
         except OSError as exc:
-            self._abandon(created)
+            self.discard()
             raise UsageError(f"cannot write the run log {self.path}: {exc.strerror or exc}") from None
 
-    def _abandon(self, created: bool) -> None:
+    def _open_csv(self, overwrite: bool) -> int:
+        """The CSV, new and locked. With `overwrite`, an existing log is replaced by a new file (renamed
+        over it), never truncated: a hard link or a symlink's target keeps its content, and a log that
+        another run is writing right now (it holds the lock) is refused."""
+        try:
+            fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o644)
+        except FileExistsError:
+            if not overwrite:
+                raise UsageError(
+                    f"--log {self.path} exists; pass --overwrite to replace it, or choose another path"
+                ) from None
+        else:
+            self._created.append(self.path)
+            try:
+                _lock(fd, self.path)
+            except UsageError:
+                os.close(fd)
+                raise
+            return fd
+        old = os.open(self.path, os.O_RDONLY | os.O_CLOEXEC | os.O_NONBLOCK)
+        try:
+            if not stat.S_ISREG(os.fstat(old).st_mode):
+                raise UsageError(f"--log {self.path} is not a regular file; give a .csv file path")
+            _lock(old, self.path)
+            fd, tmp = new_temporary(self.path)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # a new file: nobody else holds it
+                os.replace(tmp, self.path)
+            except OSError:
+                os.close(fd)
+                with contextlib.suppress(OSError):
+                    tmp.unlink()
+                raise
+            self._created.append(self.path)
+            return fd
+        finally:
+            os.close(old)
+
+    def discard(self) -> None:
+        """Remove what this run created: a run that ends before its first step leaves nothing behind."""
         if self._fd is not None:
-            os.close(self._fd)
+            with contextlib.suppress(OSError):
+                os.close(self._fd)
             self._fd = None
-        for leftover in (self._reserve, *([self.path] if created else [])):
+        for leftover in (*([self._reserve] if self._reserve else []), *self._created):
             with contextlib.suppress(OSError):
                 leftover.unlink()
+        self._created.clear()
+        self._reserve = None
 
     def _write_bytes(self, data: bytes) -> None:
         assert self._fd is not None
@@ -184,10 +217,16 @@ class RunLog:
         """Write the summary atomically; if it does not fit (disk full), a small one saying why.
         Returns None, or why not even the small one could be written."""
         try:
+            if self._reserve is None:  # written once already: a fresh temporary file for this one
+                fd, self._reserve = new_temporary(self.summary_path)
+                os.close(fd)
             _write_atomically(self._reserve, self.summary_path, summary.to_json() + "\n")
+            self._reserve = None
             return None
         except OSError as exc:
             reason = exc.strerror or str(exc)
+        if self._reserve is None:
+            return f"the summary {self.summary_path} could not be written: {reason}"
         full = summary.as_dict()
         small = {key: full.get(key) for key in ("trajectory", "controller", "steps", "exit", "error", "stopped", "log")}
         small["exit"] = str(RunExit.error)
@@ -195,10 +234,13 @@ class RunLog:
         small["summary_error"] = f"the full summary could not be written: {reason}"
         try:
             _write_atomically(self._reserve, self.summary_path, json.dumps(small, default=str) + "\n")
+            self._reserve = None
             return None
         except OSError as exc:
+            reserve, self._reserve = self._reserve, None
             with contextlib.suppress(OSError):
-                self._reserve.unlink()
+                if reserve is not None:
+                    reserve.unlink()
             return f"the summary {self.summary_path} could not be written: {exc.strerror or exc}"
 
     def close(self) -> str | None:
@@ -217,6 +259,25 @@ class RunLog:
         return problem
 
 
+def _lock(fd: int, path: Path) -> None:
+    """Lock a log for this run; the caller closes `fd`."""
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        raise UsageError(f"--log {path} is being written by another run right now") from None
+
+
+def _fill(fd: int, data: bytes) -> None:
+    """Write `data` to a new file's descriptor, sync and close it."""
+    try:
+        view = memoryview(data)
+        while view:
+            view = view[os.write(fd, view) :]
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
 def _csv_line(values: list[str]) -> bytes:
     buffer = io.StringIO()
     csv.writer(buffer).writerow(values)
@@ -224,10 +285,10 @@ def _csv_line(values: list[str]) -> bytes:
 
 
 def _write_atomically(tmp: Path, target: Path, text: str) -> None:
-    """`text` into `tmp` (overwriting blocks it already holds, without truncating it first), synced,
-    then renamed over `target`."""
+    """`text` into `tmp`, a temporary file of ours (overwriting blocks it already holds, without
+    truncating it first), synced, then renamed over `target`."""
     data = text.encode("utf-8")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_CLOEXEC, 0o644)
+    fd = os.open(tmp, os.O_WRONLY | os.O_NOFOLLOW | os.O_CLOEXEC)
     try:
         view = memoryview(data)
         while view:

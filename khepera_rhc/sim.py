@@ -23,7 +23,7 @@ import numpy as np
 
 from drivers.protocol import FIRMWARE_MAX_SPEED, Version, clamp_speed, wrap_int32
 from khepera_rhc.compensation import lag_response
-from khepera_rhc.odometry import arc_step
+from khepera_rhc.odometry import arc_step, wrap_heading
 from khepera_rhc.params import RobotParams
 
 T = TypeVar("T")
@@ -97,7 +97,7 @@ class IdealRobot:
         self.link = link or SimLink()
         self.motor_lag = motor_lag
         self._random = random.Random(self.link.seed)
-        self.pose = np.array(start_pose, dtype=float)
+        self.pose = np.array([*start_pose[:2], wrap_heading(start_pose[2])], dtype=float)
         self._travel = np.zeros(2)  # left, right wheel travel in pulses (float, truncated when read)
         self._speeds = (0, 0)  # the command in force, speed units
         self._wheels = np.zeros(2)  # the wheels' actual speeds, speed units (differ from the command under lag)

@@ -10,13 +10,16 @@ import argparse
 import contextlib
 import ctypes
 import dataclasses
+import math
 import os
 import signal
 import socket
 import sys
+import tempfile
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import IO
 
 from mock_robot.faults import FaultConfig, Faults
 from mock_robot.kh4server import Kh4Server
@@ -24,17 +27,70 @@ from mock_robot.kinematics import GEOMETRIES, WheelRobot
 from mock_robot.serve import PtyChannel, RequestLog, Session, Stopper, serve_pty, serve_tcp
 
 
-def _floats(count: int, kind: type = float) -> Callable[[str], tuple[float, ...]]:
+def _floats(count: int, kind: type = float, bound: float = math.inf) -> Callable[[str], tuple[float, ...]]:
+    """`count` comma-separated numbers, each finite and within +-bound."""
+
     def parse(text: str) -> tuple[float, ...]:
         try:
             values = tuple(kind(v) for v in text.split(","))
-        except ValueError:
+        except ValueError:  # also an int of more digits than Python converts
             values = ()
         if len(values) != count:
             raise argparse.ArgumentTypeError(f"expected {count} comma-separated {kind.__name__}s, got {text!r}")
+        if not all(math.isfinite(v) and -bound <= v <= bound for v in values):
+            within = f" within +-{bound:g}" if math.isfinite(bound) else ""
+            raise argparse.ArgumentTypeError(f"expected {count} finite numbers{within}, got {text!r}")
         return values
 
     return parse
+
+
+def _number(low: float, high: float, unit: str = "", kind: type = float) -> Callable[[str], float]:
+    """A finite number in [low, high]: checked here, as the option is parsed, so that nothing downstream
+    (the link's delays, the kinematics) ever sees a NaN, an infinity or a value no robot has."""
+    what = f"{'an integer' if kind is int else 'a number'} from {low:g} to {high:g}{f' {unit}' if unit else ''}"
+
+    def parse(text: str) -> float:
+        try:
+            value: float = kind(text)
+        except (ValueError, OverflowError):
+            value = math.nan
+        if not (math.isfinite(value) and low <= value <= high):
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text[:40]!r}")
+        return value
+
+    parse.__name__ = kind.__name__  # argparse names the type in its own messages
+    return parse
+
+
+# Ranges of the options (docs/interface.md, the mock robot's table): a value outside is a typo or a unit
+# mistake (ms for s), refused before anything starts.
+MAX_DELAY_MS = 60_000.0  # one minute each way: far beyond any link a 0.15 s loop can use
+MAX_MOTOR_LAG = 2.0  # s: the Khepera IV's motors settle in tens of ms
+MAX_COUNT = 10**9  # requests
+MAX_SECONDS = 1e6
+INT32 = 2**31
+START_BOUND = 100.0  # m: |x|, |y| of the start pose (theta: any finite angle, wrapped)
+
+
+def _pose(text: str) -> tuple[float, float, float]:
+    x, y, theta = _floats(3)(text)
+    if not (abs(x) <= START_BOUND and abs(y) <= START_BOUND):
+        raise argparse.ArgumentTypeError(f"x and y within +-{START_BOUND:g} m, got {text!r}")
+    return x, y, wrap_heading(theta)
+
+
+def wrap_heading(theta: float) -> float:
+    """theta (finite) in (-pi, pi]: a heading never grows to where a float loses its precision."""
+    wrapped = math.remainder(theta, 2 * math.pi)
+    return math.pi if wrapped <= -math.pi else wrapped
+
+
+def _encoders(text: str) -> tuple[float, ...]:
+    values = _floats(2, int)(text)
+    if not all(-INT32 <= v < INT32 for v in values):
+        raise argparse.ArgumentTypeError(f"encoder counts are 32-bit: from {-INT32} to {INT32 - 1}, got {text!r}")
+    return values
 
 
 def _host_port(text: str) -> tuple[str, int]:
@@ -45,19 +101,28 @@ def _host_port(text: str) -> tuple[str, int]:
 
 
 def _add_fault_options(f: argparse._ActionsContainer) -> None:
-    f.add_argument("--seed", type=int, default=0, help="seed of the random faults (default 0)")
     f.add_argument(
-        "--drop-after-requests", type=int, metavar="N", help="answer N requests, close the device when the next arrives"
+        "--seed", type=_number(-(2**63), 2**63 - 1, kind=int), default=0, help="seed of the random faults (default 0)"
     )
-    f.add_argument("--drop-after-seconds", type=float, metavar="T", help="close the device T s after start")
-    f.add_argument("--stall-after-requests", type=int, metavar="N", help="answer N requests, then none")
-    f.add_argument("--garble", type=float, default=0.0, metavar="P", help="probability a reply is garbled")
-    f.add_argument("--truncate", type=float, default=0.0, metavar="P", help="probability a reply is cut short")
-    f.add_argument("--error-rate", type=float, default=0.0, metavar="P", help="probability of a $ reply")
+    f.add_argument(
+        "--drop-after-requests",
+        type=_number(0, MAX_COUNT, kind=int),
+        metavar="N",
+        help="answer N requests, close the device when the next arrives",
+    )
+    f.add_argument(
+        "--drop-after-seconds", type=_number(0, MAX_SECONDS, "s"), metavar="T", help="close the device T s after start"
+    )
+    f.add_argument(
+        "--stall-after-requests", type=_number(0, MAX_COUNT, kind=int), metavar="N", help="answer N requests, then none"
+    )
+    f.add_argument("--garble", type=_number(0, 1), default=0.0, metavar="P", help="probability a reply is garbled")
+    f.add_argument("--truncate", type=_number(0, 1), default=0.0, metavar="P", help="probability a reply is cut short")
+    f.add_argument("--error-rate", type=_number(0, 1), default=0.0, metavar="P", help="probability of a $ reply")
     f.add_argument(
         "--latency",
         dest="latency_ms",
-        type=float,
+        type=_number(0, MAX_DELAY_MS, "ms"),
         default=0.0,
         metavar="MS",
         help="one-way link delay EACH way: a request acts (and samples the encoders) MS after it is written, "
@@ -66,27 +131,38 @@ def _add_fault_options(f: argparse._ActionsContainer) -> None:
     f.add_argument(
         "--jitter",
         dest="jitter_ms",
-        type=float,
+        type=_number(0, MAX_DELAY_MS, "ms"),
         default=0.0,
         metavar="MS",
         help="plus a uniform random 0..MS, drawn per direction (seeded)",
     )
     f.add_argument("--ignore-first", action="store_true", help="ignore the first request (the real quirk)")
-    f.add_argument("--motor-lag", type=float, default=0.0, metavar="TAU", help="wheel speed lag time constant, s")
+    f.add_argument(
+        "--motor-lag",
+        type=_number(0, MAX_MOTOR_LAG, "s"),
+        default=0.0,
+        metavar="TAU",
+        help="wheel speed lag time constant, s",
+    )
     f.add_argument(
         "--slip",
-        type=float,
+        type=_number(0, 1),
         default=0.0,
         metavar="FRACTION",
         help="encoders over-report ground travel by this fraction",
     )
     f.add_argument(
         "--wheel-distance",
-        type=float,
+        type=_number(1e-3, 1.0, "metres"),
         metavar="M",
         help="the robot's TRUE axle length, m (the controller keeps its own): rehearse a badly calibrated robot",
     )
-    f.add_argument("--wheel-radius", type=float, metavar="M", help="the robot's TRUE wheel radius, m (default 0.021)")
+    f.add_argument(
+        "--wheel-radius",
+        type=_number(1e-3, 0.5, "metres"),
+        metavar="M",
+        help="the robot's TRUE wheel radius, m (default 0.021)",
+    )
     f.add_argument(
         "--raw-tty",
         action="store_true",
@@ -116,11 +192,12 @@ def build_parser() -> argparse.ArgumentParser:
     where.add_argument("--tcp", type=_host_port, metavar="HOST:PORT", help="serve TCP, for socket://HOST:PORT")
     p.add_argument("--link", type=Path, metavar="PATH", help="with --pty: also make PATH a symlink to the device")
     p.add_argument("--log", type=Path, metavar="PATH", help="JSON line per request: t, rx, tx, true pose")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --log file (refused otherwise)")
     p.add_argument("--robot", choices=sorted(GEOMETRIES), default="khepera4", help="geometry preset (default khepera4)")
-    p.add_argument("--start", type=_floats(3), default=(0.0, 0.0, 0.0), metavar="X,Y,THETA", help="m, m, rad")
+    p.add_argument("--start", type=_pose, default=(0.0, 0.0, 0.0), metavar="X,Y,THETA", help="m, m, rad")
     p.add_argument(
         "--encoders",
-        type=_floats(2, int),
+        type=_encoders,
         default=(0, 0),
         metavar="L,R",
         help="initial encoder counts, e.g. near 2**31 to exercise wrap-around",
@@ -179,6 +256,32 @@ def build_robot(args: argparse.Namespace, config: FaultConfig, start: float) -> 
     return WheelRobot(geometry, args.start, start, config.motor_lag, config.slip, args.encoders)
 
 
+def open_log(path: Path | str, overwrite: bool = False) -> IO[str]:
+    """The request log, created exclusively; with `overwrite`, a new file under a name nobody chose in
+    the same directory, renamed over the old one (whose content, or a symlink's target, stays untouched).
+    OSError (FileExistsError for an existing file without `overwrite`) if it cannot be."""
+    path = Path(path)
+    if not overwrite:
+        return open(path, "x", encoding="utf-8")  # noqa: SIM115 - the caller owns it
+    if path.is_dir():
+        raise IsADirectoryError(21, "is a directory", str(path))
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        os.replace(tmp, path)
+    except OSError:
+        os.close(fd)
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+    return os.fdopen(fd, "w", encoding="utf-8")
+
+
+def log_error(path: Path | str, exc: OSError) -> str:
+    if isinstance(exc, FileExistsError):
+        return f"--log {path} exists; pass --overwrite to replace it, or choose another path"
+    return f"--log {path}: cannot write: {exc.strerror or exc}"
+
+
 def _ready(target: str) -> None:
     print(f"READY {target}", flush=True)
 
@@ -188,6 +291,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     args = parser.parse_args(argv)
     if args.link and args.tcp:
         parser.error("--link applies to --pty only")
+    if args.link and os.path.lexists(args.link) and not args.link.is_symlink():
+        parser.error(f"--link {args.link} exists and is not a symlink; remove it or choose another path")
     faults_config = fault_config(args)
     try:
         faults_config.validate()
@@ -200,9 +305,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     robot = build_robot(args, faults_config, start)
     with contextlib.ExitStack() as stack:
         try:
-            stream = stack.enter_context(open(args.log, "w", encoding="utf-8")) if args.log else None
+            stream = stack.enter_context(open_log(args.log, args.overwrite)) if args.log else None
         except OSError as exc:
-            parser.error(f"--log {args.log}: cannot write: {exc.strerror or exc}")
+            parser.error(log_error(args.log, exc))
         session = Session(Kh4Server(robot), Faults(faults_config, start), RequestLog(stream, start))
         try:
             if args.tcp:

@@ -11,7 +11,8 @@ The query holds mock-robot's own options by their long names (`-` or `_`), e.g.
 - `clock=virtual`: the port keeps its own time (`port.clock`, started at time.monotonic()), and
   every wait (a read timeout, a reply delay, the loop's sleep) jumps ahead instead of sleeping:
   a 44 s run takes as long as its computation. `clock=wall` (the default) runs in real time.
-- `log=PATH`: the mock's JSON line per request, as `mock-robot --log PATH` writes it.
+- `log=PATH`: the mock's JSON line per request, as `mock-robot --log PATH` writes it; an existing PATH
+  is refused unless `overwrite=1`.
 
 The server answers within the client's `write()` (after the reply delay has passed on the port's
 clock); a reply is then waiting to be read. A drop fault hangs the port up: like a closed pty, every
@@ -20,6 +21,8 @@ later read or write raises SerialException.
 
 from __future__ import annotations
 
+import argparse
+import os
 import time
 import urllib.parse
 from typing import IO, Any, NoReturn
@@ -27,12 +30,12 @@ from typing import IO, Any, NoReturn
 from serial.serialutil import PortNotOpenError, SerialBase, SerialException
 
 from mock_robot import cli
-from mock_robot.faults import Faults
+from mock_robot.faults import FaultConfig, Faults
 from mock_robot.kh4server import Kh4Server
 from mock_robot.serve import Channel, RequestLog, Session
 
 SCHEME = "kh4mock"
-_OWN_OPTIONS = ("clock", "log")
+_OWN_OPTIONS = ("clock", "log", "overwrite")
 _REFUSED = ("pty", "tcp", "link", "help")  # mock-robot options that make no sense in-process
 
 
@@ -120,21 +123,48 @@ def mock_argv(query: str) -> tuple[list[str], dict[str, str]]:
             argv.append(f"{option}={value}")
     if own.get("clock", "wall") not in ("wall", "virtual"):
         raise ValueError(f"{SCHEME}://: clock is wall or virtual, got {own['clock']!r}")
+    if own.get("overwrite", "0").lower() not in ("0", "1", "true", "false", ""):
+        raise ValueError(f"{SCHEME}://: overwrite is 1 or 0, got {own['overwrite']!r}")
     return argv, own
 
 
-def build_session(query: str) -> tuple[Session, Clock, IO[str] | None]:
-    """The mock robot the query describes: its session (on the port's clock), the clock, the log stream."""
+def parse_query(query: str) -> tuple[argparse.Namespace, FaultConfig, dict[str, str]]:
+    """mock-robot's options, the faults and this port's own options of a query, every value checked."""
     argv, own = mock_argv(query)
     parser = cli.build_parser()
     parser.error = _raise  # type: ignore[method-assign]  # one-line ValueError, not sys.exit
     args = parser.parse_args(argv)
     config = cli.fault_config(args)
     config.validate()
+    return args, config, own
+
+
+def check_query(query: str) -> None:
+    """A `kh4mock://` query checked as the port would check it, without opening anything: ValueError
+    (one line) for a bad option or an existing log, so that a run refuses it before it starts."""
+    _, _, own = parse_query(query)
+    if own.get("log") and os.path.lexists(own["log"]) and not _overwrite(own):
+        raise ValueError(_log_exists(own["log"]))
+
+
+def _overwrite(own: dict[str, str]) -> bool:
+    return own.get("overwrite", "0").lower() in ("1", "true", "")
+
+
+def _log_exists(path: str) -> str:
+    return f"{SCHEME}://: log {path} exists; add overwrite=1 to replace it, or choose another path"
+
+
+def build_session(query: str) -> tuple[Session, Clock, IO[str] | None]:
+    """The mock robot the query describes: its session (on the port's clock), the clock, the log stream."""
+    args, config, own = parse_query(query)
     clock: Clock = VirtualClock() if own.get("clock") == "virtual" else WallClock()
     start = clock.monotonic()
     robot = cli.build_robot(args, config, start)
-    stream = open(own["log"], "w", encoding="utf-8") if own.get("log") else None  # noqa: SIM115 - the port owns it
+    try:
+        stream = cli.open_log(own["log"], _overwrite(own)) if own.get("log") else None
+    except FileExistsError:
+        raise ValueError(_log_exists(own["log"])) from None
     session = Session(
         Kh4Server(robot),
         Faults(config, start),

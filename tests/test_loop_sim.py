@@ -173,7 +173,7 @@ def test_commands_are_clamped_and_counted(tmp_path, monkeypatch):
 def test_unwritable_log_fails_before_anything_moves(tmp_path):
     blocker = tmp_path / "file"
     blocker.write_text("")
-    with pytest.raises(UsageError, match="cannot write the run log"):
+    with pytest.raises(UsageError, match="file is not a directory"):
         execute(prepare(RunOptions("eight", log=blocker / "sub" / "run.csv")))
 
 

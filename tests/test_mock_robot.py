@@ -39,7 +39,7 @@ QUIET = 0.3  # s: how long "no reply" is waited for
 @contextlib.contextmanager
 def raw_mock(tmp_path: Path, *args: str) -> Iterator[tuple[serial.SerialBase, Path]]:
     log = tmp_path / "mock.jsonl"
-    with mock_process(["--pty", "--log", str(log), *args]) as device:
+    with mock_process(["--pty", "--log", str(log), "--overwrite", *args]) as device:
         port = serial.serial_for_url(device, timeout=0.01)
         try:
             yield port, log

@@ -121,7 +121,7 @@ def test_controller_parameter_validation():
 
     robot = PRESETS["khepera4"]
     for overrides, message in [
-        ({"b": 0.0}, "b must be > 0"),
+        ({"b": 0.0}, r"controller\.rhc\.b must be from 0\.01 to 0\.3 m, got 0"),
         ({"vision_radius": -1.0}, "vision_radius"),
         ({"Qx": [[1, 0], [0, -1]]}, "positive definite"),
         ({"Qu": [[1, 2], [3, 4]]}, "positive definite"),

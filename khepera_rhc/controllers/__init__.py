@@ -21,6 +21,16 @@ REGISTRY: dict[str, str] = {
     "klancar-mpc": "khepera_rhc.controllers.klancar_mpc:make",
 }
 
+# name -> "module:params": overrides -> the controller's checked parameters (keys, types, ranges)
+PARAMS: dict[str, str] = {
+    "rhc": "khepera_rhc.controllers.rhc:online_params",
+    "rhc-offline": "khepera_rhc.controllers.rhc:offline_params",
+    "fl-pd": "khepera_rhc.controllers.fl_pd:params",
+    "blazic": "khepera_rhc.controllers.blazic:params",
+    "kuhne-mpc": "khepera_rhc.controllers.kuhne_mpc:params",
+    "klancar-mpc": "khepera_rhc.controllers.klancar_mpc:params",
+}
+
 DESCRIPTIONS: dict[str, str] = {
     "rhc": "the paper's online receding-horizon law (23)-(24), offline gain as fallback",
     "rhc-offline": "the paper's offline law (21) alone (conservative, worst-case input ball)",
@@ -33,6 +43,14 @@ DESCRIPTIONS: dict[str, str] = {
 
 def available() -> list[str]:
     return list(REGISTRY)
+
+
+def check_sections(sections: Mapping[str, Mapping[str, Any]]) -> None:
+    """Every [controller.NAME] section of a config checked, the chosen controller's or not: a config is
+    shared between runs, and a typo in one section must not wait for the run that uses it."""
+    for name, overrides in sections.items():
+        module_name, function = PARAMS[name].split(":")
+        getattr(importlib.import_module(module_name), function)(dict(overrides))
 
 
 def make_controller(name: str, robot: RobotParams, overrides: Mapping[str, Any] | None = None) -> Controller:
@@ -49,4 +67,4 @@ def make_controller(name: str, robot: RobotParams, overrides: Mapping[str, Any] 
     return controller
 
 
-__all__ = ["Command", "Controller", "make_controller", "available", "REGISTRY", "DESCRIPTIONS"]
+__all__ = ["Command", "Controller", "make_controller", "check_sections", "available", "REGISTRY", "DESCRIPTIONS"]

@@ -20,8 +20,8 @@ from typing import Any
 import numpy as np
 
 from khepera_rhc.controllers.base import Command, saturated_command
-from khepera_rhc.controllers.tracking import positive, require, robot_frame_error
-from khepera_rhc.params import RobotParams, override
+from khepera_rhc.controllers.tracking import check_gains, require, robot_frame_error
+from khepera_rhc.params import RobotParams, check_range, override
 from khepera_rhc.reference import ReferenceWindow
 
 Array = np.ndarray
@@ -37,13 +37,10 @@ class Params:
     a: float = 7.0
 
     def validate(self) -> None:
-        require(
-            [
-                *positive(SECTION, {"k": self.k, "kx": self.kx, "ks": self.ks}),
-                (self.n >= 1, f"{SECTION}.n must be an integer >= 1, got {self.n}"),
-                (self.a > 2, f"{SECTION}.a must be > 2 (so that 1 + (cos(e_th) - 1)/a > 0), got {self.a}"),
-            ]
-        )
+        check_gains(SECTION, {"k": self.k, "kx": self.kx, "ks": self.ks})
+        require([(1 <= self.n <= 10, f"{SECTION}.n must be an integer from 1 to 10, got {self.n}")])
+        # a > 2 keeps 1 + (cos(e_th) - 1)/a > 0
+        check_range(f"{SECTION}.a", self.a, 2.0, 1000.0, above=True)
 
 
 class Blazic:
@@ -67,7 +64,12 @@ class Blazic:
         return saturated_command(self.robot, v, omega)
 
 
+def params(overrides: Mapping[str, Any]) -> Params:
+    """[controller.blazic] checked: keys, types and ranges."""
+    checked: Params = override(Params(), overrides, SECTION)
+    checked.validate()
+    return checked
+
+
 def make(robot: RobotParams, overrides: Mapping[str, Any]) -> Blazic:
-    params = override(Params(), overrides, SECTION)
-    params.validate()
-    return Blazic(robot, params)
+    return Blazic(robot, params(overrides))

@@ -28,12 +28,13 @@ from typing import Any
 import numpy as np
 
 from khepera_rhc.controllers.base import Command, saturate_unicycle, saturated_command
-from khepera_rhc.controllers.tracking import positive, require
-from khepera_rhc.params import RobotParams, override
+from khepera_rhc.controllers.tracking import check_gains
+from khepera_rhc.params import RobotParams, check_range, override
 from khepera_rhc.reference import ReferenceWindow
 
 Array = np.ndarray
 SECTION = "controller.fl-pd"
+MIN_SPEED_MAX = 0.1  # m/s
 
 
 @dataclass(frozen=True)
@@ -45,8 +46,9 @@ class Params:
     min_speed: float = 0.01  # m/s, lower bound on |xi| (omega is singular at xi = 0)
 
     def validate(self) -> None:
-        values = {"kp1": self.kp1, "kp2": self.kp2, "kd1": self.kd1, "kd2": self.kd2, "min_speed": self.min_speed}
-        require(positive(SECTION, values))
+        check_gains(SECTION, {"kp1": self.kp1, "kp2": self.kp2, "kd1": self.kd1, "kd2": self.kd2})
+        # omega is singular at xi = 0; a floor at the robot's top speed (0.17 m/s) would never let it slow down
+        check_range(f"{SECTION}.min_speed", self.min_speed, 0.0, MIN_SPEED_MAX, "m/s", above=True)
 
 
 class FlPd:
@@ -84,7 +86,12 @@ class FlPd:
         return math.copysign(max(abs(xi), self.params.min_speed), xi)
 
 
+def params(overrides: Mapping[str, Any]) -> Params:
+    """[controller.fl-pd] checked: keys, types and ranges."""
+    checked: Params = override(Params(), overrides, SECTION)
+    checked.validate()
+    return checked
+
+
 def make(robot: RobotParams, overrides: Mapping[str, Any]) -> FlPd:
-    params = override(Params(), overrides, SECTION)
-    params.validate()
-    return FlPd(robot, params)
+    return FlPd(robot, params(overrides))

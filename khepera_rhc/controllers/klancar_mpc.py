@@ -44,6 +44,7 @@ from khepera_rhc.reference import ReferenceWindow
 
 Array = np.ndarray
 SECTION = "controller.klancar-mpc"
+MAX_HORIZON = 30  # a closed-form step of this size fits a 0.15 s step with room (docs/performance.md)
 
 
 @dataclass(frozen=True)
@@ -51,7 +52,7 @@ class Params(MpcWeights):
     decay: tuple[tuple[float, ...], ...] = ((0.65, 0.0, 0.0), (0.0, 0.65, 0.0), (0.0, 0.0, 0.65))  # Ar
 
     def validate(self) -> None:
-        self.validate_weights(SECTION)
+        self.validate_weights(SECTION, MAX_HORIZON)
         radius = float(np.max(np.abs(np.linalg.eigvals(np.array(self.decay)))))
         require([(radius < 1, f"{SECTION}.decay (Ar) must have all eigenvalues inside the unit circle")])
 
@@ -97,7 +98,12 @@ class KlancarMpc:
         return a
 
 
+def params(overrides: Mapping[str, Any]) -> Params:
+    """[controller.klancar-mpc] checked: keys, types and ranges."""
+    checked: Params = override(Params(), overrides, SECTION)
+    checked.validate()
+    return checked
+
+
 def make(robot: RobotParams, overrides: Mapping[str, Any]) -> KlancarMpc:
-    params = override(Params(), overrides, SECTION)
-    params.validate()
-    return KlancarMpc(robot, params)
+    return KlancarMpc(robot, params(overrides))

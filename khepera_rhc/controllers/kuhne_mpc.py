@@ -39,6 +39,7 @@ from khepera_rhc.reference import ReferenceWindow
 
 Array = np.ndarray
 SECTION = "controller.kuhne-mpc"
+MAX_HORIZON = 20  # a QP of this size fits a 0.15 s step with room (docs/performance.md)
 # Clarabel (interior point). The cost is tiny (~1e-5), so the defaults (gap 1e-8, KKT ratio 1e-6) leave
 # ~1e-8 m/s in the input; these bring it to ~1e-12, enough to check against a closed form.
 SOLVER = cp.CLARABEL
@@ -49,7 +50,7 @@ SOLVED = (cp.OPTIMAL, cp.OPTIMAL_INACCURATE)  # "inaccurate" is still a near-opt
 @dataclass(frozen=True)
 class Params(MpcWeights):
     def validate(self) -> None:
-        self.validate_weights(SECTION)
+        self.validate_weights(SECTION, MAX_HORIZON)
 
 
 class KuhneMpc:
@@ -114,7 +115,12 @@ class KuhneMpc:
         return a, b
 
 
+def params(overrides: Mapping[str, Any]) -> Params:
+    """[controller.kuhne-mpc] checked: keys, types and ranges."""
+    checked: Params = override(Params(), overrides, SECTION)
+    checked.validate()
+    return checked
+
+
 def make(robot: RobotParams, overrides: Mapping[str, Any]) -> KuhneMpc:
-    params = override(Params(), overrides, SECTION)
-    params.validate()
-    return KuhneMpc(robot, params)
+    return KuhneMpc(robot, params(overrides))

@@ -30,7 +30,7 @@ from khepera_rhc.controllers.lmi23 import (
     strictly_feasible_point,
 )
 from khepera_rhc.errors import UsageError
-from khepera_rhc.params import RobotParams, check_positive_definite, override
+from khepera_rhc.params import RobotParams, check_range, check_weight, override
 from khepera_rhc.reference import ReferenceWindow
 
 log = logging.getLogger(__name__)
@@ -47,6 +47,12 @@ class OnlineSolver(Protocol):
     def solve(self, instance: Instance, start: Solution) -> Solution | None: ...
 
 
+B_RANGE = (0.01, 0.3)  # m
+VISION_RADIUS_RANGE = (0.05, 5.0)  # m
+QX_RANGE = (1e-3, 1e3)  # eigenvalues of Qx
+QU_RANGE = (1e-6, 1.0)  # eigenvalues of Qu: above, Qu outweighs the error and the robot barely moves
+
+
 @dataclass(frozen=True)
 class RHCParams:
     b: float = 0.1  # m, distance of point B ahead of the axle centre
@@ -61,12 +67,11 @@ class RHCParams:
     solver: str = "ipm"
 
     def validate(self, where: str) -> None:
-        if not self.b > 0:
-            raise UsageError(f"{where}.b must be > 0 (m), got {self.b}")
-        if not self.vision_radius > 0:
-            raise UsageError(f"{where}.vision_radius must be > 0 (m), got {self.vision_radius}")
-        check_positive_definite(self.Qx, f"{where}.Qx")
-        check_positive_definite(self.Qu, f"{where}.Qu")
+        # Beyond these the offline problem (20) has no solution or its numbers overflow (docs/interface.md).
+        check_range(f"{where}.b", self.b, *B_RANGE, "m")
+        check_range(f"{where}.vision_radius", self.vision_radius, *VISION_RADIUS_RANGE, "m")
+        check_weight(self.Qx, f"{where}.Qx", *QX_RANGE)
+        check_weight(self.Qu, f"{where}.Qu", *QU_RANGE)
         if self.solver not in SOLVERS:
             raise UsageError(f"{where}.solver must be one of {', '.join(SOLVERS)}, got {self.solver!r}")
 
@@ -224,6 +229,16 @@ def _params(overrides: Mapping[str, Any], name: str) -> RHCParams:
     params: RHCParams = override(RHCParams(), overrides, f"controller.{name}")
     params.validate(f"controller.{name}")
     return params
+
+
+def online_params(overrides: Mapping[str, Any]) -> RHCParams:
+    """[controller.rhc] checked: keys, types and ranges."""
+    return _params(overrides, "rhc")
+
+
+def offline_params(overrides: Mapping[str, Any]) -> RHCParams:
+    """[controller.rhc-offline] checked: keys, types and ranges."""
+    return _params(overrides, "rhc-offline")
 
 
 def make_online(robot: RobotParams, overrides: Mapping[str, Any]) -> RecedingHorizonController:

@@ -10,7 +10,7 @@ import numpy as np
 
 from khepera_rhc.controllers.base import wrap_angle
 from khepera_rhc.errors import UsageError
-from khepera_rhc.params import check_positive_definite
+from khepera_rhc.params import check_range, check_weight
 from khepera_rhc.reference import ReferenceWindow
 
 Array = np.ndarray
@@ -23,9 +23,14 @@ def require(checks: Iterable[tuple[bool, str]]) -> None:
             raise UsageError(message)
 
 
-def positive(section: str, values: Mapping[str, float]) -> list[tuple[bool, str]]:
-    """Checks for `require`: every named value is > 0."""
-    return [(value > 0, f"{section}.{key} must be > 0, got {value}") for key, value in values.items()]
+GAIN_MAX = 1000.0  # a feedback gain beyond this turns any odometry noise into full-speed commands
+WEIGHT_RANGE = (1e-6, 1e6)  # eigenvalues of a cost weight: beyond, the solver's numbers over- or underflow
+
+
+def check_gains(section: str, values: Mapping[str, float], high: float = GAIN_MAX) -> None:
+    """Every named gain in (0, high]."""
+    for key, value in values.items():
+        check_range(f"{section}.{key}", value, 0.0, high, above=True)
 
 
 def robot_frame_error(pose: Array, reference: ReferenceWindow) -> Array:
@@ -68,10 +73,19 @@ class MpcWeights:
     state_weight: tuple[tuple[float, ...], ...] = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 0.05))  # Qx
     input_weight: tuple[tuple[float, ...], ...] = ((0.001, 0.0), (0.0, 0.001))  # Qu
 
-    def validate_weights(self, section: str) -> None:
-        require([(self.horizon >= 1, f"{section}.horizon must be an integer >= 1, got {self.horizon}")])
-        check_positive_definite(self.state_weight, f"{section}.state_weight")
-        check_positive_definite(self.input_weight, f"{section}.input_weight")
+    def validate_weights(self, section: str, max_horizon: int) -> None:
+        """`max_horizon`: the longest horizon whose step fits the period (docs/performance.md)."""
+        require(
+            [
+                (
+                    1 <= self.horizon <= max_horizon,
+                    f"{section}.horizon must be an integer from 1 to {max_horizon} (longer steps do not fit "
+                    f"the period), got {self.horizon}",
+                )
+            ]
+        )
+        check_weight(self.state_weight, f"{section}.state_weight", *WEIGHT_RANGE)
+        check_weight(self.input_weight, f"{section}.input_weight", *WEIGHT_RANGE)
 
     def stacked(self) -> tuple[Array, Array]:
         """Block-diagonal Qx and Qu over the horizon."""

@@ -1,0 +1,118 @@
+"""Files a command writes: checked before anything runs, and created so that nothing is lost.
+
+The rule for every output (a run's log, summary and their temporary file, report --plot, compare's
+--markdown, --json and --plots): an existing file is refused unless --overwrite, an input of the command
+or another of its outputs never, and a file is written under a name nobody chose, in the same directory
+(`tempfile.mkstemp`), then moved into place: exclusively (a hard link, which fails if the name exists),
+or with --overwrite by `os.replace`, which replaces the name and leaves whatever it pointed to untouched.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import os
+import stat
+import tempfile
+from collections.abc import Iterable
+from pathlib import Path
+
+from khepera_rhc.errors import UsageError
+
+
+def same_file(a: Path, b: Path) -> bool:
+    try:
+        return Path(a).resolve() == Path(b).resolve() or (
+            os.path.exists(a) and os.path.exists(b) and os.path.samefile(a, b)
+        )
+    except OSError:
+        return False
+
+
+def check_parent(path: Path, flag: str) -> None:
+    """The nearest existing ancestor of `path` is a directory (the file can be created, parents made)."""
+    for parent in Path(path).parents:
+        if os.path.lexists(parent):
+            if not parent.is_dir():
+                raise UsageError(f"{flag} {path}: {parent} is not a directory")
+            return
+
+
+def check_output(path: Path, flag: str, overwrite: bool, inputs: Iterable[Path] = ()) -> None:
+    """Before anything runs: `path` may be written. UsageError with one line if not."""
+    path = Path(path)
+    for given in inputs:
+        if same_file(path, given):
+            raise UsageError(f"{flag} {path} is an input of this command ({given}); choose another path")
+    check_parent(path, flag)
+    if not os.path.lexists(path):
+        return
+    if not stat.S_ISREG(os.lstat(path).st_mode) and not path.is_file():
+        raise UsageError(f"{flag} {path} exists and is not a regular file; choose another path")
+    if not overwrite:
+        raise UsageError(f"{flag} {path} exists; pass --overwrite to replace it, or choose another path")
+
+
+def check_distinct(outputs: Iterable[tuple[str, Path | None]]) -> None:
+    """No path given for two outputs: the second would replace the first."""
+    seen: list[tuple[str, Path]] = []
+    for flag, path in outputs:
+        if path is None:
+            continue
+        for other_flag, other in seen:
+            if same_file(path, other):
+                raise UsageError(f"{flag} and {other_flag} are the same file ({path}); give each its own path")
+        seen.append((flag, Path(path)))
+
+
+def new_temporary(path: Path) -> tuple[int, Path]:
+    """A new, empty file beside `path` under a name nobody chose (mode as a plain create would give)."""
+    path = Path(path)
+    fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    umask = os.umask(0)
+    os.umask(umask)
+    os.fchmod(fd, 0o666 & ~umask)
+    return fd, Path(name)
+
+
+def publish(tmp: Path, path: Path, overwrite: bool) -> None:
+    """Move a finished temporary file to `path`: exclusively (FileExistsError if `path` exists), or
+    with `overwrite` replacing the name. The temporary name is gone either way."""
+    try:
+        if overwrite:
+            os.replace(tmp, path)
+            return
+        try:
+            os.link(tmp, path)
+        except OSError as exc:
+            if exc.errno not in (errno.EPERM, errno.ENOTSUP, errno.EXDEV):  # EEXIST among them
+                raise
+            if os.path.lexists(path):  # a file system without hard links: checked, then renamed
+                raise FileExistsError(errno.EEXIST, "File exists", str(path)) from None
+            os.replace(tmp, path)
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+
+
+def write_output(path: Path, data: bytes, overwrite: bool, flag: str) -> None:
+    """`data` written whole and synced beside `path`, then published; UsageError with one line."""
+    path = Path(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = new_temporary(path)
+    except OSError as exc:
+        raise UsageError(f"cannot write {flag} {path}: {exc.strerror or exc}") from None
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        publish(tmp, path, overwrite)
+    except FileExistsError:
+        raise UsageError(f"{flag} {path} exists; pass --overwrite to replace it, or choose another path") from None
+    except OSError as exc:
+        raise UsageError(f"cannot write {flag} {path}: {exc.strerror or exc}") from None
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
