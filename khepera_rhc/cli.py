@@ -569,7 +569,7 @@ def report(
         help="convert the run to an MCAP file with the live Foxglove channels (/NAME/state, pose, reference, "
         "scene, summary); needs the foxglove extra",
     ),
-    overwrite: bool = typer.Option(False, "--overwrite", help="allow replacing an existing --mcap file"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="allow replacing an existing --plot or --mcap file"),
 ) -> None:
     """Tracking indices of a logged run, and optionally the four-panel figure or an MCAP file for Foxglove."""
     from khepera_rhc.report import run_report

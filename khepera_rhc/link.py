@@ -106,14 +106,16 @@ def start_mock(
     start: tuple[float, float, float] = (0.0, 0.0, 0.0),
     log_path: str | os.PathLike[str] | None = None,
     extra_args: Sequence[str] = (),
+    overwrite: bool = False,
 ) -> contextlib.AbstractContextManager[str]:
     """Start the mock robot on a pseudo-terminal; a context manager yielding its device path.
 
-    `extra_args` go to mock-robot as they are, e.g. ("--latency", "20", "--seed", "3").
+    `extra_args` go to mock-robot as they are, e.g. ("--latency", "20", "--seed", "3"); `overwrite`
+    lets it replace an existing `log_path`.
     """
     args = ["--pty", "--robot", robot, "--start=" + ",".join(repr(float(v)) for v in start)]
     if log_path is not None:
-        args += ["--log", str(Path(log_path))]
+        args += ["--log", str(Path(log_path)), *(["--overwrite"] if overwrite else [])]
     return mock_process([*args, *extra_args])
 
 

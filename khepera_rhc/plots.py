@@ -7,6 +7,7 @@ importing this module costs nothing and works on a headless machine.
 
 from __future__ import annotations
 
+import io
 import json
 import math
 from collections.abc import Iterable, Mapping
@@ -16,7 +17,8 @@ from typing import Any
 import numpy as np
 
 from khepera_rhc.errors import UsageError
-from khepera_rhc.params import DEFAULT_ROBOT
+from khepera_rhc.outputs import write_output
+from khepera_rhc.params import DEFAULT_ROBOT, FIRMWARE_MAX_SPEED
 
 # What the figure needs from a log; read_log rows or arrays keyed by these names.
 PLOT_COLUMNS = ("t", "x", "y", "theta", "x_ref", "y_ref", "error", "cmd_left", "cmd_right")
@@ -55,10 +57,14 @@ def summary_beside(log_path: Path) -> dict[str, Any] | None:
 
 
 def speed_limit(summary: Mapping[str, Any] | None) -> int:
+    """The summary's [robot] max_speed when it is a valid limit, else the default (a summary is input)."""
     try:
-        return int(summary["robot"]["max_speed"])  # type: ignore[index]
-    except (TypeError, KeyError, ValueError):
+        value = summary["robot"]["max_speed"]  # type: ignore[index]
+    except (TypeError, KeyError):
         return DEFAULT_LIMIT
+    if isinstance(value, bool) or not isinstance(value, int | float) or not 1 <= value <= FIRMWARE_MAX_SPEED:
+        return DEFAULT_LIMIT  # Infinity, NaN, a string: not a limit
+    return int(value)
 
 
 def reference_heading(t: np.ndarray, x_ref: np.ndarray, y_ref: np.ndarray) -> np.ndarray:
@@ -96,14 +102,34 @@ def _indices_line(t: np.ndarray, error: np.ndarray) -> str:
     return "   ".join(f"{k} {v:.3f}" for k, v in m.items())
 
 
+def _rad_s_per_unit(robot: Any) -> float | None:
+    """rad/s per speed unit from a summary's robot, if it holds plausible numbers (a summary is input)."""
+    if not isinstance(robot, Mapping):
+        return None
+    unit, radius = robot.get("speed_unit"), robot.get("wheel_radius")
+    numbers = all(
+        isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) and v > 0 for v in (unit, radius)
+    )
+    return float(unit) / float(radius) if numbers else None  # type: ignore[arg-type]
+
+
+def _unwrapped(theta: np.ndarray) -> np.ndarray:
+    out = np.array(theta, dtype=float)
+    finite = np.isfinite(out)
+    out[finite] = np.unwrap(out[finite])
+    return out
+
+
 def draw_run(
     log: Iterable[Mapping[str, Any]] | Mapping[str, Any],
     out_path: Path,
     summary: Mapping[str, Any] | None = None,
     title: str | None = None,
     true_path: np.ndarray | None = None,
+    overwrite: bool = False,
 ) -> Path:
-    """Draw the four panels of one run to a PNG file and return its path.
+    """Draw the four panels of one run to a PNG file and return its path; an existing file is
+    replaced only with `overwrite` (outputs.write_output).
 
     `log` is a list of rows as runlog.read_log returns them, or a mapping of column name to array with
     at least PLOT_COLUMNS. `summary` (the JSON beside the log) gives the titles and the speed limit.
@@ -193,12 +219,13 @@ def draw_run(
     ax_w.legend(loc="upper center", fontsize=9, ncol=3, framealpha=0.9)
     ax_w.grid(True, alpha=0.3)
     robot = summary.get("robot") if summary else None
-    if isinstance(robot, Mapping) and robot.get("speed_unit") and robot.get("wheel_radius"):
-        per_unit = float(robot["speed_unit"]) / float(robot["wheel_radius"])  # rad/s per speed unit
+    per_unit = _rad_s_per_unit(robot)
+    if per_unit is not None:
         secondary = ax_w.secondary_yaxis("right", functions=(lambda u: u * per_unit, lambda w: w / per_unit))
         secondary.set_ylabel("wheel speed (rad/s)")
 
     # (c) orientation
+    cols["theta"] = _unwrapped(cols["theta"])  # the log keeps it in (-pi, pi]; drawn continuous
     ax_th.plot(t, cols["theta"], color="tab:blue", lw=1.4, label="robot θ (odometry)")
     heading = reference_heading(t, cols["x_ref"], cols["y_ref"])
     if np.isfinite(heading).any():
@@ -234,17 +261,16 @@ def draw_run(
         inset.grid(True, alpha=0.3)
         inset.set_title(f"after t = {t[mask][0]:.1f} s (mm)", fontsize=8)
 
-    out_path.parent.mkdir(parents=True, exist_ok=True)
+    image = io.BytesIO()
     try:
-        fig.savefig(out_path, dpi=110, format="png")
-    except OSError as exc:
-        raise UsageError(f"cannot write the figure {out_path}: {exc.strerror or exc}") from None
+        fig.savefig(image, dpi=110, format="png")
     finally:
         plt.close(fig)
+    write_output(out_path, image.getvalue(), overwrite, "the figure")
     return out_path
 
 
-def draw_log(log_path: Path, out_path: Path) -> Path:
+def draw_log(log_path: Path, out_path: Path, overwrite: bool = False) -> Path:
     """Read a run log (and its summary, if beside it) and draw its figure."""
     from khepera_rhc.runlog import read_log
 
@@ -253,6 +279,6 @@ def draw_log(log_path: Path, out_path: Path) -> Path:
     except OSError as exc:
         raise UsageError(f"cannot read the run log {log_path}: {exc.strerror or exc}") from None
     try:
-        return draw_run(rows, out_path, summary_beside(Path(log_path)))
+        return draw_run(rows, out_path, summary_beside(Path(log_path)), overwrite=overwrite)
     except ValueError as exc:
         raise UsageError(f"{log_path}: {exc}") from None

@@ -480,5 +480,5 @@ def log_times_ns(rows: list[StepRow], summary: Mapping[str, Any] | None, log_pat
         except ValueError:
             start = None
     if start is None:
-        start = Path(log_path).stat().st_mtime - (rows[-1].t or 0.0)
+        start = Path(log_path).stat().st_mtime - ((rows[-1].t or 0.0) if rows else 0.0)
     return [int(round((start + (r.t or 0.0) + (r.late_ms or 0.0) / 1000) * 1e9)) for r in rows]

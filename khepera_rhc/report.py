@@ -6,9 +6,17 @@ Foxglove SDK only with --mcap.
 
 from __future__ import annotations
 
+import array
 import csv
+import functools
+import itertools
+import math
+import os
+import stat
+import sys
+import time
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -16,7 +24,7 @@ import numpy as np
 
 from khepera_rhc.errors import UsageError
 from khepera_rhc.metrics import percentiles, tracking_indices
-from khepera_rhc.plots import DEFAULT_LIMIT, PLOT_COLUMNS, speed_limit, summary_beside, to_columns
+from khepera_rhc.plots import DEFAULT_LIMIT, PLOT_COLUMNS, speed_limit, summary_beside
 from khepera_rhc.results import StepStatus
 
 NEEDED = ("t", "error")  # what the indices need; the figure needs PLOT_COLUMNS
@@ -36,11 +44,21 @@ OPTIONAL = (
 @dataclass
 class LoggedRun:
     path: Path
-    rows: list[dict[str, str]]
+    row_count: int  # whole data rows read (an incomplete last one left out)
     columns: dict[str, np.ndarray]  # numeric columns present in the log
     statuses: Counter
     summary: dict[str, Any] | None
     notes: list[str]
+    held: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))  # no-reference rows
+
+    @functools.cached_property
+    def rows(self) -> list[dict[str, str]]:
+        """Every row as strings, read again on demand (the report itself keeps only the numeric columns)."""
+        with open(self.path, newline="", encoding="utf-8-sig") as f:
+            return list(itertools.islice(csv.DictReader(f), self.row_count))
+
+
+PROGRESS_BYTES = 50 * 1024 * 1024  # a log this large gets a progress line (a terminal's stderr only)
 
 
 def load_run(path: Path, needed: tuple[str, ...] = NEEDED) -> LoggedRun:
@@ -49,48 +67,30 @@ def load_run(path: Path, needed: tuple[str, ...] = NEEDED) -> LoggedRun:
     Whatever the loop can leave is read: a run cut off mid-row (the partial last line is left out), a
     run that ended before its first step (no rows), `invalid` rows with empty or non-finite fields
     (left out of the indices). A log that cannot be one run (t or k going backwards: two logs joined)
-    is refused."""
+    is refused. The file is read row by row and only its numeric columns are kept: memory is about
+    the file's size, however long the run."""
     path = Path(path)
     try:
+        kind = os.stat(path).st_mode
+        if stat.S_ISDIR(kind):
+            raise UsageError(f"run log {path} is a directory, not a CSV file")
+        if not stat.S_ISREG(kind):  # a FIFO would block the read forever
+            raise UsageError(f"run log {path} is not a regular file")
         with open(path, newline="", encoding="utf-8-sig") as f:
-            text = f.read()
+            header, count, columns, codes, names, cut = _read_rows(path, f, needed)
     except FileNotFoundError:
         raise UsageError(f"run log {path} does not exist") from None
-    except IsADirectoryError:
-        raise UsageError(f"run log {path} is a directory, not a CSV file") from None
     except OSError as exc:
         raise UsageError(f"cannot read the run log {path}: {exc.strerror or exc}") from None
     except UnicodeDecodeError as exc:
         raise UsageError(f"run log {path} is not a readable CSV file: {exc}") from None
-    notes = []
-    lines = text.splitlines(keepends=True)
-    if len(lines) > 1 and not lines[-1].endswith(("\n", "\r")):  # a run cut off mid-write
-        lines = lines[:-1]
-        notes.append("the last row was incomplete and is left out")
-    try:
-        reader = csv.DictReader(lines)
-        header = reader.fieldnames
-        rows = list(reader)
     except csv.Error as exc:
         raise UsageError(f"run log {path} is not a readable CSV file: {exc}") from None
-    if not header:
-        raise UsageError(f"run log {path} is empty: no header line")
-    missing = [c for c in needed if c not in header]
-    if missing:
-        raise UsageError(
-            f"run log {path} lacks the column(s) {', '.join(missing)} (header: {','.join(h or '' for h in header)})"
-        )
-    ragged = next((i for i, r in enumerate(rows) if _ragged(r)), None)
-    if ragged is not None:
-        raise UsageError(f"run log {path}: row {ragged + 1} does not have as many fields as the header")
-    names = [c for c in (*needed, *PLOT_COLUMNS, *OPTIONAL, "k") if c in header]
-    try:
-        columns = to_columns(rows, dict.fromkeys(names))
-    except ValueError as exc:
-        raise UsageError(f"run log {path}: {exc}") from None
-    held = ~_tracked(rows)  # no-reference rows: a robot held for want of a streamed point
+    notes = ["the last row was incomplete and is left out"] if cut else []
+    status_of = np.array(names, dtype=object)[codes] if count else np.array([], dtype=object)
+    held = status_of == StepStatus.no_reference  # a robot held for want of a streamed point
     # Rows the loop writes without a usable error: a step that blew up, a robot held stopped.
-    invalid = np.array([r.get("status") == StepStatus.invalid for r in rows], dtype=bool) | held
+    invalid = (status_of == StepStatus.invalid) | held
     for c in ("t", "k"):
         if c not in columns:
             continue
@@ -115,22 +115,112 @@ def load_run(path: Path, needed: tuple[str, ...] = NEEDED) -> LoggedRun:
     blown = int(np.sum(bad_error & ~held))
     if blown:
         notes.append(f"{blown} invalid row(s) without a finite error are left out of the indices")
-    if rows and held.all():
+    if count and held.all():
         notes.append("no step had a streamed reference point: the indices are zero")
     elif held.any():
         notes.append(f"{int(np.sum(held))} steps held for want of a streamed reference are left out of the indices")
-    statuses = Counter(r.get("status") or "?" for r in rows) if "status" in header else Counter()
-    return LoggedRun(path, rows, columns, statuses, summary_beside(path), notes)
+    statuses: Counter = Counter()
+    if "status" in header:
+        statuses = Counter({(name or "?"): int(n) for name, n in zip(names, np.bincount(codes, minlength=len(names)))})
+        statuses = +statuses  # drop the zero counts
+    return LoggedRun(path, count, columns, statuses, summary_beside(path), notes, held)
 
 
-def _tracked(rows: list[dict]) -> np.ndarray:
-    """Rows with a reference: a robot held for want of a streamed point (no-reference) tracks nothing,
-    and the indices leave it out, as the run's summary does."""
-    return np.array([r.get("status") != StepStatus.no_reference for r in rows], dtype=bool)
+def _read_rows(path: Path, f: Any, needed: tuple[str, ...]):
+    """The header, the row count, the numeric columns, each row's status code and the status names,
+    and whether an incomplete last row was left out; streamed, with a progress line on long reads."""
+    size = os.fstat(f.fileno()).st_size
+    cut = _ends_mid_row(path)
+    reader = csv.reader(f)
+    header = next((row for row in reader if row), None)
+    if not header:
+        raise UsageError(f"run log {path} is empty: no header line")
+    duplicated = sorted({h for h in header if header.count(h) > 1})
+    if duplicated:
+        raise UsageError(f"run log {path}: column(s) {', '.join(duplicated)} appear more than once in the header")
+    missing = [c for c in needed if c not in header]
+    if missing:
+        raise UsageError(f"run log {path} lacks the column(s) {', '.join(missing)} (header: {','.join(header)})")
+    names = [c for c in dict.fromkeys((*needed, *PLOT_COLUMNS, *OPTIONAL, "k")) if c in header]
+    where = [header.index(c) for c in names]
+    status_at = header.index("status") if "status" in header else None
+    values: list[array.array] = [array.array("d") for _ in names]
+    codes = array.array("B")
+    status_names: dict[str, int] = {}
+    width = len(header)
+    progress = _Progress(path, size) if size >= PROGRESS_BYTES and sys.stderr.isatty() else None
+    pending: list[str] | None = None  # a row is taken once the next one shows it was whole
+    count = 0
+    for row in reader:
+        if not row:
+            continue  # a blank line, as DictReader skips it
+        if pending is not None:
+            count = _take(path, pending, count, width, where, names, values, status_at, status_names, codes)
+        pending = row
+        if progress is not None and count % 65536 == 0:
+            progress.show(f.tell())
+    if pending is not None and not cut:
+        count = _take(path, pending, count, width, where, names, values, status_at, status_names, codes)
+    if progress is not None:
+        progress.done()
+    columns = {n: np.frombuffer(v, dtype=float) if len(v) else np.zeros(0) for n, v in zip(names, values)}
+    status_list = list(status_names) or [""]
+    return (
+        header,
+        count,
+        columns,
+        np.frombuffer(codes, dtype=np.uint8).astype(np.intp),
+        status_list,
+        cut and pending is not None,
+    )
 
 
-def _ragged(row: dict) -> bool:
-    return None in row or any(v is None for v in row.values())
+def _take(path, row, count, width, where, names, values, status_at, status_names, codes) -> int:
+    if len(row) != width:
+        raise UsageError(f"run log {path}: row {count + 1} does not have as many fields as the header")
+    for i, (n, column) in enumerate(zip(where, values)):
+        cell = row[n].strip()
+        try:
+            column.append(float(cell) if cell else math.nan)
+        except ValueError:
+            raise UsageError(
+                f"run log {path}: row {count + 1}: column {names[i]} is not a number: {row[n]!r}"
+            ) from None
+    status = row[status_at] if status_at is not None else ""
+    code = status_names.setdefault(status, len(status_names))
+    if code > 255:
+        raise UsageError(f"run log {path}: more than 256 different statuses: not a run log")
+    codes.append(code)
+    return count + 1
+
+
+def _ends_mid_row(path: Path) -> bool:
+    """The file's last byte is not an end of line: a run cut off mid-write."""
+    with open(path, "rb") as f:
+        f.seek(0, os.SEEK_END)
+        if f.tell() == 0:
+            return False
+        f.seek(-1, os.SEEK_END)
+        return f.read(1) not in (b"\n", b"\r")
+
+
+class _Progress:
+    """One line on a terminal's stderr, rewritten in place: a long read shows it is not stuck."""
+
+    def __init__(self, path: Path, size: int):
+        self.path, self.size, self.shown = path, size, 0.0
+
+    def show(self, done: int) -> None:
+        now = time.monotonic()
+        if now - self.shown >= 0.5:
+            self.shown = now
+            sys.stderr.write(f"\rreading {self.path}: {done / 1e6:.0f} of {self.size / 1e6:.0f} MB")
+            sys.stderr.flush()
+
+    def done(self) -> None:
+        if self.shown:
+            sys.stderr.write("\r\x1b[K")
+            sys.stderr.flush()
 
 
 def describe(run: LoggedRun) -> dict[str, Any]:
@@ -184,7 +274,8 @@ def describe(run: LoggedRun) -> dict[str, Any]:
 def _indices(run: LoggedRun) -> dict[str, float]:
     """Over the steps with a reference, timed from the first of them (as the loop's summary)."""
     with np.errstate(invalid="ignore"):  # invalid rows (a step that blew up) are left out too
-        tracked = _tracked(run.rows) & np.isfinite(run.columns["error"])
+        # a robot held for want of a streamed point (no-reference) tracks nothing: left out, as the summary does
+        tracked = ~run.held & np.isfinite(run.columns["error"])
     if not tracked.any():
         return tracking_indices([], [])
     t = _index_time(run.columns)[tracked] - run.columns["t"][int(np.argmax(tracked))]
@@ -270,17 +361,20 @@ def run_report(log: Path, plot: Path | None, mcap: Path | None = None, overwrite
         from khepera_rhc.recording import check_mcap_path
 
         check_mcap_path(Path(mcap), overwrite)  # refused before anything is printed or written
-    if plot is not None:
-        for own in (Path(log), Path(log).with_suffix(".json")):
-            if Path(plot).resolve() == own.resolve():
-                raise UsageError(f"--plot {plot} would overwrite {own}; give a .png path of its own")
+    if plot is not None:  # never over the run's own files; an existing file only with --overwrite
+        from khepera_rhc.outputs import check_distinct, check_output
+        from khepera_rhc.truth import mock_log_beside
+
+        own = (Path(log), Path(log).with_suffix(".json"), mock_log_beside(Path(log)))
+        check_output(Path(plot), "--plot", overwrite, inputs=own)
+        check_distinct([("--plot", Path(plot)), ("--mcap", mcap)])
     run = load_run(Path(log), NEEDED + (PLOT_COLUMNS if plot is not None else ()))
     info = describe(run)
     print(format_report(info))
     if plot is not None:
         from khepera_rhc.plots import draw_run
 
-        draw_run(run.columns, Path(plot), run.summary, true_path=_truth(run)[1])
+        draw_run(run.columns, Path(plot), run.summary, true_path=_truth(run)[1], overwrite=overwrite)
         info["plot"] = str(plot)
         print(f"figure: {plot}")
     if mcap is not None:
@@ -290,10 +384,20 @@ def run_report(log: Path, plot: Path | None, mcap: Path | None = None, overwrite
     return info
 
 
+def _sample_time(summary: dict[str, Any]) -> float:
+    """The summary's Ts when it is a plausible one, else the default (a summary is input too)."""
+    from khepera_rhc.params import DEFAULT_ROBOT, ROBOT_BOUNDS
+
+    robot = summary.get("robot")
+    value = robot.get("sample_time") if isinstance(robot, dict) else None
+    low, high, _ = ROBOT_BOUNDS["sample_time"]
+    plausible = isinstance(value, int | float) and not isinstance(value, bool) and low <= value <= high
+    return float(value) if plausible else DEFAULT_ROBOT.sample_time  # type: ignore[arg-type]
+
+
 def convert_log(log: Path, out: Path, overwrite: bool = False, name: str | None = None) -> int:
     """`report LOG.csv --mcap OUT.mcap`: a finished run to the live channels; returns the steps written."""
     from khepera_rhc.observers import DEFAULT_NAME, RunInfo
-    from khepera_rhc.params import DEFAULT_ROBOT
     from khepera_rhc.recording import Sink, check_mcap_path, log_times_ns, record_rows, rows_from_log
 
     check_mcap_path(out, overwrite)
@@ -309,8 +413,8 @@ def convert_log(log: Path, out: Path, overwrite: bool = False, name: str | None 
         name=name or str(summary.get("name") or DEFAULT_NAME),
         trajectory=str(summary.get("trajectory", Path(log).stem)),
         controller=str(summary.get("controller", "?")),
-        sample_time=float((summary.get("robot") or {}).get("sample_time", DEFAULT_ROBOT.sample_time)),
-        max_speed=int((summary.get("robot") or {}).get("max_speed", DEFAULT_ROBOT.max_speed)),
+        sample_time=_sample_time(summary),
+        max_speed=speed_limit(summary),
         total_steps=len(rows),
         reference_path=reference,  # a finished run's whole reference is known: sent once, as live
     )

@@ -133,7 +133,7 @@ def prepare(options: RunOptions) -> Prepared:
     steps = int(math.floor(duration / ts + 1e-9)) + 1
     top_speed = FIRMWARE_MAX_SPEED * config.robot.speed_unit  # m/s: both wheels at the motors' ceiling
     if options.trajectory != STREAMED:  # streamed points are checked as they arrive
-        check_reachable(trajectory, start_pose, options.workspace, top_speed)
+        check_reachable(trajectory, start_pose, options.workspace, top_speed, until=duration)
     log_path = _log_path(options, trajectory)
     return Prepared(options, config, trajectory, start_pose, steps, log_path)
 
@@ -354,17 +354,22 @@ def execute(
     except BaseException:
         zenoh_stack.close()
         raise
-    loop_config = LoopConfig(
-        steps=prepared.steps,
-        start_pose=prepared.start_pose,
-        dead_time=options.dead_time,
-        compensate=options.compensate,
-        stop_requested=interrupts.stop_requested,
-        remote_stop=endpoints.commands.stop_requested if endpoints else (lambda: False),
-    )
-    context = run_context(prepared, controller, log)
-    watchers = Observers([*observers, *([_CallbackObserver(on_step)] if on_step else [])])
-    watchers.on_start(run_info(prepared))
+    try:  # a set-up that fails before the robot is connected leaves nothing behind (docs/interface.md)
+        loop_config = LoopConfig(
+            steps=prepared.steps,
+            start_pose=prepared.start_pose,
+            dead_time=options.dead_time,
+            compensate=options.compensate,
+            stop_requested=interrupts.stop_requested,
+            remote_stop=endpoints.commands.stop_requested if endpoints else (lambda: False),
+        )
+        context = run_context(prepared, controller, log)
+        watchers = Observers([*observers, *([_CallbackObserver(on_step)] if on_step else [])])
+        watchers.on_start(run_info(prepared))
+    except BaseException:
+        log.discard()
+        zenoh_stack.close()
+        raise
     cpu_start = time.process_time()
     stats = LoopStats(total_steps=prepared.steps, exit=RunExit.error)
     devices: list[Any] = []  # the device, once opened: its link counters even when connecting failed
@@ -472,7 +477,13 @@ def _default_device(
 
             mock_log = mock_log_beside(prepared.log_path)  # the robot's side of the run
             port = stack.enter_context(
-                link.start_mock(options.robot, prepared.start_pose, log_path=mock_log, extra_args=options.mock_args)
+                link.start_mock(
+                    options.robot,
+                    prepared.start_pose,
+                    log_path=mock_log,
+                    extra_args=options.mock_args,
+                    overwrite=options.overwrite,
+                )
             )
         assert port is not None  # prepare: a track run has --port or --mock
         device = link.open_device(port, robot.max_speed)

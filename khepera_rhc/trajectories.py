@@ -13,6 +13,7 @@ import numpy as np
 from khepera_rhc.errors import UsageError
 
 Array = np.ndarray
+PATH_POINTS = 20_000  # the most points a drawn path has: a run's memory does not grow with the file's t
 
 
 @dataclass(frozen=True)
@@ -34,7 +35,9 @@ class Trajectory:
         return self.sample(t)[0][0]
 
     def path_xy(self, step: float = 0.05) -> Array:
-        """The whole path as (N, 2) points every `step` seconds, end included: for drawing it."""
+        """The whole path as (N, 2) points every `step` seconds, end included, for drawing it; at most
+        PATH_POINTS of them however long the path (the step grows instead)."""
+        step = max(step, self.duration / PATH_POINTS)
         times = np.append(np.arange(0.0, self.duration, step), self.duration)
         return self.sample(times)[0]
 
@@ -54,10 +57,15 @@ def _sinusoid(ax: float, wx: float, px: float, ay: float, wy: float, py: float):
 DEFAULT_WORKSPACE = 10.0  # m: how far from the start the reference may go (track/simulate --workspace)
 
 
-def check_reachable(trajectory: Trajectory, start_pose, workspace: float, top_speed: float) -> None:
-    """Before anything moves: the whole reference within `workspace` m of the start position, and its
-    speed within `top_speed` m/s (both wheels at the motors' ceiling). UsageError with one line."""
-    times = np.union1d(np.linspace(0.0, trajectory.duration, 2001), np.asarray(trajectory.knots, dtype=float))
+def check_reachable(
+    trajectory: Trajectory, start_pose, workspace: float, top_speed: float, until: float | None = None
+) -> None:
+    """Before anything moves: the reference up to `until` s (default: its end) within `workspace` m of
+    the start position, and its speed within `top_speed` m/s (both wheels at the motors' ceiling).
+    UsageError with one line."""
+    end = trajectory.duration if until is None else min(until, trajectory.duration)
+    knots = np.asarray(trajectory.knots, dtype=float)
+    times = np.union1d(np.linspace(0.0, end, 2001), knots[knots <= end])
     with np.errstate(all="ignore"):
         pos, vel, _ = trajectory.sample(times)
         distance = np.hypot(pos[:, 0] - start_pose[0], pos[:, 1] - start_pose[1])
@@ -121,6 +129,11 @@ def load_csv(path: Path) -> Trajectory:
             lines.append(line)
     reader = csv.DictReader(lines)
     header = [h.strip() for h in (reader.fieldnames or [])]
+    duplicated = sorted({h for h in header if header.count(h) > 1})
+    if duplicated:
+        raise UsageError(
+            f"trajectory file {path}: column(s) {', '.join(duplicated)} appear more than once in the header"
+        )
     missing = [c for c in ("t", "x", "y") if c not in header]
     if missing:
         raise UsageError(f"trajectory file {path}: missing column(s) {', '.join(missing)}; header must hold t,x,y")
@@ -152,10 +165,13 @@ def load_csv(path: Path) -> Trajectory:
             "(positions in m, times in s?)"
         )
 
+    # Contiguous columns: np.interp then searches them (O(log n) a sample) instead of copying them.
+    xs, ys = np.ascontiguousarray(xy[:, 0]), np.ascontiguousarray(xy[:, 1])
+
     def sample(times: Array) -> tuple[Array, Array, Array]:
         # Run time 0 is the file's first row; the reference holds its end points outside the file.
         clipped = np.clip(times, 0.0, t[-1] - t[0]) + t[0]
-        pos = np.column_stack([np.interp(clipped, t, xy[:, 0]), np.interp(clipped, t, xy[:, 1])])
+        pos = np.column_stack([np.interp(clipped, t, xs), np.interp(clipped, t, ys)])
         segment = np.clip(np.searchsorted(t, clipped, side="right") - 1, 0, len(slopes) - 1)
         vel = slopes[segment]
         vel = np.where(((times < 0.0) | (times > t[-1] - t[0]))[:, None], 0.0, vel)
