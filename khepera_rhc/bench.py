@@ -160,7 +160,19 @@ def measure(steps: int, seed: int = 0) -> dict[str, Any]:
     }
 
 
+MAX_STEPS = 100_000  # random states: far more than a stable median needs
+MAX_SEED = 2**32 - 1
+
+
+def check_options(steps: int, seed: int) -> None:
+    if not 1 <= steps <= MAX_STEPS:
+        raise UsageError(f"--steps must be an integer from 1 to {MAX_STEPS}, got {steps}")
+    if not 0 <= seed <= MAX_SEED:
+        raise UsageError(f"--seed must be an integer from 0 to {MAX_SEED}, got {seed}")
+
+
 def run_bench(steps: int, as_json: bool, seed: int) -> dict[str, Any]:
+    check_options(steps, seed)
     result = measure(steps, seed)
     if as_json:
         print(json.dumps(result))

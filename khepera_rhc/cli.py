@@ -32,13 +32,14 @@ app = typer.Typer(
 )
 
 EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 1, 2, 130
-LOGGERS = ("drivers", "khepera_rhc")  # the link's events are logged under `drivers`
+LOGGERS = ("drivers", "khepera_rhc", "py.warnings")  # the link's events are logged under `drivers`
+QUIET_UNLESS_VERBOSE = ("drivers", "py.warnings")  # libraries' warnings (numpy, cvxpy) too: shown with -v
 
 
 def configure_logging(verbosity: int) -> None:
     """Diagnostics on stderr. Quiet: the application's warnings only; a failed run's outcome (a link
     lost, a stop not acknowledged) is the command's one line, so the driver's own account of it waits
-    for -v. -v: the link's events (retries, timeouts, reconnects, warnings); -vv: every detail."""
+    for -v, as do the libraries' warnings (numpy, cvxpy). -v: the link's events (retries, timeouts, reconnects, warnings); -vv: every detail."""
     import logging  # here: `--help` does not pay for it
 
     class StderrHandler(logging.StreamHandler[TextIO]):
@@ -53,15 +54,25 @@ def configure_logging(verbosity: int) -> None:
             pass
 
     level = logging.WARNING if verbosity <= 0 else logging.INFO if verbosity == 1 else logging.DEBUG
+    logging.captureWarnings(True)  # a Python warning is a log record: one `khepera-rhc:` line at most, with -v
+    warnings_logger = logging.getLogger("py.warnings")
+    if _one_line not in warnings_logger.filters:
+        warnings_logger.addFilter(_one_line)
     for name in LOGGERS:
         logger = logging.getLogger(name)
-        logger.setLevel(logging.ERROR if name == "drivers" and verbosity <= 0 else level)
+        logger.setLevel(logging.ERROR if name in QUIET_UNLESS_VERBOSE and verbosity <= 0 else level)
         if not any(getattr(h, "khepera_rhc_cli", False) for h in logger.handlers):
             handler = StderrHandler()
             handler.khepera_rhc_cli = True  # type: ignore[attr-defined]  # installed once per process
             handler.setFormatter(logging.Formatter("khepera-rhc: %(name)s: %(message)s"))
             logger.addHandler(handler)
         logger.propagate = False
+
+
+def _one_line(record: Any) -> bool:
+    """A logging filter: a warning's text (which ends with its source line) on one line."""
+    record.msg = " ".join(str(record.msg).split())
+    return True
 
 
 def _print_version(value: bool) -> None:
@@ -550,12 +561,19 @@ def compare(
     markdown: Path | None = typer.Option(None, help="write the tables as Markdown to this file"),
     plots: Path | None = typer.Option(None, help="directory for one four-panel PNG per run (needs matplotlib)"),
     controllers: str | None = typer.Option(None, help="comma-separated subset of controllers; default all six"),
+    overwrite: bool = typer.Option(
+        False, "--overwrite", help="replace existing --json and --markdown files and an earlier --plots DIR's files"
+    ),
 ) -> None:
     """Every controller on both paper trajectories in both experiments, simulated with the paper preset;
-    prints Tables I-V beside the paper's figures."""
+    prints Tables I-V beside the paper's figures. Every output is checked before the first run."""
     from khepera_rhc.compare import run_compare
 
-    _guarded(lambda: run_compare(json_path=json_path, markdown_path=markdown, plots_dir=plots, controllers=controllers))
+    _guarded(
+        lambda: run_compare(
+            json_path=json_path, markdown_path=markdown, plots_dir=plots, controllers=controllers, overwrite=overwrite
+        )
+    )
 
 
 @app.command()

@@ -12,6 +12,7 @@ Output: the tables and the claims go to stdout; the progress bar and per-run pro
 from __future__ import annotations
 
 import json
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -21,20 +22,23 @@ from khepera_rhc.errors import UsageError
 from khepera_rhc.experiments.claims import evaluate_claims
 from khepera_rhc.experiments.paper import CASE_TABLES, EXPERIMENTS, TRAJECTORIES
 from khepera_rhc.experiments.render import console, json_default, markdown_report, rich_table, table_rows
-from khepera_rhc.experiments.runner import RunResult, parse_controllers, run_all
+from khepera_rhc.experiments.runner import RunResult, case_stem, cases, parse_controllers, run_all
+from khepera_rhc.outputs import check_distinct, check_output, check_parent, check_writable_dir, write_output
 
 
 def run_compare(
-    json_path: Path | None, markdown_path: Path | None, plots_dir: Path | None, controllers: str | None
+    json_path: Path | None,
+    markdown_path: Path | None,
+    plots_dir: Path | None,
+    controllers: str | None,
+    overwrite: bool = False,
 ) -> list[dict[str, Any]]:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     names = parse_controllers(controllers)
     out = console()
     err = console(stderr=True)
-    for path in (json_path, markdown_path):  # fail before the runs, not after
-        if path is not None:
-            _check_writable(Path(path))
+    check_outputs(json_path, markdown_path, plots_dir, names, overwrite)  # every one, before the first run
     if plots_dir is not None:
         try:
             import matplotlib  # noqa: F401
@@ -72,6 +76,7 @@ def run_compare(
                 Path(plots_dir) if plots_dir is not None else None,
                 on_start=lambda d: progress.update(task, description=d),
                 on_done=done,
+                overwrite=overwrite,
             )
             progress.update(task, description="done")
     elapsed = time.perf_counter() - tick
@@ -106,27 +111,35 @@ def run_compare(
 
     records = [r.as_json(keep_log=plots_dir is not None) for r in results]
     if json_path is not None:
-        _write(Path(json_path), json.dumps(records, indent=2, default=json_default) + "\n")
+        text = json.dumps(records, indent=2, default=json_default) + "\n"
+        write_output(Path(json_path), text.encode("utf-8"), overwrite, "--json")
+        out.print(f"json: {json_path} ({len(records)} runs)", highlight=False)
     if markdown_path is not None:
-        _write(
-            Path(markdown_path),
-            markdown_report(runs, names, claims, problems, elapsed, Path(plots_dir) if plots_dir is not None else None),
-        )
+        plots = Path(plots_dir) if plots_dir is not None else None
+        text = markdown_report(runs, names, claims, problems, elapsed, plots)
+        write_output(Path(markdown_path), text.encode("utf-8"), overwrite, "--markdown")
+        out.print(f"markdown: {markdown_path}", highlight=False)
     return records
 
 
-def _check_writable(path: Path) -> None:
-    if path.is_dir():
-        raise UsageError(f"{path} is a directory; give a file path")
-    if not path.parent.exists() and path.parent != Path(""):
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise UsageError(f"cannot create {path.parent}: {exc.strerror or exc}") from None
-
-
-def _write(path: Path, text: str) -> None:
-    try:
-        path.write_text(text, encoding="utf-8")
-    except OSError as exc:
-        raise UsageError(f"cannot write {path}: {exc.strerror or exc}") from None
+def check_outputs(
+    json_path: Path | None, markdown_path: Path | None, plots_dir: Path | None, names: list[str], overwrite: bool
+) -> None:
+    """Every file the comparison will write, checked before its first simulation: one path for two
+    outputs, an existing file without --overwrite, a place that cannot be written are refused."""
+    check_distinct([("--json", json_path), ("--markdown", markdown_path), ("--plots", plots_dir)])
+    for flag, path in (("--json", json_path), ("--markdown", markdown_path)):
+        if path is not None:
+            check_output(Path(path), flag, overwrite)
+            check_writable_dir(Path(path).parent, flag)
+    if plots_dir is None:
+        return
+    plots = Path(plots_dir)
+    if os.path.lexists(plots) and not plots.is_dir():
+        raise UsageError(f"--plots {plots} exists and is not a directory")
+    check_parent(plots / "logs" / "x", "--plots")
+    for case in cases(names):
+        stem = case_stem(*case)
+        for path in (plots / f"{stem}.png", plots / "logs" / f"{stem}.csv", plots / "logs" / f"{stem}.json"):
+            check_output(path, "--plots", overwrite)
+    check_writable_dir(plots / "logs", "--plots")

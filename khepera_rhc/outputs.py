@@ -53,6 +53,17 @@ def check_output(path: Path, flag: str, overwrite: bool, inputs: Iterable[Path] 
         raise UsageError(f"{flag} {path} exists; pass --overwrite to replace it, or choose another path")
 
 
+def check_writable_dir(directory: Path, flag: str) -> None:
+    """`directory` exists (made if need be) and takes a new file: checked now, not after the work."""
+    try:
+        Path(directory).mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=".probe.", dir=directory)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise UsageError(f"{flag}: cannot write in {directory}: {exc.strerror or exc}") from None
+
+
 def check_distinct(outputs: Iterable[tuple[str, Path | None]]) -> None:
     """No path given for two outputs: the second would replace the first."""
     seen: list[tuple[str, Path]] = []

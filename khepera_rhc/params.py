@@ -91,9 +91,8 @@ def check_range(where: str, value: float, low: float, high: float, unit: str = "
     UsageError naming the key and the range."""
     ok = math.isfinite(value) and (low < value if above else low <= value) and value <= high
     if not ok:
-        lower = f"> {low:g}" if above else f"from {low:g}"
-        upper = f"<= {high:g}" if above else f"to {high:g}"
-        raise UsageError(f"{where} must be {lower} {upper}{f' {unit}' if unit else ''}, got {value:g}")
+        span = f"> {low:g} and <= {high:g}" if above else f"from {low:g} to {high:g}"
+        raise UsageError(f"{where} must be {span}{f' {unit}' if unit else ''}, got {value:g}")
 
 
 def check_weight(matrix: Any, where: str, low: float, high: float) -> None:
@@ -224,7 +223,7 @@ def check_positive_definite(matrix: Any, where: str) -> None:
     import numpy as np
 
     m = np.array(matrix, dtype=float)
-    if not np.allclose(m, m.T) or np.min(np.linalg.eigvalsh((m + m.T) / 2)) <= 0:
+    if not np.allclose(m, m.T) or np.min(np.linalg.eigvalsh(m / 2 + m.T / 2)) <= 0:  # halves: no overflow
         raise UsageError(f"{where} must be symmetric positive definite")
 
 

@@ -303,7 +303,8 @@ def _check_mock_url(options: RunOptions) -> None:
     try:
         check_query(urllib.parse.urlsplit(str(options.port)).query)
     except ValueError as exc:
-        raise UsageError(f"--port {options.port}: {exc}") from None
+        port = str(options.port)
+        raise UsageError(f"--port {port if len(port) <= 80 else port[:77] + '...'}: {exc}") from None
 
 
 def _check_mock_args(options: RunOptions) -> None:

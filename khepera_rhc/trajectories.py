@@ -166,7 +166,7 @@ def load_csv(path: Path) -> Trajectory:
         )
 
     # Contiguous columns: np.interp then searches them (O(log n) a sample) instead of copying them.
-    xs, ys = np.ascontiguousarray(xy[:, 0]), np.ascontiguousarray(xy[:, 1])
+    t, xs, ys = np.ascontiguousarray(t), np.ascontiguousarray(xy[:, 0]), np.ascontiguousarray(xy[:, 1])
 
     def sample(times: Array) -> tuple[Array, Array, Array]:
         # Run time 0 is the file's first row; the reference holds its end points outside the file.

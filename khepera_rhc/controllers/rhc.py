@@ -47,6 +47,8 @@ class OnlineSolver(Protocol):
     def solve(self, instance: Instance, start: Solution) -> Solution | None: ...
 
 
+# m: an error this small is none; the scaled problem divides by its square, which would underflow to 0
+ON_REFERENCE = 1e-100
 B_RANGE = (0.01, 0.3)  # m
 VISION_RADIUS_RANGE = (0.05, 5.0)  # m
 QX_RANGE = (1e-3, 1e3)  # eigenvalues of Qx
@@ -178,7 +180,7 @@ class RecedingHorizonController:
         scale = math.hypot(xi[0], xi[1])
         if not math.isfinite(scale):
             return self.offline.gain, "fallback"
-        if scale == 0.0:
+        if scale < ON_REFERENCE:
             return self.offline.gain, "ok"  # on the reference: u = -K xi = 0 for any gain
         certified_step = getattr(self._problem, "certified_step", None)
         if certified_step is not None:

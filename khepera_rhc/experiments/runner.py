@@ -83,7 +83,19 @@ def check_available(name: str) -> str | None:
     return None
 
 
-def simulate_case(controller: str, trajectory: str, experiment: int, log_path: Path) -> RunResult:
+def case_stem(controller: str, trajectory: str, experiment: int) -> str:
+    """The name of a case's log (DIR/logs/STEM.csv) and figure (DIR/STEM.png)."""
+    return f"{trajectory}-exp{experiment}-{controller}"
+
+
+def cases(controllers: list[str]) -> list[Case]:
+    """Every case of the comparison, in the order it runs them."""
+    return [(c, t, e) for c in controllers for t in TRAJECTORIES for e in EXPERIMENTS]
+
+
+def simulate_case(
+    controller: str, trajectory: str, experiment: int, log_path: Path, overwrite: bool = False
+) -> RunResult:
     from khepera_rhc.results import RunMode
     from khepera_rhc.run import RunOptions, execute, prepare
 
@@ -98,6 +110,7 @@ def simulate_case(controller: str, trajectory: str, experiment: int, log_path: P
                 robot=PRESET,
                 experiment=experiment,
                 log=log_path,
+                overwrite=overwrite,
             )
         )
         summary = execute(prepared)
@@ -126,26 +139,24 @@ def run_all(
     plots_dir: Path | None,
     on_start: Callable[[str], None] | None = None,
     on_done: Callable[[RunResult], None] | None = None,
+    overwrite: bool = False,
 ) -> list[RunResult]:
+    """`overwrite`: replace the logs and figures of an earlier comparison in the same directories."""
     results: list[RunResult] = []
     unavailable = {name: check_available(name) for name in controllers}
-    for controller in controllers:
-        for trajectory in TRAJECTORIES:
-            for experiment in EXPERIMENTS:
-                stem = f"{trajectory}-exp{experiment}-{controller}"
-                if on_start:
-                    on_start(f"{trajectory} · exp {experiment} · {controller}")
-                if unavailable[controller]:
-                    result = RunResult(
-                        controller, trajectory, experiment, "not-available", reason=unavailable[controller]
-                    )
-                else:
-                    result = simulate_case(controller, trajectory, experiment, log_dir / f"{stem}.csv")
-                    if plots_dir is not None and result.status == "completed":
-                        from khepera_rhc.plots import draw_log
+    for controller, trajectory, experiment in cases(controllers):
+        stem = case_stem(controller, trajectory, experiment)
+        if on_start:
+            on_start(f"{trajectory} · exp {experiment} · {controller}")
+        if unavailable[controller]:
+            result = RunResult(controller, trajectory, experiment, "not-available", reason=unavailable[controller])
+        else:
+            result = simulate_case(controller, trajectory, experiment, log_dir / f"{stem}.csv", overwrite)
+            if plots_dir is not None and result.status == "completed":
+                from khepera_rhc.plots import draw_log
 
-                        result.plot = draw_log(log_dir / f"{stem}.csv", plots_dir / f"{stem}.png")
-                results.append(result)
-                if on_done:
-                    on_done(result)
+                result.plot = draw_log(log_dir / f"{stem}.csv", plots_dir / f"{stem}.png", overwrite)
+        results.append(result)
+        if on_done:
+            on_done(result)
     return results
