@@ -10,7 +10,6 @@ import array
 import csv
 import functools
 import itertools
-import math
 import os
 import stat
 import sys
@@ -150,17 +149,27 @@ def _read_rows(path: Path, f: Any, needed: tuple[str, ...]):
     width = len(header)
     progress = _Progress(path, size) if size >= PROGRESS_BYTES and sys.stderr.isatty() else None
     pending: list[str] | None = None  # a row is taken once the next one shows it was whole
+    chunk: list[list[str]] = []
     count = 0
     for row in reader:
         if not row:
             continue  # a blank line, as DictReader skips it
         if pending is not None:
-            count = _take(path, pending, count, width, where, names, values, status_at, status_names, codes)
+            if len(pending) != width:
+                raise UsageError(
+                    f"run log {path}: row {count + len(chunk) + 1} does not have as many fields as the header"
+                )
+            chunk.append(pending)
+            if len(chunk) == CHUNK_ROWS:
+                count = _flush(path, chunk, count, where, names, values, status_at, status_names, codes)
+                if progress is not None:
+                    progress.show(f.tell())
         pending = row
-        if progress is not None and count % 65536 == 0:
-            progress.show(f.tell())
     if pending is not None and not cut:
-        count = _take(path, pending, count, width, where, names, values, status_at, status_names, codes)
+        if len(pending) != width:
+            raise UsageError(f"run log {path}: row {count + len(chunk) + 1} does not have as many fields as the header")
+        chunk.append(pending)
+    count = _flush(path, chunk, count, where, names, values, status_at, status_names, codes)
     if progress is not None:
         progress.done()
     columns = {n: np.frombuffer(v, dtype=float) if len(v) else np.zeros(0) for n, v in zip(names, values)}
@@ -175,23 +184,36 @@ def _read_rows(path: Path, f: Any, needed: tuple[str, ...]):
     )
 
 
-def _take(path, row, count, width, where, names, values, status_at, status_names, codes) -> int:
-    if len(row) != width:
-        raise UsageError(f"run log {path}: row {count + 1} does not have as many fields as the header")
-    for i, (n, column) in enumerate(zip(where, values)):
-        cell = row[n].strip()
+CHUNK_ROWS = 16384  # rows converted at once: numpy parses a column's strings, memory stays bounded
+
+
+def _flush(path, chunk, count, where, names, values, status_at, status_names, codes) -> int:
+    """The chunk's numeric cells onto the columns (an empty cell is NaN) and its statuses as codes."""
+    for name, at, column in zip(names, where, values):
+        cells = [row[at].strip() or "nan" for row in chunk]
         try:
-            column.append(float(cell) if cell else math.nan)
+            column.frombytes(np.array(cells, dtype=float).tobytes())
         except ValueError:
+            bad = next(i for i, cell in enumerate(cells) if not _is_number(cell))
             raise UsageError(
-                f"run log {path}: row {count + 1}: column {names[i]} is not a number: {row[n]!r}"
+                f"run log {path}: row {count + bad + 1}: column {name} is not a number: {chunk[bad][at]!r}"
             ) from None
-    status = row[status_at] if status_at is not None else ""
-    code = status_names.setdefault(status, len(status_names))
-    if code > 255:
-        raise UsageError(f"run log {path}: more than 256 different statuses: not a run log")
-    codes.append(code)
-    return count + 1
+    for row in chunk:
+        code = status_names.setdefault(row[status_at] if status_at is not None else "", len(status_names))
+        if code > 255:
+            raise UsageError(f"run log {path}: more than 256 different statuses: not a run log")
+        codes.append(code)
+    count += len(chunk)
+    chunk.clear()
+    return count
+
+
+def _is_number(cell: str) -> bool:
+    try:
+        float(cell)
+    except ValueError:
+        return False
+    return True
 
 
 def _ends_mid_row(path: Path) -> bool:
