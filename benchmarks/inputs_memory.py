@@ -24,7 +24,10 @@ import tempfile
 import time
 from pathlib import Path
 
+from khepera_rhc.params import DEFAULT_ROBOT
+
 LOG_MB = 40
+TS = DEFAULT_ROBOT.sample_time
 
 
 def run(tree: Path, code: str, *args: str, timeout: float = 1800) -> tuple[float, float, str]:
@@ -59,7 +62,7 @@ def make_log(directory: Path, megabytes: int) -> Path:
     header, rows = lines[0], [line.split(",") for line in lines[1:]]
     names = header.split(",")
     k_at, t_at = names.index("k"), names.index("t")
-    span = float(rows[-1][t_at]) + 0.15
+    span = float(rows[-1][t_at]) + TS
     out = directory / "long.csv"
     with open(out, "w") as f:
         f.write(header + "\n")
@@ -82,7 +85,8 @@ import sys, time, numpy as np
 from khepera_rhc.trajectories import load_trajectory
 from khepera_rhc.reference import ReferenceSource
 trajectory = load_trajectory(sys.argv[1])
-source = ReferenceSource(trajectory, 0.15, 1)
+from khepera_rhc.params import DEFAULT_ROBOT
+source = ReferenceSource(trajectory, DEFAULT_ROBOT.sample_time, 1)
 tick = time.perf_counter()
 for k in range(200):
     source.window(k, 10)
@@ -149,7 +153,7 @@ def main() -> None:
                 str(work / f"e5-{seconds}.csv"),
             )
             peaks[seconds] = (rss, wall)
-        steps = (600 - 60) / 0.15
+        steps = (600 - 60) / TS
         results["E5 memory per step (600 s vs 60 s)"] = {
             "bytes_per_step": round((peaks[600][0] - peaks[60][0]) * 1024 * 1024 / steps),
             "rss_600s_mb": round(peaks[600][0]),

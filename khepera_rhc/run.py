@@ -55,7 +55,7 @@ class RunOptions:
 STREAMED = "zenoh"  # the trajectory argument of a reference streamed on khepera/NAME/reference
 STREAMED_DURATION = 3600.0  # s: a streamed run's length unless --duration, {"end": true} or a stop ends it
 MAX_DELAY_MS = 60_000.0  # simulate --latency/--jitter: as the mock's own cap
-MAX_DURATION = STREAMED_DURATION  # s: any run's cap, so that what a run keeps in memory stays bounded
+MAX_DURATION = 86_400.0  # s, a day: any run's cap, so that what a run keeps in memory stays bounded
 
 
 @dataclass
@@ -106,9 +106,9 @@ def prepare(options: RunOptions) -> Prepared:
         raise UsageError(f"--duration must be a positive number of seconds, got {duration}")
     if duration > MAX_DURATION:
         raise UsageError(
-            f"--duration {duration:g} s is over the cap of {MAX_DURATION:g} s (one hour) for one run"
+            f"--duration {duration:g} s is over the cap of {MAX_DURATION:g} s (a day) for one run"
             if options.duration is not None
-            else f"trajectory {trajectory.name} lasts {duration:g} s, over the cap of {MAX_DURATION:g} s (one hour) "
+            else f"trajectory {trajectory.name} lasts {duration:g} s, over the cap of {MAX_DURATION:g} s (a day) "
             "for one run (times in s?); pass --duration S to run its first S seconds"
         )
     if not (math.isfinite(options.dead_time) and options.dead_time > 0):
@@ -133,7 +133,7 @@ def prepare(options: RunOptions) -> Prepared:
     steps = int(math.floor(duration / ts + 1e-9)) + 1
     top_speed = FIRMWARE_MAX_SPEED * config.robot.speed_unit  # m/s: both wheels at the motors' ceiling
     if options.trajectory != STREAMED:  # streamed points are checked as they arrive
-        check_reachable(trajectory, start_pose, options.workspace, top_speed, until=duration)
+        check_reachable(trajectory, start_pose, options.workspace, top_speed)
     log_path = _log_path(options, trajectory)
     return Prepared(options, config, trajectory, start_pose, steps, log_path)
 

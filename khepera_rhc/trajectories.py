@@ -57,15 +57,10 @@ def _sinusoid(ax: float, wx: float, px: float, ay: float, wy: float, py: float):
 DEFAULT_WORKSPACE = 10.0  # m: how far from the start the reference may go (track/simulate --workspace)
 
 
-def check_reachable(
-    trajectory: Trajectory, start_pose, workspace: float, top_speed: float, until: float | None = None
-) -> None:
-    """Before anything moves: the reference up to `until` s (default: its end) within `workspace` m of
-    the start position, and its speed within `top_speed` m/s (both wheels at the motors' ceiling).
-    UsageError with one line."""
-    end = trajectory.duration if until is None else min(until, trajectory.duration)
-    knots = np.asarray(trajectory.knots, dtype=float)
-    times = np.union1d(np.linspace(0.0, end, 2001), knots[knots <= end])
+def check_reachable(trajectory: Trajectory, start_pose, workspace: float, top_speed: float) -> None:
+    """Before anything moves: the whole reference within `workspace` m of the start position, and its
+    speed within `top_speed` m/s (both wheels at the motors' ceiling). UsageError with one line."""
+    times = np.union1d(np.linspace(0.0, trajectory.duration, 2001), np.asarray(trajectory.knots, dtype=float))
     with np.errstate(all="ignore"):
         pos, vel, _ = trajectory.sample(times)
         distance = np.hypot(pos[:, 0] - start_pose[0], pos[:, 1] - start_pose[1])

@@ -27,7 +27,7 @@ from khepera_rhc.report import load_run
 from khepera_rhc.runlog import RunLog, StepRow
 
 TS = DEFAULT_ROBOT.sample_time
-LONG = "100000"  # s of simulated time: a simulate run that lasts until it is stopped
+LONG = "86400"  # s of simulated time (the cap): a simulate run that lasts until it is stopped
 # The way out, not the control, is under test here: fl-pd starts in 0.3 s where rhc takes 0.9 s (numba's
 # cache and the offline SDP), on each of the module's runs. rhc's own ways out (an offline problem it
 # refuses, fallbacks) are tested in test_rhc.py and test_loop_sim.py; the real-time runs of test_e2e.py,
@@ -453,16 +453,34 @@ def test_a_dropped_link_is_counted_in_the_summary(tmp_path: Path) -> None:
 
 
 @pytest.mark.realtime
-def test_a_controller_slower_than_the_step_is_an_overrun(tmp_path: Path) -> None:
-    config = write(tmp_path / "slow.toml", "[controller.klancar-mpc]\nhorizon = 1000\n")  # seconds per solve
+def test_a_controller_slower_than_the_step_is_an_overrun(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # A horizon too long for the step is refused up front now (test_inputs.py), so no configuration makes a
+    # controller reliably slower than the step on every machine: this one is slowed down in-process.
+    import khepera_rhc.controllers as controllers
+    from khepera_rhc.errors import RunFailed
+    from khepera_rhc.results import RunMode
+    from khepera_rhc.run import RunOptions, execute, prepare
+
+    real = controllers.make_controller
+
+    def slowed(name, robot, overrides=None):
+        controller = real(name, robot, overrides)
+        step = controller.step
+
+        def slow_step(pose, reference):
+            time.sleep(3 * robot.sample_time)
+            return step(pose, reference)
+
+        controller.step = slow_step
+        return controller
+
+    monkeypatch.setattr(controllers, "make_controller", slowed)
     log, mock_log = tmp_path / "run.csv", tmp_path / "robot.jsonl"
     with mock_robot(mock_log) as (_, device):
-        done = cli(
-            log, "track", "circle", "--port", device, "--no-live", "--controller", "klancar-mpc", "--config", config
-        )
-    assert done.returncode == 1, done.describe()
-    one_line(done.stderr, "overrun", "overran the step")
-    assert done.summary["exit"] == "overrun"
+        prepared = prepare(RunOptions("circle", mode=RunMode.track, port=device, controller="fl-pd", log=log))
+        with pytest.raises(RunFailed, match="overran the step"):
+            execute(prepared)
+    assert json.loads(log.with_suffix(".json").read_text())["exit"] == "overrun"
     rows = whole_log(log)
     assert rows[-1]["status"] == "overrun"
     assert_left_stopped([json.loads(line) for line in mock_log.read_text().splitlines()])

@@ -401,7 +401,7 @@ def test_the_reference_window_does_not_scan_the_trajectory(tmp_path: Path) -> No
     t = np.arange(rows) * 0.001
     text = "t,x,y\n" + "\n".join(f"{a:.3f},{0.1 * math.sin(a):.6f},0" for a in t) + "\n"
     trajectory = load_trajectory(str(write(tmp_path / "long.csv", text)))
-    source = ReferenceSource(trajectory, 0.15, 1)
+    source = ReferenceSource(trajectory, DEFAULT_ROBOT.sample_time, 1)
     np_interp = np.interp
     seen: list[bool] = []
 
