@@ -116,9 +116,23 @@ def _add_fault_options(f: argparse._ActionsContainer) -> None:
     f.add_argument(
         "--stall-after-requests", type=_number(0, MAX_COUNT, kind=int), metavar="N", help="answer N requests, then none"
     )
-    f.add_argument("--garble", type=_number(0, 1), default=0.0, metavar="P", help="probability a reply is garbled")
-    f.add_argument("--truncate", type=_number(0, 1), default=0.0, metavar="P", help="probability a reply is cut short")
-    f.add_argument("--error-rate", type=_number(0, 1), default=0.0, metavar="P", help="probability of a $ reply")
+    f.add_argument(
+        "--garble",
+        type=_number(0, 1, "(a probability)"),
+        default=0.0,
+        metavar="P",
+        help="probability a reply is garbled",
+    )
+    f.add_argument(
+        "--truncate",
+        type=_number(0, 1, "(a probability)"),
+        default=0.0,
+        metavar="P",
+        help="probability a reply is cut short",
+    )
+    f.add_argument(
+        "--error-rate", type=_number(0, 1, "(a probability)"), default=0.0, metavar="P", help="probability of a $ reply"
+    )
     f.add_argument(
         "--latency",
         dest="latency_ms",
@@ -146,7 +160,7 @@ def _add_fault_options(f: argparse._ActionsContainer) -> None:
     )
     f.add_argument(
         "--slip",
-        type=_number(0, 1),
+        type=_number(0, 1, "(a fraction)"),
         default=0.0,
         metavar="FRACTION",
         help="encoders over-report ground travel by this fraction",
