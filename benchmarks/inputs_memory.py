@@ -40,7 +40,10 @@ def run(tree: Path, code: str, *args: str, timeout: float = 1800) -> tuple[float
         "print('RSS', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)\n"
     )
     tick = time.perf_counter()
-    done = subprocess.run([sys.executable, "-c", wrapper], capture_output=True, text=True, env=env, timeout=timeout)
+    # cwd: `python -c` puts it first on sys.path, before PYTHONPATH
+    done = subprocess.run(
+        [sys.executable, "-c", wrapper], capture_output=True, text=True, env=env, timeout=timeout, cwd=tree
+    )
     wall = time.perf_counter() - tick
     rss = next((int(line.split()[1]) for line in done.stdout.splitlines() if line.startswith("RSS ")), 0)
     out = done.stdout + done.stderr[-400:]
