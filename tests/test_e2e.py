@@ -358,7 +358,7 @@ def test_an_unwritable_log_location_fails_before_the_robot_moves(tmp_path: Path)
     blocker.write_text("")
     run = track(blocker / "sub", "run", "circle")
     assert run.returncode == 2, run.describe()
-    assert_one_line_error(run, "cannot write the run log")
+    assert_one_line_error(run, "file is not a directory")  # says why, not only that it cannot
     assert not run.mock_log.exists()  # beside the log: the mock never started
 
 
