@@ -551,6 +551,7 @@ def run_umbmark(options: UmbmarkOptions, say: Say, ask: Ask, stdin_is_terminal: 
             [r.error for r in after],
             [r.clockwise for r in after],
             options.side,
+            options.overwrite,
         )
         say(f"plot: {options.plot}")
     write_atomically(the_plan.log_dir / "calibration.json", json.dumps(report, indent=2) + "\n")

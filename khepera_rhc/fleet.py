@@ -622,6 +622,7 @@ def draw_paths(fleet: FleetOptions, robots: Sequence[FleetRobot]) -> Path:
         None if params is None else params.diameter,
         None if params is None else params.safe_distance,
         title=f"{fleet.path.name}, {len(logs)} robots, {mode}, safety filter {filtered}",
+        overwrite=fleet.overwrite,
     )
 
 

@@ -6,18 +6,24 @@ Foxglove SDK only with --mcap.
 
 from __future__ import annotations
 
+import array
 import csv
+import functools
+import itertools
+import os
+import stat
+import sys
+import time
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any  # Any: the report and the summary beside the log as JSON-like data
 
 import numpy as np
-import numpy.typing as npt
 
 from khepera_rhc.errors import UsageError
-from khepera_rhc.metrics import percentiles, referenced_steps, run_indices
-from khepera_rhc.plots import DEFAULT_LIMIT, PLOT_COLUMNS, speed_limit, summary_beside, to_columns
+from khepera_rhc.metrics import percentiles, run_indices
+from khepera_rhc.plots import DEFAULT_LIMIT, PLOT_COLUMNS, speed_limit, summary_beside
 from khepera_rhc.results import StepStatus
 
 NEEDED = ("t", "error")  # what the indices need; the figure needs PLOT_COLUMNS
@@ -37,11 +43,21 @@ OPTIONAL = (
 @dataclass
 class LoggedRun:
     path: Path
-    rows: list[dict[str, str]]
+    row_count: int  # whole data rows read (an incomplete last one left out)
     columns: dict[str, np.ndarray]  # numeric columns present in the log
     statuses: Counter[str]
     summary: dict[str, Any] | None
     notes: list[str]
+    held: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))  # no-reference rows
+
+    @functools.cached_property
+    def rows(self) -> list[dict[str, str]]:
+        """Every row as strings, read again on demand (the report itself keeps only the numeric columns)."""
+        with open(self.path, newline="", encoding="utf-8-sig") as f:
+            return list(itertools.islice(csv.DictReader(f), self.row_count))
+
+
+PROGRESS_BYTES = 50 * 1024 * 1024  # a log this large gets a progress line (a terminal's stderr only)
 
 
 def load_run(path: Path, needed: tuple[str, ...] = NEEDED) -> LoggedRun:
@@ -50,48 +66,30 @@ def load_run(path: Path, needed: tuple[str, ...] = NEEDED) -> LoggedRun:
     Whatever the loop can leave is read: a run cut off mid-row (the partial last line is left out), a
     run that ended before its first step (no rows), `invalid` rows with empty or non-finite fields
     (left out of the indices). A log that cannot be one run (t or k going backwards: two logs joined)
-    is refused."""
+    is refused. The file is read row by row and only its numeric columns are kept: memory is about
+    the file's size, however long the run."""
     path = Path(path)
     try:
+        kind = os.stat(path).st_mode
+        if stat.S_ISDIR(kind):
+            raise UsageError(f"run log {path} is a directory, not a CSV file")
+        if not stat.S_ISREG(kind):  # a FIFO would block the read forever
+            raise UsageError(f"run log {path} is not a regular file")
         with open(path, newline="", encoding="utf-8-sig") as f:
-            text = f.read()
+            header, count, columns, codes, names, cut = _read_rows(path, f, needed)
     except FileNotFoundError:
         raise UsageError(f"run log {path} does not exist") from None
-    except IsADirectoryError:
-        raise UsageError(f"run log {path} is a directory, not a CSV file") from None
     except OSError as exc:
         raise UsageError(f"cannot read the run log {path}: {exc.strerror or exc}") from None
     except UnicodeDecodeError as exc:
         raise UsageError(f"run log {path} is not a readable CSV file: {exc}") from None
-    notes = []
-    lines = text.splitlines(keepends=True)
-    if len(lines) > 1 and not lines[-1].endswith(("\n", "\r")):  # a run cut off mid-write
-        lines = lines[:-1]
-        notes.append("the last row was incomplete and is left out")
-    try:
-        reader = csv.DictReader(lines)
-        header = reader.fieldnames
-        rows = list(reader)
     except csv.Error as exc:
         raise UsageError(f"run log {path} is not a readable CSV file: {exc}") from None
-    if not header:
-        raise UsageError(f"run log {path} is empty: no header line")
-    missing = [c for c in needed if c not in header]
-    if missing:
-        raise UsageError(
-            f"run log {path} lacks the column(s) {', '.join(missing)} (header: {','.join(h or '' for h in header)})"
-        )
-    ragged = next((i for i, r in enumerate(rows) if _ragged(r)), None)
-    if ragged is not None:
-        raise UsageError(f"run log {path}: row {ragged + 1} does not have as many fields as the header")
-    names = [c for c in (*needed, *PLOT_COLUMNS, *OPTIONAL, "k") if c in header]
-    try:
-        columns = to_columns(rows, dict.fromkeys(names))
-    except ValueError as exc:
-        raise UsageError(f"run log {path}: {exc}") from None
-    held = ~_tracked(rows)  # no-reference rows: a robot held for want of a streamed point
+    notes = ["the last row was incomplete and is left out"] if cut else []
+    status_of = np.array(names, dtype=object)[codes] if count else np.array([], dtype=object)
+    held = status_of == StepStatus.no_reference  # a robot held for want of a streamed point
     # Rows the loop writes without a usable error: a step that blew up, a robot held stopped.
-    invalid = np.array([r.get("status") == StepStatus.invalid for r in rows], dtype=bool) | held
+    invalid = (status_of == StepStatus.invalid) | held
     for c in ("t", "k"):
         if c not in columns:
             continue
@@ -116,22 +114,148 @@ def load_run(path: Path, needed: tuple[str, ...] = NEEDED) -> LoggedRun:
     blown = int(np.sum(bad_error & ~held))
     if blown:
         notes.append(f"{blown} invalid row(s) without a finite error are left out of the indices")
-    if rows and held.all():
+    if count and held.all():
         notes.append("no step had a streamed reference point: the indices are zero")
     elif held.any():
         notes.append(f"{int(np.sum(held))} steps held for want of a streamed reference are left out of the indices")
-    statuses = Counter(r.get("status") or "?" for r in rows) if "status" in header else Counter()
-    return LoggedRun(path, rows, columns, statuses, summary_beside(path), notes)
+    statuses: Counter[str] = Counter()
+    if "status" in header:
+        statuses = Counter({(name or "?"): int(n) for name, n in zip(names, np.bincount(codes, minlength=len(names)))})
+        statuses = +statuses  # drop the zero counts
+    return LoggedRun(path, count, columns, statuses, summary_beside(path), notes, held)
 
 
-def _tracked(rows: list[dict[str, str]]) -> npt.NDArray[np.bool_]:
-    """Rows with a reference: a robot held for want of a streamed point (no-reference) tracks nothing,
-    and the indices leave it out, as the run's summary does."""
-    return referenced_steps(r.get("status") for r in rows)
+RowsRead = tuple[list[str], int, dict[str, np.ndarray], np.ndarray, list[str], bool]
 
 
-def _ragged(row: dict[str | None, str | list[str] | None]) -> bool:
-    return None in row or any(v is None for v in row.values())
+def _read_rows(path: Path, f: Any, needed: tuple[str, ...]) -> RowsRead:
+    """The header, the row count, the numeric columns, each row's status code and the status names,
+    and whether an incomplete last row was left out; streamed, with a progress line on long reads."""
+    size = os.fstat(f.fileno()).st_size
+    cut = _ends_mid_row(path)
+    reader = csv.reader(f)
+    header = next((row for row in reader if row), None)
+    if not header:
+        raise UsageError(f"run log {path} is empty: no header line")
+    duplicated = sorted({h for h in header if header.count(h) > 1})
+    if duplicated:
+        raise UsageError(f"run log {path}: column(s) {', '.join(duplicated)} appear more than once in the header")
+    missing = [c for c in needed if c not in header]
+    if missing:
+        raise UsageError(f"run log {path} lacks the column(s) {', '.join(missing)} (header: {','.join(header)})")
+    names = [c for c in dict.fromkeys((*needed, *PLOT_COLUMNS, *OPTIONAL, "k")) if c in header]
+    where = [header.index(c) for c in names]
+    status_at = header.index("status") if "status" in header else None
+    values: list[array.array[float]] = [array.array("d") for _ in names]
+    codes = array.array("B")
+    status_names: dict[str, int] = {}
+    width = len(header)
+    progress = _Progress(path, size) if size >= PROGRESS_BYTES and sys.stderr.isatty() else None
+    pending: list[str] | None = None  # a row is taken once the next one shows it was whole
+    chunk: list[list[str]] = []
+    count = 0
+    for row in reader:
+        if not row:
+            continue  # a blank line, as DictReader skips it
+        if pending is not None:
+            if len(pending) != width:
+                raise UsageError(
+                    f"run log {path}: row {count + len(chunk) + 1} does not have as many fields as the header"
+                )
+            chunk.append(pending)
+            if len(chunk) == CHUNK_ROWS:
+                count = _flush(path, chunk, count, where, names, values, status_at, status_names, codes)
+                if progress is not None:
+                    progress.show(f.tell())
+        pending = row
+    if pending is not None and not cut:
+        if len(pending) != width:
+            raise UsageError(f"run log {path}: row {count + len(chunk) + 1} does not have as many fields as the header")
+        chunk.append(pending)
+    count = _flush(path, chunk, count, where, names, values, status_at, status_names, codes)
+    if progress is not None:
+        progress.done()
+    columns = {n: np.frombuffer(v, dtype=float) if len(v) else np.zeros(0) for n, v in zip(names, values)}
+    status_list = list(status_names) or [""]
+    return (
+        header,
+        count,
+        columns,
+        np.frombuffer(codes, dtype=np.uint8).astype(np.intp),
+        status_list,
+        cut and pending is not None,
+    )
+
+
+CHUNK_ROWS = 16384  # rows converted at once: numpy parses a column's strings, memory stays bounded
+
+
+def _flush(
+    path: Path,
+    chunk: list[list[str]],
+    count: int,
+    where: list[int],
+    names: list[str],
+    values: list[array.array[float]],
+    status_at: int | None,
+    status_names: dict[str, int],
+    codes: array.array[int],
+) -> int:
+    """The chunk's numeric cells onto the columns (an empty cell is NaN) and its statuses as codes."""
+    for name, at, column in zip(names, where, values):
+        cells = [row[at].strip() or "nan" for row in chunk]
+        try:
+            column.frombytes(np.array(cells, dtype=float).tobytes())
+        except ValueError:
+            bad = next(i for i, cell in enumerate(cells) if not _is_number(cell))
+            raise UsageError(
+                f"run log {path}: row {count + bad + 1}: column {name} is not a number: {chunk[bad][at]!r}"
+            ) from None
+    for row in chunk:
+        code = status_names.setdefault(row[status_at] if status_at is not None else "", len(status_names))
+        if code > 255:
+            raise UsageError(f"run log {path}: more than 256 different statuses: not a run log")
+        codes.append(code)
+    count += len(chunk)
+    chunk.clear()
+    return count
+
+
+def _is_number(cell: str) -> bool:
+    try:
+        float(cell)
+    except ValueError:
+        return False
+    return True
+
+
+def _ends_mid_row(path: Path) -> bool:
+    """The file's last byte is not an end of line: a run cut off mid-write."""
+    with open(path, "rb") as f:
+        f.seek(0, os.SEEK_END)
+        if f.tell() == 0:
+            return False
+        f.seek(-1, os.SEEK_END)
+        return f.read(1) not in (b"\n", b"\r")
+
+
+class _Progress:
+    """One line on a terminal's stderr, rewritten in place: a long read shows it is not stuck."""
+
+    def __init__(self, path: Path, size: int):
+        self.path, self.size, self.shown = path, size, 0.0
+
+    def show(self, done: int) -> None:
+        now = time.monotonic()
+        if now - self.shown >= 0.5:
+            self.shown = now
+            sys.stderr.write(f"\rreading {self.path}: {done / 1e6:.0f} of {self.size / 1e6:.0f} MB")
+            sys.stderr.flush()
+
+    def done(self) -> None:
+        if self.shown:
+            sys.stderr.write("\r\x1b[K")
+            sys.stderr.flush()
 
 
 def describe(run: LoggedRun) -> dict[str, Any]:
@@ -186,7 +310,7 @@ def _indices(run: LoggedRun) -> dict[str, float]:
     """By the run's one rule (metrics.run_indices), as the loop's summary; invalid rows (a step that
     blew up) are left out."""
     cols = run.columns
-    return run_indices(cols["t"], cols["error"], cols.get("t_sample"), _tracked(run.rows))
+    return run_indices(cols["t"], cols["error"], cols.get("t_sample"), ~run.held)
 
 
 def _truth(run: LoggedRun) -> tuple[dict[str, Any] | None, np.ndarray | None, str | None]:
@@ -279,17 +403,21 @@ def run_report(log: Path, plot: Path | None, mcap: Path | None = None, overwrite
 
         # Refused before anything is printed or written: an existing file, or one the report reads.
         check_mcap_path(Path(mcap), overwrite, report_files(log, plot))
-    if plot is not None:
-        for own in (Path(log), Path(log).with_suffix(".json")):
-            if Path(plot).resolve() == own.resolve():
-                raise UsageError(f"--plot {plot} would overwrite {own}; give a .png path of its own")
+    if plot is not None:  # never over the run's own files; an existing file only with --overwrite
+        from khepera_rhc.outputs import check_distinct, check_output
+        from khepera_rhc.truth import mock_log_beside
+
+        own = (Path(log), Path(log).with_suffix(".json"), mock_log_beside(Path(log)))
+        check_output(Path(plot), "--plot", overwrite, inputs=own)
+        check_distinct([("--plot", Path(plot)), ("--mcap", mcap)])
     run = load_run(Path(log), NEEDED + (PLOT_COLUMNS if plot is not None else ()))
     info = describe(run)
     print(format_report(info))
     if plot is not None:
         from khepera_rhc.plots import draw_run
 
-        draw_run({**run.columns, "referenced": _tracked(run.rows)}, Path(plot), run.summary, true_path=_truth(run)[1])
+        referenced = {"referenced": ~run.held}
+        draw_run({**run.columns, **referenced}, Path(plot), run.summary, true_path=_truth(run)[1], overwrite=overwrite)
         info["plot"] = str(plot)
         print(f"figure: {plot}")
     if mcap is not None:
@@ -308,11 +436,12 @@ def report_bag(path: Path) -> dict[str, Any]:
         statuses = recorded["statuses"]
         run = LoggedRun(
             Path(path),
-            [{"status": s} for s in statuses],
+            len(statuses),
             recorded["columns"],
             Counter(statuses),
             recorded["summary"],
             [],
+            np.array([s == StepStatus.no_reference for s in statuses], dtype=bool),
         )
         info = describe(run)
         info["log"] = f"{path} (ROS 2 bag, /{name})"
@@ -322,11 +451,21 @@ def report_bag(path: Path) -> dict[str, Any]:
     return {"robots": described}
 
 
+def _sample_time(summary: dict[str, Any]) -> float:
+    """The summary's Ts when it is a plausible one, else the default (a summary is input too)."""
+    from khepera_rhc.params import DEFAULT_ROBOT, ROBOT_BOUNDS
+
+    robot = summary.get("robot")
+    value = robot.get("sample_time") if isinstance(robot, dict) else None
+    low, high, _ = ROBOT_BOUNDS["sample_time"]
+    plausible = isinstance(value, int | float) and not isinstance(value, bool) and low <= value <= high
+    return float(value) if plausible else DEFAULT_ROBOT.sample_time  # type: ignore[arg-type]
+
+
 def convert_log(log: Path, out: Path, overwrite: bool = False, name: str | None = None) -> int:
     """`report LOG.csv --mcap OUT.mcap`: a finished run to the live channels; returns the steps written."""
     from khepera_rhc.observers import DEFAULT_NAME, RunInfo
     from khepera_rhc.observers.recording import Sink, check_mcap_path, log_times_ns, record_rows, rows_from_log
-    from khepera_rhc.params import DEFAULT_ROBOT
 
     check_mcap_path(out, overwrite, report_files(log))
     run = load_run(Path(log), ("t", "error", "x", "y", "theta", "x_ref", "y_ref"))
@@ -341,8 +480,8 @@ def convert_log(log: Path, out: Path, overwrite: bool = False, name: str | None 
         name=name or str(summary.get("name") or DEFAULT_NAME),
         trajectory=str(summary.get("trajectory", Path(log).stem)),
         controller=str(summary.get("controller", "?")),
-        sample_time=float((summary.get("robot") or {}).get("sample_time", DEFAULT_ROBOT.sample_time)),
-        max_speed=int((summary.get("robot") or {}).get("max_speed", DEFAULT_ROBOT.max_speed)),
+        sample_time=_sample_time(summary),
+        max_speed=speed_limit(summary),
         total_steps=len(rows),
         reference_path=reference,  # a finished run's whole reference is known: sent once, as live
     )

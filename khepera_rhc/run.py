@@ -23,7 +23,7 @@ from drivers.protocol import FIRMWARE_MAX_SPEED
 from khepera_rhc.errors import Interrupted, RunFailed, UsageError
 from khepera_rhc.interrupts import interrupts, signal_name
 from khepera_rhc.observers import DEFAULT_NAME, Observers, RunInfo, RunObserver, StepEvent
-from khepera_rhc.params import Config, load_config
+from khepera_rhc.params import ROBOT_BOUNDS, Config, load_config
 from khepera_rhc.reference import Reference, StreamedReference
 from khepera_rhc.results import EXIT_FAILED, RunExit, RunMode, RunSummary, exit_code
 from khepera_rhc.runlog import (
@@ -32,7 +32,6 @@ from khepera_rhc.runlog import (
     default_log_path,
     same_file,
     summary_path_of,
-    summary_reserve_of,
 )
 from khepera_rhc.trajectories import DEFAULT_WORKSPACE, Trajectory, check_reachable, load_trajectory, parse_pose
 
@@ -87,6 +86,8 @@ STREAMED = "zenoh"  # the trajectory argument of a reference streamed on khepera
 ROS2_STREAMED = "ros2"  # the trajectory argument of a reference streamed on /NAME/reference_pose
 STREAMED_KINDS = (STREAMED, ROS2_STREAMED)
 STREAMED_DURATION = 3600.0  # s: a streamed run's length unless --duration, {"end": true} or a stop ends it
+MAX_DELAY_MS = 60_000.0  # simulate --latency/--jitter: as the mock's own cap
+MAX_DURATION = 86_400.0  # s, a day: any run's cap, so that what a run keeps in memory stays bounded
 
 
 @dataclass
@@ -125,14 +126,16 @@ def prepare(options: RunOptions) -> Prepared:
         trajectory = _streamed_trajectory(options)
     else:
         trajectory = load_trajectory(options.trajectory)
+    from khepera_rhc.controllers import check_sections
     from khepera_rhc.controllers.plugins import config_sections  # finds the controller: a missing one is bad input
 
     sections = config_sections(options.controller, resolve=options.controller_object is None)
     config = load_config(options.robot, options.config, options.max_speed, known_controllers=sections)
+    check_sections(config.controllers)
     if options.start is not None:
-        start_pose = parse_pose(options.start)
+        start_pose = _start_heading_wrapped(parse_pose(options.start))
     elif trajectory.start_pose is not None:
-        start_pose = trajectory.start_pose
+        start_pose = _start_heading_wrapped(trajectory.start_pose)
     else:
         raise UsageError(
             f"trajectory {options.trajectory} sets no start pose: pass --start x,y,theta "
@@ -141,20 +144,28 @@ def prepare(options: RunOptions) -> Prepared:
     duration = trajectory.duration if options.duration is None else options.duration
     if not (math.isfinite(duration) and duration > 0):
         raise UsageError(f"--duration must be a positive number of seconds, got {duration}")
+    if duration > MAX_DURATION:
+        raise UsageError(
+            f"--duration {duration:g} s is over the cap of {MAX_DURATION:g} s (a day) for one run"
+            if options.duration is not None
+            else f"trajectory {trajectory.name} lasts {duration:g} s, over the cap of {MAX_DURATION:g} s (a day) "
+            "for one run (times in s?); pass --duration S to run its first S seconds"
+        )
     if not (math.isfinite(options.dead_time) and options.dead_time > 0):
         raise UsageError(f"--dead-time must be a positive number of seconds, got {options.dead_time}")
     if not (math.isfinite(options.workspace) and options.workspace > 0):
         raise UsageError(f"--workspace must be a positive number of metres, got {options.workspace}")
     _check_mock_args(options)
+    _check_mock_url(options)
     _check_zenoh(options)
     _check_ros2(options)
-    for value, flag, unit in (
-        (options.latency_ms, "--latency", "ms"),
-        (options.jitter_ms, "--jitter", "ms"),
-        (options.motor_lag, "--motor-lag", "s"),
+    for value, flag, unit, top in (
+        (options.latency_ms, "--latency", "ms", MAX_DELAY_MS),
+        (options.jitter_ms, "--jitter", "ms", MAX_DELAY_MS),
+        (options.motor_lag, "--motor-lag", "s", ROBOT_BOUNDS["motor_lag"][1]),
     ):
-        if not (math.isfinite(value) and value >= 0):
-            raise UsageError(f"{flag} must be a number >= 0 ({unit}), got {value}")
+        if not (math.isfinite(value) and 0 <= value <= top):
+            raise UsageError(f"{flag} must be a number from 0 to {top:g} ({unit}), got {value}")
         if value and options.mode == RunMode.track:
             raise UsageError(f"{flag} is for simulate; on the mock use --mock-args '{flag} ...'")
         if value and flag != "--motor-lag" and options.trajectory in STREAMED_KINDS:
@@ -217,7 +228,6 @@ def run_files(options: RunOptions, log_path: Path) -> list[tuple[str, Path]]:
     outputs = [
         ("the run log", log_path),
         ("the run's JSON summary", summary_path_of(log_path)),
-        ("the summary's reserve", summary_reserve_of(log_path)),
     ]
     if options.mock:
         outputs.append(("the mock robot's log", log_path.with_suffix(".mock.jsonl")))
@@ -359,6 +369,36 @@ def split_mock_args(text: str | None) -> tuple[str, ...]:
         raise UsageError(f"--mock-args {text!r}: {exc}") from None
 
 
+def _start_heading_wrapped(pose: tuple[float, float, float]) -> tuple[float, float, float]:
+    from khepera_rhc.odometry import wrap_heading
+
+    x, y, theta = pose
+    if abs(theta) > 2 * math.pi:
+        import logging
+
+        logging.getLogger(__name__).warning(
+            "--start heading %g rad is beyond +-2 pi (degrees?); taken as %.4f rad", theta, wrap_heading(theta)
+        )
+    return x, y, wrap_heading(theta)
+
+
+def _check_mock_url(options: RunOptions) -> None:
+    """A `kh4mock://` port's options are checked as mock-robot checks its own: a bad one is bad input."""
+    from khepera_rhc.link import MOCK_URL_SCHEME
+
+    if options.mode != RunMode.track or options.mock or not (options.port or "").startswith(MOCK_URL_SCHEME):
+        return
+    import urllib.parse
+
+    from mock_robot.protocol_kh4mock import check_query
+
+    try:
+        check_query(urllib.parse.urlsplit(str(options.port)).query)
+    except ValueError as exc:
+        port = str(options.port)
+        raise UsageError(f"--port {port if len(port) <= 80 else port[:77] + '...'}: {exc}") from None
+
+
 def _check_mock_args(options: RunOptions) -> None:
     # Refused here, as bad input, rather than as a mock that fails to start once the run is under way.
     if not options.mock_args:
@@ -492,9 +532,15 @@ class RunSession:
         except BaseException:
             self._zenoh.close()
             raise
-        self.context = run_context(self.prepared, self.controller, self.log.path)
-        self.watchers = Observers(self.observers)
-        self.watchers.on_start(run_info(self.prepared, self.source))
+        try:  # a set-up that fails before the robot is connected leaves nothing behind (docs/interface.md)
+            self.context = run_context(self.prepared, self.controller, self.log.path)
+            self.watchers = Observers(self.observers)
+            self.watchers.on_start(run_info(self.prepared, self.source))
+        except BaseException:
+            self.log.discard()
+            self.log = None
+            self._zenoh.close()
+            raise
         self._cpu_start = time.process_time()
 
     def connect(self) -> bool:
@@ -754,7 +800,13 @@ def _default_device(
 
             mock_log = mock_log_beside(prepared.log_path)  # the robot's side of the run
             port = stack.enter_context(
-                link.start_mock(options.robot, prepared.start_pose, log_path=mock_log, extra_args=options.mock_args)
+                link.start_mock(
+                    options.robot,
+                    prepared.start_pose,
+                    log_path=mock_log,
+                    extra_args=options.mock_args,
+                    overwrite=options.overwrite,
+                )
             )
         assert port is not None  # prepare: a track run has --port or --mock
         device = link.open_device(port, robot.max_speed)

@@ -10,6 +10,7 @@ names or lists a controller (`khepera_rhc.controllers.plugins`).
 
 from __future__ import annotations
 
+import importlib
 from collections.abc import Mapping
 from typing import Any  # Any: TOML overrides, checked by params.override
 
@@ -25,6 +26,16 @@ REGISTRY: dict[str, str] = {
     "blazic": "khepera_rhc.controllers.blazic:make",
     "kuhne-mpc": "khepera_rhc.controllers.kuhne_mpc:make",
     "klancar-mpc": "khepera_rhc.controllers.klancar_mpc:make",
+}
+
+# name -> "module:params": overrides -> the controller's checked parameters (keys, types, ranges)
+PARAMS: dict[str, str] = {
+    "rhc": "khepera_rhc.controllers.rhc:online_params",
+    "rhc-offline": "khepera_rhc.controllers.rhc:offline_params",
+    "fl-pd": "khepera_rhc.controllers.fl_pd:params",
+    "blazic": "khepera_rhc.controllers.blazic:params",
+    "kuhne-mpc": "khepera_rhc.controllers.kuhne_mpc:params",
+    "klancar-mpc": "khepera_rhc.controllers.klancar_mpc:params",
 }
 
 DESCRIPTIONS: dict[str, str] = {
@@ -52,6 +63,16 @@ def available() -> list[str]:
     return list(REGISTRY)
 
 
+def check_sections(sections: Mapping[str, Mapping[str, Any]]) -> None:
+    """Every [controller.NAME] section of a config checked, the chosen controller's or not: a config is
+    shared between runs, and a typo in one section must not wait for the run that uses it."""
+    for name, overrides in sections.items():
+        if name not in PARAMS:
+            continue  # a plugin's section: checked against its declared tunables when it is built
+        module_name, function = PARAMS[name].split(":")
+        getattr(importlib.import_module(module_name), function)(dict(overrides))
+
+
 def make_controller(name: str, robot: RobotParams, overrides: Mapping[str, Any] | None = None) -> Controller:
     """The controller NAME (a built-in, an installed entry point, `module:factory` or `path/file.py:factory`)."""
     from khepera_rhc.controllers.plugins import build
@@ -68,6 +89,7 @@ __all__ = [
     "saturated_command",
     "wheels_from_unicycle",
     "make_controller",
+    "check_sections",
     "available",
     "REGISTRY",
     "DESCRIPTIONS",

@@ -106,8 +106,25 @@ def check_available(name: str, config_path: Path | None = None) -> str | None:
     return None
 
 
+def case_stem(controller: str, trajectory: str, experiment: int) -> str:
+    """The name of a case's log (DIR/logs/STEM.csv) and figure (DIR/STEM.png)."""
+    from khepera_rhc.controllers.plugins import log_name
+
+    return f"{trajectory}-exp{experiment}-{log_name(controller)}"
+
+
+def cases(controllers: list[str]) -> list[Case]:
+    """Every case of the comparison, in the order it runs them."""
+    return [(c, t, e) for c in controllers for t in TRAJECTORIES for e in EXPERIMENTS]
+
+
 def simulate_case(
-    controller: str, trajectory: str, experiment: int, log_path: Path, config: Path | None = None
+    controller: str,
+    trajectory: str,
+    experiment: int,
+    log_path: Path,
+    config: Path | None = None,
+    overwrite: bool = False,
 ) -> RunResult:
     from khepera_rhc.results import RunMode
     from khepera_rhc.run import RunOptions, execute, prepare
@@ -124,6 +141,7 @@ def simulate_case(
                 config=config,
                 experiment=experiment,
                 log=log_path,
+                overwrite=overwrite,
             )
         )
         summary = execute(prepared)
@@ -153,28 +171,25 @@ def run_all(
     on_start: Callable[[str], None] | None = None,
     on_done: Callable[[RunResult], None] | None = None,
     config: Path | None = None,
+    overwrite: bool = False,
 ) -> list[RunResult]:
-    from khepera_rhc.controllers.plugins import log_name
-
+    """`overwrite`: replace the logs and figures of an earlier comparison in the same directories."""
     results: list[RunResult] = []
     unavailable = {name: check_available(name, config) for name in controllers}
-    for controller in controllers:
-        for trajectory in TRAJECTORIES:
-            for experiment in EXPERIMENTS:
-                stem = f"{trajectory}-exp{experiment}-{log_name(controller)}"
-                if on_start:
-                    on_start(f"{trajectory} · exp {experiment} · {controller}")
-                if unavailable[controller]:
-                    result = RunResult(
-                        controller, trajectory, experiment, "not-available", reason=unavailable[controller]
-                    )
-                else:
-                    result = simulate_case(controller, trajectory, experiment, log_dir / f"{stem}.csv", config)
-                    if plots_dir is not None and result.status == "completed":
-                        from khepera_rhc.plots import draw_log
+    for controller, trajectory, experiment in cases(controllers):
+        stem = case_stem(controller, trajectory, experiment)
+        if on_start:
+            on_start(f"{trajectory} · exp {experiment} · {controller}")
+        if unavailable[controller]:
+            result = RunResult(controller, trajectory, experiment, "not-available", reason=unavailable[controller])
+        else:
+            log_path = log_dir / f"{stem}.csv"
+            result = simulate_case(controller, trajectory, experiment, log_path, config, overwrite)
+            if plots_dir is not None and result.status == "completed":
+                from khepera_rhc.plots import draw_log
 
-                        result.plot = draw_log(log_dir / f"{stem}.csv", plots_dir / f"{stem}.png")
-                results.append(result)
-                if on_done:
-                    on_done(result)
+                result.plot = draw_log(log_path, plots_dir / f"{stem}.png", overwrite)
+        results.append(result)
+        if on_done:
+            on_done(result)
     return results
