@@ -16,10 +16,10 @@ from typing import Any  # Any: rows and summaries as JSON-like data (read_log's 
 
 import numpy as np
 
+from drivers.protocol import FIRMWARE_MAX_SPEED
 from khepera_rhc.errors import UsageError, install_hint
 from khepera_rhc.metrics import referenced_steps
 from khepera_rhc.outputs import write_output
-from drivers.protocol import FIRMWARE_MAX_SPEED
 from khepera_rhc.params import DEFAULT_ROBOT
 
 # What the figure needs from a log; read_log rows or arrays keyed by these names.
