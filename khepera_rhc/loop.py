@@ -79,6 +79,24 @@ class PipelinedDevice(RobotDevice, Protocol):
     def confirm_speeds(self, until: float) -> float | None: ...
 
 
+@runtime_checkable
+class PipelinedReads(Protocol):
+    """The serial driver: an encoder read with a command's `d` still in flight, and when the answered
+    attempt's R was written and its reply came (`last_reading`)."""
+
+    last_reading: tuple[float, float] | None
+
+    def fetch_encoders(self, deadline: float) -> tuple[int, int]: ...
+
+
+@runtime_checkable
+class SimulatedLinkDevice(Protocol):
+    """The ideal robot: its simulated link says what its round trip is, before any request."""
+
+    @property
+    def nominal_round_trip(self) -> float: ...
+
+
 def link_errors() -> tuple[type[BaseException], ...]:
     """What a failing link raises: the driver's own errors (it wraps OSError from the port in LinkError).
     A failed log write or a closed stdout is not a link fault and must not be reported as one."""
@@ -390,9 +408,10 @@ class ControlLoop:
     def _check_round_trip(self) -> None:
         """A few B requests: when one round trip and the computation cannot fit in Ts, stop now."""
         ts = self.robot.sample_time
-        configured = getattr(self.device, "nominal_round_trip", None)  # a simulated link says what it is
-        if configured is not None and smallest_workable_ts(configured) > ts:
-            raise LinkTooSlow(too_slow_message(ts, configured, "the simulated link's 2 x latency + jitter"))
+        if isinstance(self.device, SimulatedLinkDevice):  # a simulated link says what it is
+            configured = self.device.nominal_round_trip
+            if smallest_workable_ts(configured) > ts:
+                raise LinkTooSlow(too_slow_message(ts, configured, "the simulated link's 2 x latency + jitter"))
         trips = []
         for _ in range(ROUND_TRIP_PROBES):
             sent = self.clock.monotonic()
@@ -499,16 +518,16 @@ class ControlLoop:
         """The encoder read: (counts or None when it failed, when the reply came, when they were sampled).
         On the one-round-trip schedule the read goes out with the previous command's `d` still in flight."""
         asked = self.clock.monotonic()
-        fetch = getattr(self.device, "fetch_encoders", None)  # the serial driver: read with a d in flight
+        reads = self.device if isinstance(self.device, PipelinedReads) else None
         try:
-            enc = fetch(sense_by) if fetch is not None else self.device.read_encoders(deadline=sense_by)
+            enc = reads.fetch_encoders(sense_by) if reads is not None else self.device.read_encoders(deadline=sense_by)
         except self.link_errors:
             # The robot keeps its last command; odometry catches up next read. The row's pose is still the
             # last reading's: its time too, so a missed reading is no error sample (a stale pose against a
             # newer reference) and adds nothing to the indices.
             return None, self.clock.monotonic(), self.last_sampled
         self.last_sensed = replied = self.clock.monotonic()
-        reading = getattr(self.device, "last_reading", None) if fetch is not None else None
+        reading = reads.last_reading if reads is not None else None
         if reading is not None:
             asked, replied = reading  # the answered attempt's own times
         self.schedule.observe_reading(asked, replied)

@@ -122,7 +122,7 @@ def prepare(options: RunOptions) -> Prepared:
         raise UsageError(f"--experiment must be 1 or 2, got {options.experiment}")
     if options.reference is not None:
         trajectory = options.reference
-    elif options.trajectory == STREAMED:
+    elif options.trajectory in STREAMED_KINDS:
         trajectory = _streamed_trajectory(options)
     else:
         trajectory = load_trajectory(options.trajectory)
@@ -216,7 +216,7 @@ def _outputs(log_path: Path, options: RunOptions) -> list[Path]:
 def run_inputs(options: RunOptions) -> list[tuple[str, Path]]:
     """The files a run reads: its trajectory file and its --config."""
     inputs = []
-    if options.trajectory not in ("eight", "circle", STREAMED) and options.reference is None:
+    if options.trajectory not in ("eight", "circle", *STREAMED_KINDS) and options.reference is None:
         inputs.append(("the trajectory", Path(options.trajectory)))
     if options.config is not None:
         inputs.append(("the --config file", Path(options.config)))
