@@ -120,7 +120,14 @@ def test_a_posestamped_stream_is_the_json_stream_first_stamp_t0_zero_stamp_no_t(
     assert "over 2 m" in (inbox.pose(61, 0, 5.0, 0.0) or "")
     assert "non-finite" in (inbox.pose(0, 0, float("nan"), 0.0) or "")  # zero stamp: no t, still checked
     assert by_ros.rejected == 3 and by_ros.received == 4
-    assert inbox.pose(0, 0, 0.1, 0.1) is None  # zero stamp: the arrival time stands in for t
+    # A zero stamp is a point without t: in a timed stream it is refused, as a JSON point without "t" is
+    # (the stream's first point decides); a stream of zero stamps is timed by the points' arrival.
+    refusals = inbox.pose(0, 0, 0.1, 0.1), by_json.offer(json.dumps({"x": 0.1, "y": 0.1}))
+    assert all("timed and untimed points do not mix" in (r or "") for r in refusals), refusals
+    untimed = RobotInbox(StreamedReference((0.0, 0.0, 0.0), TS, clock=lambda: now[0], max_range=2.0))
+    for k in range(3):
+        now[0] += TS
+        assert untimed.pose(0, 0, 0.01 * k, 0.0) is None  # zero stamps: the arrival time stands in for t
     inbox.end()
     assert by_ros.ended and not inbox.stop_requested()
     inbox.stop()
