@@ -376,10 +376,9 @@ def test_a_missed_reading_keeps_the_previous_poses_time_and_error(tmp_path):
     "args",
     [
         ["track", "circle", "--mock", "--mock-args", "--latency 600"],
-        ["track", "circle", "--mock", "--mock-args", "--jitter 1e9"],
+        ["track", "circle", "--mock", "--mock-args", "--jitter 30000"],
         ["simulate", "circle", "--latency", "2000"],
-        ["simulate", "circle", "--jitter", "1e9"],
-        ["simulate", "circle", "--latency", "1e308"],
+        ["simulate", "circle", "--jitter", "60000"],
     ],
 )
 def test_a_link_too_slow_of_any_size_is_link_too_slow_never_a_desync(tmp_path, args):
@@ -391,3 +390,22 @@ def test_a_link_too_slow_of_any_size_is_link_too_slow_never_a_desync(tmp_path, a
     assert "smallest workable Ts is" in lines[0] and "reply for another request" not in lines[0]
     summary = json.loads(log.with_suffix(".json").read_text())
     assert summary["exit"] == "link-too-slow" and not summary["steps"]
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["track", "circle", "--mock", "--mock-args", "--jitter 1e9"],
+        ["simulate", "circle", "--jitter", "1e9"],
+        ["simulate", "circle", "--latency", "1e308"],
+    ],
+)
+def test_a_delay_beyond_any_link_is_refused_as_bad_input_before_anything_starts(tmp_path, args):
+    """Beyond the documented range (a minute each way) a delay is a typo, not a link: exit 2, one line
+    naming the option and its range, and no log, before the mock or the run starts."""
+    log = tmp_path / "absurd.csv"
+    done = subprocess.run([*KHEPERA, *args, "--no-live", "--log", str(log)], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2, done.stderr
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and ("--jitter" in lines[0] or "--latency" in lines[0]) and "60000" in lines[0], lines
+    assert not log.exists() and not log.with_suffix(".json").exists()

@@ -304,7 +304,7 @@ def test_mock_robot_link_over_a_file_says_so(tmp_path: Path) -> None:
 def test_a_run_that_fails_in_its_set_up_leaves_no_debris(tmp_path: Path, monkeypatch) -> None:
     import khepera_rhc.run as run_module
 
-    def broken_info(prepared):
+    def broken_info(prepared, source=None):
         raise ValueError("the set-up failed")
 
     monkeypatch.setattr(run_module, "run_info", broken_info)

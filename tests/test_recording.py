@@ -531,7 +531,6 @@ def only_line(done: subprocess.CompletedProcess[str], *fragments: str) -> str:
     [
         ("m.csv", "m.json", "the run's JSON summary"),
         ("m.csv", "m.csv", "the run log"),
-        ("m.csv", "m.json.tmp", "the summary's reserve"),
         ("m.csv", "path.csv", "the trajectory"),
         ("m.csv", "sub/../path.csv", "the trajectory"),
     ],

@@ -101,8 +101,10 @@ def test_zenoh_without_endpoints_listens_on_the_loopback_only_and_does_not_scout
 
 
 def test_zenoh_scout_opts_in_to_the_labs_network(tmp_path: Path) -> None:
+    # A streamed run waits for its planner, so its sockets are there to be read (a simulated eight may end
+    # before the first look).
     found = sockets_of_a_run(
-        tmp_path, "simulate", "eight", "--controller", "fl-pd", "--duration", "60", "--zenoh", "--zenoh-scout"
+        tmp_path, "simulate", "zenoh", "--start", START, "--controller", "fl-pd", "--zenoh", "--zenoh-scout"
     )
     udp_ports = {s["port"] for s in found["sockets"]["udp"] + found["sockets"]["udp6"]}
     assert 7446 in udp_ports, found  # Zenoh's multicast scouting port
