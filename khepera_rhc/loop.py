@@ -430,8 +430,17 @@ class ControlLoop:
         # Retries of a request end within its share of the step, so a stalled read still leaves time
         # to send the command, and the step ends before the next one is due.
         schedule = self.schedule
-        enc, replied, sampled = self._sense(schedule.sense_by(deadline))
-        status: str = StepStatus.ok if enc is not None else StepStatus.sense_fail
+        sense_by = schedule.sense_by(deadline)
+        status: str
+        if self.clock.monotonic() < sense_by:
+            enc, replied, sampled = self._sense(sense_by)
+            status = StepStatus.ok if enc is not None else StepStatus.sense_fail
+        else:
+            # The step began after its read's deadline: the step before it (its computation) ran into this
+            # one's slot, not the link. No R (its reply would only hold the next step's back), nothing
+            # sent, no keep-alive: an overrun, and the first step due after the computation is on time.
+            enc, replied, sampled = None, self.clock.monotonic(), self.last_sampled
+            status = StepStatus.overrun
         if self.config.after_sense is not None:
             self.config.after_sense(k)
         pose = self.odometry.update(enc) if enc is not None else self.odometry.pose

@@ -86,12 +86,16 @@ class LinkSchedule:
         return max(deadline - self.lead, self.command_written + SPACING)
 
     def sense_by(self, deadline: float) -> float:
-        """The latest reply to the step's R that still leaves the computation and the command in time."""
+        """The latest reply to the step's R that still leaves the computation and the command in time,
+        and never before the deadline, when the counts are due: the computation is the highest of the
+        kept steps, and after an overrun it fits in no slot. Ended before its R could be answered, the
+        read would write no R, no step would compute again to lower that highest, and every step would
+        fail to read."""
         ts = self.ts
         if not self.pipelined:
             # The read may run until the command still has one round trip and the computation left.
             return deadline + max(SENSE_SHARE * ts, ACTUATE_SHARE * ts - self.round_trip - COMPUTE_ALLOWANCE)
-        return self.actuate_by(deadline) - self.compute
+        return max(deadline, self.actuate_by(deadline) - self.compute)
 
     def actuate_by(self, deadline: float) -> float:
         """The latest instant the step's command may be written: SPACING before the next step's R is

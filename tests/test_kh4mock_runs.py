@@ -21,11 +21,17 @@ from cli_runs import (
     track,
     wheel_commands,
 )
-from conftest import kh4mock_url
+from conftest import kh4mock_url, mock_entries
 
+from drivers.device import Khepera4
+from khepera_rhc.controllers import make_controller
 from khepera_rhc.errors import RunFailed
+from khepera_rhc.loop import ControlLoop, LoopConfig, start_controller
 from khepera_rhc.params import DEFAULT_ROBOT
+from khepera_rhc.reference import ReferenceSource
 from khepera_rhc.run import RunMode, RunOptions, execute, prepare
+from khepera_rhc.runlog import RunLog, read_log
+from khepera_rhc.trajectories import load_trajectory
 
 
 def test_the_full_eight_on_the_mock(tmp_path: Path) -> None:
@@ -259,3 +265,64 @@ def test_stalls_cost_only_the_steps_they_cover_and_the_loop_resyncs(tmp_path: Pa
     offset = clean[len(clean) // 2]
     for t, entry in pairs:
         assert entry["t_write"] - 0.01 <= t + offset <= entry["t_reply"] + 0.01, (t, entry)
+
+
+# --- the loop's schedule after an overrun, in-process (a ControlLoop on a kh4mock:// device) ---------
+
+
+def slowed_loop(tmp_path: Path, slow_from: int, slow_until: int, steps: int = 24) -> tuple[ControlLoop, Path]:
+    """fl-pd on the circle over an in-process mock on its virtual clock, its `step` taking 0.4 s of that
+    clock (more than two steps) for steps slow_from .. slow_until - 1."""
+    robot = DEFAULT_ROBOT
+    circle = load_trajectory("circle")
+    mock_log = tmp_path / "robot.jsonl"
+    device = Khepera4.open(kh4mock_url(log=mock_log, start=",".join(map(repr, circle.start_pose))))
+    clock = device.clock
+    controller = make_controller("fl-pd", robot)
+    start_controller(controller, ReferenceSource(circle, robot.sample_time), circle.start_pose)
+    step, calls = controller.step, [0]
+
+    def slow_step(pose: Any, reference: Any) -> Any:
+        if slow_from <= calls[0] < slow_until:
+            clock.sleep_until(clock.monotonic() + 0.4)
+        calls[0] += 1
+        return step(pose, reference)
+
+    controller.step = slow_step  # type: ignore[method-assign]
+    config = LoopConfig(steps=steps, start_pose=circle.start_pose)
+    source = ReferenceSource(circle, robot.sample_time)
+    loop = ControlLoop(device, controller, source, robot, config, RunLog(tmp_path / "run.csv"), clock, None)
+    return loop, mock_log
+
+
+def test_one_overrun_costs_the_steps_it_ran_into_and_the_next_step_is_on_time(tmp_path: Path) -> None:
+    loop, mock_log = slowed_loop(tmp_path, slow_from=3, slow_until=4)
+    stats = loop.run()
+    loop.log.close()
+    assert stats.exit == "completed" and stats.stopped, stats.error
+    rows = read_log(loop.log.path)
+    statuses = [r["status"] for r in rows]
+    # Step 3's computation ends 0.4 s after its deadline: steps 4 and 5 began after their slots and
+    # sent nothing; step 6, the first one due after it, reads and commands on its deadline again.
+    assert statuses[:3] == ["ok"] * 3 and statuses[3:6] == ["overrun"] * 3, statuses
+    assert statuses[6:] == ["ok"] * (len(rows) - 6), statuses
+    assert all(float(r["t_command"]) == pytest.approx(float(r["t"]), abs=1e-6) for r in rows[6:])
+    assert stats.failed_steps == 0
+    reads = [e for e in mock_entries(mock_log) if e["rx"] == "R"]
+    assert len(reads) == 1 + len(rows) - 2  # begin's, and one a step but for the two that began too late
+    assert_left_stopped(mock_entries(mock_log))
+
+
+def test_a_controller_always_slower_than_the_step_ends_overrun_not_link_lost(tmp_path: Path) -> None:
+    loop, mock_log = slowed_loop(tmp_path, slow_from=3, slow_until=10**6, steps=100)
+    stats = loop.run()
+    loop.log.close()
+    assert stats.exit == "overrun" and stats.stopped, stats.error
+    statuses = [r["status"] for r in read_log(loop.log.path)]
+    assert statuses[:3] == ["ok"] * 3 and set(statuses[3:]) == {"overrun"}, statuses
+    # Nothing was sent after step 2's command but the final stop: no wheel command went out for the
+    # dead time, which is what ends the run.
+    commands = wheel_commands(mock_entries(mock_log))
+    assert [e["rx"] for e in commands[-2:]] == [commands[-2]["rx"], "D,0,0"] and commands[-2]["rx"] != "D,0,0"
+    assert commands[-1]["t"] - commands[-2]["t"] > loop.config.dead_time
+    assert_left_stopped(mock_entries(mock_log))
