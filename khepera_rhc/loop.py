@@ -376,7 +376,7 @@ class ControlLoop:
         step_start = self.clock.monotonic()
         if asleep:  # how late the operating system woke us: the R must leave that much earlier
             self.schedule.observe_wake(step_start - wake)
-        row, command = self._step(k, deadline, step_start, self.previous_start)
+        row, command = self._step(k, deadline, wake, step_start, self.previous_start)
         self.previous_start = step_start
         self.log.write(row)
         _record(self.stats, row)
@@ -423,7 +423,7 @@ class ControlLoop:
             raise LinkTooSlow(too_slow_message(ts, self.round_trip, f"median of {ROUND_TRIP_PROBES} B requests"))
 
     def _step(
-        self, k: int, deadline: float, step_start: float, previous_start: float | None
+        self, k: int, deadline: float, wake: float, step_start: float, previous_start: float | None
     ) -> tuple[StepRow, Command | None]:
         """Sense, decide, actuate; the step's row and the controller's command (None if it did not run)."""
         stats, robot = self.stats, self.robot
@@ -514,7 +514,7 @@ class ControlLoop:
             demand_left=demand[0],
             demand_right=demand[1],
             clamped=int(decision is not None and decision.clamped and status != StepStatus.invalid),
-            late_ms=max(0.0, step_start - schedule.sense_at(deadline)) * 1000,
+            late_ms=max(0.0, step_start - wake) * 1000,  # its own wake-up: the step's timings move the next's
             t_sample=sampled - self.start,
             delay_ms=delay_ms,
             t_command=t_command,
