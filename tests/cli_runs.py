@@ -187,10 +187,10 @@ def assert_log_complete(run: Run) -> list[dict[str, str]]:
             _number(row[column], float, finite=row["status"] != "invalid")  # it is logged as it was
         for column in ("cmd_left", "cmd_right"):
             _number(row[column], int)
-        sensed = row["status"] != "sense-fail"
+        failed = row["status"] == "sense-fail"  # an overrun step that began after its slot read nothing either
         for column in ("enc_left", "enc_right"):
-            _number(row[column], int, empty_ok=not sensed)
-            assert sensed or row[column] == "", row
+            _number(row[column], int, empty_ok=failed or row["status"] == "overrun")
+            assert not failed or row[column] == "", row
         _number(row["solve_ms"], float, empty_ok=True)
         _number(row["period_ms"], float, empty_ok=k == 0)
         assert row["status"] in STATUS_DOC, row["status"]
