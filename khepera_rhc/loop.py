@@ -376,7 +376,7 @@ class ControlLoop:
         step_start = self.clock.monotonic()
         if asleep:  # how late the operating system woke us: the R must leave that much earlier
             self.schedule.observe_wake(step_start - wake)
-        row, command = self._step(k, deadline, step_start, self.previous_start)
+        row, command = self._step(k, deadline, wake, step_start, self.previous_start)
         self.previous_start = step_start
         self.log.write(row)
         _record(self.stats, row)
@@ -423,15 +423,24 @@ class ControlLoop:
             raise LinkTooSlow(too_slow_message(ts, self.round_trip, f"median of {ROUND_TRIP_PROBES} B requests"))
 
     def _step(
-        self, k: int, deadline: float, step_start: float, previous_start: float | None
+        self, k: int, deadline: float, wake: float, step_start: float, previous_start: float | None
     ) -> tuple[StepRow, Command | None]:
         """Sense, decide, actuate; the step's row and the controller's command (None if it did not run)."""
         stats, robot = self.stats, self.robot
         # Retries of a request end within its share of the step, so a stalled read still leaves time
         # to send the command, and the step ends before the next one is due.
         schedule = self.schedule
-        enc, replied, sampled = self._sense(schedule.sense_by(deadline))
-        status: str = StepStatus.ok if enc is not None else StepStatus.sense_fail
+        sense_by = schedule.sense_by(deadline)
+        status: str
+        if self.clock.monotonic() < sense_by:
+            enc, replied, sampled = self._sense(sense_by)
+            status = StepStatus.ok if enc is not None else StepStatus.sense_fail
+        else:
+            # The step began after its read's deadline: the step before it (its computation) ran into this
+            # one's slot, not the link. No R (its reply would only hold the next step's back), nothing
+            # sent, no keep-alive: an overrun, and the first step due after the computation is on time.
+            enc, replied, sampled = None, self.clock.monotonic(), self.last_sampled
+            status = StepStatus.overrun
         if self.config.after_sense is not None:
             self.config.after_sense(k)
         pose = self.odometry.update(enc) if enc is not None else self.odometry.pose
@@ -505,7 +514,7 @@ class ControlLoop:
             demand_left=demand[0],
             demand_right=demand[1],
             clamped=int(decision is not None and decision.clamped and status != StepStatus.invalid),
-            late_ms=max(0.0, step_start - schedule.sense_at(deadline)) * 1000,
+            late_ms=max(0.0, step_start - wake) * 1000,  # its own wake-up: the step's timings move the next's
             t_sample=sampled - self.start,
             delay_ms=delay_ms,
             t_command=t_command,
