@@ -52,6 +52,15 @@ def stop_signals_given_back() -> Iterator[None]:
         signal.signal(sig, handler)
 
 
+# Property tests: on CI (a fresh clone, CI=true) Hypothesis draws the same examples every run, so a rare
+# counterexample is found by a developer's run, where its seed is printed and kept, not by a submission's.
+from hypothesis import settings as hypothesis_settings  # noqa: E402
+
+hypothesis_settings.register_profile("ci", derandomize=True, print_blob=True)
+if os.environ.get("CI"):
+    hypothesis_settings.load_profile("ci")
+
+
 # The suite runs on 4 pytest-xdist workers (pyproject.toml: -n 4 --dist loadscope), two per core: most of
 # the time goes to real-time runs that sleep between steps. Each module is one unit of work, handed out
 # in collection order, so the modules that take longest (`pytest -n 0 --durations=0`: 10-40 s each) are

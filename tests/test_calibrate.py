@@ -310,7 +310,8 @@ def test_motors_writes_the_lag_into_an_existing_profile(tmp_path: Path) -> None:
     assert written["robot"]["wheel_distance"] == 0.105 and written["controller"] == {"rhc": {"b": 0.1}}
     assert profile.read_text().startswith("# lab robot 3\n") and "round trip median" in profile.read_text()
     report = json.loads((tmp_path / "logs" / "motors.json").read_text())
-    assert report["round_trip_ms"]["count"] == 200 and report["round_trip_ms"]["median"] >= 10.0  # 5 ms each way
+    # 5 ms each way; the virtual clock's instants are floats, so the difference may fall a few ns short
+    assert report["round_trip_ms"]["count"] == 200 and report["round_trip_ms"]["median"] >= 10.0 - 1e-6
     entries = [json.loads(line) for line in mock_log.read_text().splitlines()]
     assert entries[-1]["rx"] == "D,0,0"
     assert max(math.hypot(*e["pose"][:2]) for e in entries) < 0.1  # turned on the spot
