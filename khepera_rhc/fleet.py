@@ -596,12 +596,12 @@ def _check_plot(plot: Path, overwrite: bool) -> None:
     """Before anything moves: the figure can be drawn, and replaces nothing unless --overwrite."""
     import importlib.util
 
+    from khepera_rhc.outputs import check_output
     from khepera_rhc.plots import MATPLOTLIB_MISSING
 
     if plot.suffix.lower() != ".png":
         raise UsageError(f"--plot {plot}: the figure is a PNG file; give a .png path")
-    if os.path.lexists(plot) and not (overwrite and plot.is_file()):
-        raise UsageError(f"--plot {plot} exists; pass --overwrite to replace it, or choose another path")
+    check_output(plot, "--plot", overwrite)
     if importlib.util.find_spec("matplotlib") is None:
         raise UsageError(MATPLOTLIB_MISSING)
 

@@ -21,6 +21,7 @@ from khepera_rhc.errors import UsageError
 
 
 def same_file(a: Path, b: Path) -> bool:
+    """The same path once resolved, or the same file on disk (a hard link, a symlink's target)."""
     try:
         return Path(a).resolve() == Path(b).resolve() or (
             os.path.exists(a) and os.path.exists(b) and os.path.samefile(a, b)

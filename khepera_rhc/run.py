@@ -23,6 +23,7 @@ from drivers.protocol import FIRMWARE_MAX_SPEED
 from khepera_rhc.errors import Interrupted, RunFailed, UsageError
 from khepera_rhc.interrupts import interrupts, signal_name
 from khepera_rhc.observers import DEFAULT_NAME, Observers, RunInfo, RunObserver, StepEvent
+from khepera_rhc.outputs import same_file
 from khepera_rhc.params import ROBOT_BOUNDS, Config, load_config
 from khepera_rhc.reference import Reference, StreamedReference
 from khepera_rhc.results import EXIT_FAILED, RunExit, RunMode, RunSummary, exit_code
@@ -30,7 +31,6 @@ from khepera_rhc.runlog import (
     RunLog,
     check_log_target,
     default_log_path,
-    same_file,
     summary_path_of,
 )
 from khepera_rhc.trajectories import DEFAULT_WORKSPACE, Trajectory, check_reachable, load_trajectory, parse_pose

@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any  # Any: a CSV cell is any column's value
 
 from khepera_rhc.errors import UsageError
-from khepera_rhc.outputs import check_parent, new_temporary, publish
+from khepera_rhc.outputs import check_parent, new_temporary, publish, same_file
 from khepera_rhc.results import RunExit, RunSummary, StepStatus
 
 
@@ -102,16 +102,6 @@ def check_log_target(path: Path, overwrite: bool) -> None:
             raise UsageError(f"--log {path}: {target} exists and is not a regular file; give a .csv file path")
         if not overwrite:
             raise UsageError(f"--log {path}: {target} exists; pass --overwrite to replace it, or choose another path")
-
-
-def same_file(a: Path, b: Path) -> bool:
-    """The same path once resolved, or the same file on disk (a hard link, a symlink's target)."""
-    try:
-        return Path(a).resolve() == Path(b).resolve() or (
-            os.path.exists(a) and os.path.exists(b) and os.path.samefile(a, b)
-        )
-    except OSError:
-        return False
 
 
 def check_output_is_its_own(flag: str, path: Path, taken: list[tuple[str, Path]]) -> None:
