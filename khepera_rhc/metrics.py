@@ -47,7 +47,13 @@ def run_indices(
     - each error at the instant it was measured: the step's `t_sample` where known and finite, else its
       `t` (k Ts);
     - timed from the first step with a reference (its `t`: 0 unless a stream began late), so a wait for
-      a planner does not weight the initial error in ITAE and ITSE.
+      a planner does not weight the initial error in ITAE and ITSE;
+    - integrated over the run's own span, from that step's `t` to the last counted step's `t`, whatever
+      the link: on the one-round-trip schedule step 0's encoders are sampled before t = 0 (its R leads
+      the deadline), on the old one after it, and a span that moved with the sampling instants would
+      count the initial error (the largest of the run) for longer or shorter than the fault-free run's.
+      The error at each end of the span is interpolated between the samples around it (the nearest
+      sample's, where none lies beyond).
 
     `finite_only`: leave out the steps whose error is not finite (a log read back: an invalid step, a
     step with no true pose); the live summary keeps them, so the indices of a run that blew up read inf.
@@ -65,7 +71,28 @@ def run_indices(
     if finite_only:
         with np.errstate(invalid="ignore"):
             counted = counted & np.isfinite(error)
-    return tracking_indices(when[counted] - origin, error[counted])
+    end = t[counted][-1] if counted.any() else origin
+    return tracking_indices(*over_the_span(when[counted] - origin, error[counted], end - origin))
+
+
+def over_the_span(
+    when: npt.NDArray[np.float64], error: npt.NDArray[np.float64], end: float
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """The samples inside [0, end], and the error interpolated at each end (where no sample lies exactly
+    there), so that the trapezoid integrates over that span. Sampling instants never decrease (a failed
+    read repeats its predecessor's)."""
+    if len(when) < 2 or end <= 0:
+        return when, error
+
+    def at(instant: float) -> float:
+        exact = np.flatnonzero(when == instant)
+        return float(error[exact[0]] if exact.size else np.interp(instant, when, error))
+
+    inside = (when > 0) & (when < end)
+    return (
+        np.concatenate(([0.0], when[inside], [end])),
+        np.concatenate(([at(0.0)], error[inside], [at(end)])),
+    )
 
 
 def percentiles(values: Iterable[float | None], *qs: float) -> list[float | None]:

@@ -123,8 +123,22 @@ def test_the_rule_counts_referenced_steps_from_the_first_of_them():
     assert kept["ITAE"] == pytest.approx(np.trapezoid(times, times))
     assert math.isnan(run_indices(t, error, referenced=referenced, finite_only=False)["IAE"])  # the live summary
     late = run_indices(t, error, t_sample=t + 0.01, referenced=referenced)
-    assert late["IAE"] == pytest.approx(kept["IAE"]) and late["ITAE"] > kept["ITAE"]  # sampled later, same origin
+    assert late["IAE"] == pytest.approx(kept["IAE"]) and late["ITAE"] == pytest.approx(kept["ITAE"])  # same span
     assert run_indices(t, error, referenced=np.zeros(6, bool)) == dict.fromkeys(("IAE", "ISE", "ITAE", "ITSE"), 0.0)
+
+
+@pytest.mark.parametrize("shift", [-0.03, 0.0, 0.03])  # the one-round-trip schedule samples before the deadline
+def test_the_rule_integrates_over_the_runs_span_wherever_the_samples_fall(shift: float) -> None:
+    t = np.arange(11) * TS
+    sampled = t + shift
+    error = 1.0 - 0.5 * sampled  # an initial error that falls off: it weighs most at the start
+    end = t[-1]
+    got = run_indices(t, error, t_sample=sampled)
+    assert got["IAE"] == pytest.approx(end - 0.25 * end**2, abs=5e-4)  # the integral over [0, 10 Ts]
+    on_the_deadlines = np.trapezoid(t * (1.0 - 0.5 * t), t)  # the fault-free run's samples, same origin
+    assert got["ITAE"] == pytest.approx(on_the_deadlines, abs=5e-4)
+    over_the_samples = np.trapezoid(error, sampled)  # what a span that moved with the samples counts
+    assert shift == 0.0 or abs(over_the_samples - got["IAE"]) > 0.02
 
 
 # --- the decision: predict, control, shape, clamp, with no I/O ----------------------------------------
