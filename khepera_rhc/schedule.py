@@ -3,9 +3,13 @@ schedule"). Pure timing, no I/O: the loop asks it when to write each request and
 
 A device that can write a wheel command without waiting for its `d` (`send_speeds`/`confirm_speeds`: the
 serial driver, the simulated robot) is driven ahead of the deadline: the `R` leaves `lead` before the
-deadline (the recent round trip, computation and wake-up lateness, each at its highest of the last
-`KEPT` steps), so that the counts are in and the command computed when the deadline comes, and the `D`
-leaves ON the deadline. Its `d` comes back while the next step's `R` may already be on its way; replies
+deadline (the recent round trip, computation and wake-up lateness, each at the level that `LEAD_RANK` of
+the last `KEPT` steps stayed within), so that the counts are in and the command computed when the
+deadline comes, and the `D` leaves ON the deadline. The lead is not the worst of those steps: a step
+whose counts come later than the lead still gets its command, late, until `LATE_SHARE` of Ts after the
+deadline (and the compensation predicts for the instant it is written), whereas every ms of lead is
+a ms more for the prediction to span, and a ms less between a command and the next `R` (which
+kh4server discards if it arrives while the command is being served). Its `d` comes back while the next step's `R` may already be on its way; replies
 are paired in order by the driver. The next `R` leaves at least `SPACING` after the `D`, because
 kh4server discards whatever reached it before it replied: an `R` arriving while the `D` is being served
 would be lost.
@@ -19,7 +23,8 @@ from __future__ import annotations
 import math
 from collections import deque
 
-KEPT = 15  # recent steps the lead's maxima are taken over
+KEPT = 15  # recent steps the lead's levels are taken over
+LEAD_RANK = 0.8  # of the kept steps: the share whose round trip, computation and wake-up the lead covers
 SPACING = 0.005  # s between a command and the next R on the wire (kh4server's flush before each reply)
 COMPUTE_ALLOWANCE = 0.005  # s of computation per step assumed by the connect check (rhc p99: 3 ms)
 LINK_SHARE = 0.97  # of Ts: one round trip, the computation and the spacing must fit in it
@@ -33,6 +38,16 @@ ACTUATE_SHARE = 0.97  # of Ts, the old schedule: the wheel command and its retri
 def smallest_workable_ts(round_trip: float) -> float:
     """s: the shortest Ts in which one round trip, the computation and the spacing fit."""
     return (round_trip + COMPUTE_ALLOWANCE + SPACING) / LINK_SHARE
+
+
+def covering(values: deque[float]) -> float:
+    """The level that LEAD_RANK of `values` stay within (the nearest rank; 0 for none): one spike among
+    the kept steps, a computation that overran or a wake-up the machine's load delayed, does not move
+    the lead for the next KEPT steps, while a lasting rise does at once."""
+    if not values:
+        return 0.0
+    ordered = sorted(values)
+    return ordered[max(0, math.ceil(LEAD_RANK * len(ordered)) - 1)]
 
 
 def pipelined(device: object) -> bool:
@@ -64,15 +79,16 @@ class LinkSchedule:
 
     @property
     def compute(self) -> float:
-        return max(self._computes, default=0.0)
+        """s: the computation the schedule plans for, at the lead's level (one that overran is not)."""
+        return covering(self._computes)
 
     @property
     def lead(self) -> float:
         """s before the deadline that the step's R is written (0 on the old schedule)."""
         if not self.pipelined:
             return 0.0
-        trip = max(self._trips) if self._trips else self.round_trip
-        need = trip + self.compute + max(self._wakes, default=0.0)
+        trip = covering(self._trips) if self._trips else self.round_trip
+        need = trip + self.compute + covering(self._wakes)
         most = LEAD_SHARE * self.ts - SPACING  # a late reply still leaves the command a slot after the deadline
         return max(0.0, min(need, most)) if math.isfinite(need) else most
 
@@ -86,11 +102,10 @@ class LinkSchedule:
         return max(deadline - self.lead, self.command_written + SPACING)
 
     def sense_by(self, deadline: float) -> float:
-        """The latest reply to the step's R that still leaves the computation and the command in time,
-        and never before the deadline, when the counts are due: the computation is the highest of the
-        kept steps, and after an overrun it fits in no slot. Ended before its R could be answered, the
-        read would write no R, no step would compute again to lower that highest, and every step would
-        fail to read."""
+        """The latest reply to the step's R that still leaves the computation (as planned for) and the
+        command in time, and never before the deadline, when the counts are due. The lead plans for the
+        same computation, so the R always leaves before this: a read ended before its R could be
+        answered would write no R, no step would compute again, and every step would fail to read."""
         ts = self.ts
         if not self.pipelined:
             # The read may run until the command still has one round trip and the computation left.
