@@ -18,7 +18,8 @@ and at least 3 % below the uncompensated IAE in both.
     python benchmarks/delay.py --links [--markdown OUT.md]   # issue 18: the one-round-trip schedule's table
 
 `--links` runs the link table of issue 18 instead (eight, rhc, compensated, `--robot paper`, motor lag 0.05 s
-told): 30 ms each way + 5 ms jitter; the same with three busy processes beside it; 60 ms + 5 ms; 30 ms + 5 ms
+told): 30 ms each way + 5 ms jitter; the same with three busy processes beside it (at real-time priority, the
+default where allowed, and with --no-realtime); 60 ms + 5 ms; 30 ms + 5 ms
 with stalls (0.2/s, 100-300 ms); each on the mock in real time and in simulate, failed steps and IAE against
 the fault-free run, `t_command` (the command's lateness after its deadline) p50/p99 per latency, and the
 watchdog's figures (robot_side/kh4watchdog.py: SIGKILL of the tracker to D,0,0 at the mock, and the
@@ -137,6 +138,7 @@ LINKS = {  # issue 18's rows: mock-robot options (simulate takes the same latenc
     "fault-free": "",
     "30 ms + 5 ms": "--latency 30 --jitter 5",
     "30 ms + 5 ms, 3 busy": "--latency 30 --jitter 5",
+    "30 ms + 5 ms, 3 busy, --no-realtime": "--latency 30 --jitter 5",  # the loop and the mock at normal priority
     "60 ms + 5 ms": "--latency 60 --jitter 5",
     "30 ms + 5 ms + stalls": "--latency 30 --jitter 5 --stall-rate 0.2 --stall-ms 100:300 --seed 7",
 }
@@ -171,7 +173,9 @@ def link_run(mode: str, name: str, workdir: Path) -> dict[str, Any]:
                 argv += [flag, words[words.index(flag) + 1]]
         argv += ["--motor-lag", str(LINK["motor_lag"])]
     busy = []
-    if name.endswith("busy"):
+    if name.endswith("--no-realtime"):
+        argv.append("--no-realtime")
+    if "busy" in name:
         busy = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(BUSY)]
     try:
         done = subprocess.run(argv, capture_output=True, text=True, stdin=subprocess.DEVNULL, timeout=600)
@@ -192,6 +196,8 @@ def link_run(mode: str, name: str, workdir: Path) -> dict[str, Any]:
         "IAE": summary["metrics"]["IAE"],
         "steps": summary["steps"],
         "failed_steps": summary["failed_steps"],
+        "overruns": sum(r["status"] == "overrun" for r in rows),  # no command either: the PC was too late
+        "priority": summary.get("priority"),
         "delay_ms": summary.get("delay"),
         "t_command_ms": {"p50": percentile(lateness, 50), "p99": percentile(lateness, 99)},
         "true_IAE": (summary.get("true_metrics") or {}).get("IAE"),
@@ -285,7 +291,7 @@ def links_report(workdir: Path, mock: bool) -> tuple[str, list[dict[str, Any]]]:
     results = []
     for mode in ("track", "simulate") if mock else ("simulate",):
         for name in LINKS:
-            if mode == "simulate" and name.endswith("busy"):
+            if mode == "simulate" and "busy" in name:
                 continue  # simulated time: a busy machine changes nothing
             results.append(link_run(mode, name, workdir))
             print(json.dumps(results[-1]), flush=True)
@@ -305,6 +311,7 @@ def links_report(workdir: Path, mock: bool) -> tuple[str, list[dict[str, Any]]]:
                 continue
             against = f"{(r['IAE'] / base - 1) * 100:+.1f} %" if base else "-"
             stall = f" (stalls held {r['stall_steps']} steps)" if r.get("stall_steps") is not None else ""
+            stall += f", {r['overruns']} overrun" if r.get("overruns") else ""
             late = r["t_command_ms"]
             lines.append(
                 f"| {r['link']} | {r['failed_steps']} of {r['steps']}{stall} | {r['IAE']:.3f} | {against} | "

@@ -296,6 +296,14 @@ CompensateOpt = Annotated[
         "a no-op without delay or lag",
     ),
 ]
+RealtimeOpt = Annotated[
+    bool,
+    typer.Option(
+        "--realtime/--no-realtime",
+        help="step the robot at real-time priority (SCHED_FIFO) where the system allows it (root, or an rtprio "
+        "limit): on a busy PC the steps then keep their timing; the summary's priority says what it ran at",
+    ),
+]
 ZENOH_PANEL = "Zenoh"
 ZenohOpt = Annotated[
     bool,
@@ -519,6 +527,7 @@ def track(
     workspace: WorkspaceOpt = None,
     compensate: CompensateOpt = True,
     dead_time: float = typer.Option(1.0, help="seconds without a good reply before the link counts as lost"),
+    realtime: RealtimeOpt = True,
     mock_args: str | None = typer.Option(
         None,
         "--mock-args",
@@ -566,6 +575,7 @@ def track(
             overwrite=overwrite,
             workspace=DEFAULT_WORKSPACE if workspace is None else workspace,
             compensate=compensate,
+            realtime=realtime,
             **_zenoh_options(zenoh, zenoh_connect, zenoh_listen, name, reference_timeout, zenoh_scout, zenoh_config),
             **_ros2_options(ros2, ros_domain_id, ros2_router, rosbag),
         )
@@ -664,6 +674,7 @@ def fleet(
         None, "--live/--no-live", help="a live table, one line per robot; default: when stdout is a terminal"
     ),
     dead_time: float = typer.Option(1.0, help="seconds without a good reply before a robot's link counts as lost"),
+    realtime: RealtimeOpt = True,
     zenoh: ZenohOpt = False,
     zenoh_connect: ZenohConnectOpt = None,
     zenoh_listen: ZenohListenOpt = None,
@@ -726,6 +737,7 @@ def fleet(
             zenoh_listen=tuple(zenoh_listen or ()),
             reference_timeout=reference_timeout,
             dead_time=dead_time,
+            realtime=realtime,
             overwrite=overwrite,
             zenoh_scout=zenoh_scout,
             zenoh_config=zenoh_config,

@@ -91,6 +91,7 @@ class FleetOptions:
     zenoh_listen: tuple[str, ...] = ()
     reference_timeout: float = 0.5
     dead_time: float = 1.0
+    realtime: bool = True  # each robot's stepping thread at real-time priority where allowed
     overwrite: bool = False  # replace existing logs and summaries (and the --mcap file)
     zenoh_scout: bool = False
     zenoh_config: Path | None = None
@@ -184,6 +185,7 @@ def robot_options(fleet: FleetOptions, log_dir: Path) -> list[RunOptions]:
                 jitter_ms=fleet.jitter_ms,
                 motor_lag=fleet.motor_lag,
                 dead_time=fleet.dead_time,
+                realtime=fleet.realtime,
                 name=name,
                 zenoh=fleet.zenoh or streamed,
                 zenoh_connect=fleet.zenoh_connect,
@@ -715,9 +717,10 @@ def _neighbours(others: OtherRobots, robot: RobotParams, timeout: float) -> Call
 
 def _steps(robot: FleetRobot, start: float, ts: float) -> None:
     try:
-        k = 0
-        while robot.session.step(k, start + k * ts):
-            k += 1
+        with robot.session.stepping_priority():
+            k = 0
+            while robot.session.step(k, start + k * ts):
+                k += 1
     finally:
         robot.close()  # dropped from the fleet: stopped now, not when the others end
 

@@ -96,6 +96,7 @@ _OPTIONAL = frozenset(
         "zenoh",
         "ros2",
         "signal",
+        "priority",
     }
 )
 # A fleet's safety keys: written whenever the fleet set them (0 is a value), absent otherwise.
@@ -144,6 +145,7 @@ class RunSummary:
     zenoh: dict[str, Any] | None = None  # name, received/rejected points and commands (with --zenoh)
     ros2: dict[str, Any] | None = None  # name, transport, received/rejected points (with --ros2, --rosbag)
     signal: str | None = None  # the stop signal that ended the run, e.g. "SIGTERM"
+    priority: str | None = None  # track: what the loop's thread ran at, "SCHED_FIFO 20" or "normal (why)"
     # a fleet with [safety] (docs/fleet-safety.md): the closest any other robot came (centre to centre, m),
     # the steps the filter changed this robot's command and those it stopped it; the filter's time p50/p99
     min_distance_m: float | None = None

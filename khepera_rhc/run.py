@@ -80,6 +80,7 @@ class RunOptions:
     ros_domain_id: int | None = None  # None: ROS_DOMAIN_ID, else 0
     ros2_router: str = "tcp/127.0.0.1:7447"  # with ros2 = "zenoh": rmw_zenohd's endpoint
     rosbag: Path | None = None  # a ROS 2 bag (MCAP) of the ROS 2 topics
+    realtime: bool = True  # track: the loop's thread at real-time priority where allowed (khepera_rhc/realtime.py)
 
 
 STREAMED = "zenoh"  # the trajectory argument of a reference streamed on khepera/NAME/reference
@@ -481,6 +482,7 @@ class RunSession:
         self._devices = contextlib.ExitStack()  # the device and the mock behind it
         self._zenoh = contextlib.ExitStack()  # a session of its own, when no fleet shares one
         self._close_lock = threading.Lock()
+        self.priority: str | None = None  # what the stepping thread ran at (track): the summary's `priority`
 
     @property
     def name(self) -> str:
@@ -613,9 +615,10 @@ class RunSession:
                 # Step 0's R leaves now, the schedule's lead before its deadline, as every later step's does.
                 start = self.loop.clock.monotonic() + self.loop.schedule.lead
                 ts = self.prepared.config.robot.sample_time
-                k = 0
-                while self.step(k, start + k * ts):
-                    k += 1
+                with self.stepping_priority():
+                    k = 0
+                    while self.step(k, start + k * ts):
+                        k += 1
         finally:
             if self.loop is not None:
                 with self._counting_cpu():
@@ -623,6 +626,18 @@ class RunSession:
             interrupts.disarm()  # the robot has been stopped; nothing may cut the rest short
             summary = self.close()
         return summary
+
+    @contextlib.contextmanager
+    def stepping_priority(self) -> Iterator[None]:
+        """The calling thread, which steps this robot, at real-time priority for the block where the system
+        allows it (track only: a simulation runs as fast as it can and must not hold a core)."""
+        if self.prepared.options.mode != RunMode.track:
+            yield
+            return
+        from khepera_rhc.realtime import realtime
+
+        with realtime(self.prepared.options.realtime) as self.priority:
+            yield
 
     def close(self) -> RunSummary:
         """Stop the robot (once), close the device and the log, write the summary, tell the observers."""
@@ -654,6 +669,7 @@ class RunSession:
                 summary.link = dataclasses.asdict(self.device.stats)
             cpu = time.process_time() - self._cpu_start if not self.cpu_of_thread else self._cpu
             summary.cpu_s = cpu
+            summary.priority = self.priority
             summary.observer_errors = list(self.watchers.errors) or None
             if options.mock:
                 summary.true_metrics, summary.true_metrics_error = _true_metrics(self.prepared)
@@ -804,7 +820,7 @@ def _default_device(
                     options.robot,
                     prepared.start_pose,
                     log_path=mock_log,
-                    extra_args=options.mock_args,
+                    extra_args=(*options.mock_args, *(() if options.realtime else ("--no-realtime",))),
                     overwrite=options.overwrite,
                 )
             )

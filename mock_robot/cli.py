@@ -274,6 +274,13 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="L,R",
         help="initial encoder counts, e.g. near 2**31 to exercise wrap-around",
     )
+    p.add_argument(
+        "--no-realtime",
+        dest="realtime",
+        action="store_false",
+        help="serve at normal priority (default: real-time priority, SCHED_FIFO, where the system allows it: "
+        "the mock stands for the robot's own computer, whose timing the PC's load does not touch)",
+    )
 
     _add_fault_options(
         p.add_argument_group("faults, true geometry, server behaviour (what --mock-args takes; random faults seeded)")
@@ -320,6 +327,20 @@ def _exit_with_parent() -> None:
     ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, signal.SIGTERM)
     if os.getppid() != int(parent):
         os.kill(os.getpid(), signal.SIGTERM)
+
+
+REALTIME_PRIORITY = 20  # SCHED_FIFO level, as khepera-rhc's loop takes
+
+
+def _take_realtime_priority() -> None:
+    """SCHED_FIFO for the server (one thread, a select loop that sleeps between requests) where the
+    system allows it (root, or an rtprio limit); else normal priority, silently. Children are not
+    given it (SCHED_RESET_ON_FORK)."""
+    setter = getattr(os, "sched_setscheduler", None)
+    if setter is None:
+        return
+    with contextlib.suppress(OSError):
+        setter(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(REALTIME_PRIORITY))
 
 
 def build_robot(args: argparse.Namespace, config: FaultConfig, start: float) -> WheelRobot:
@@ -378,6 +399,8 @@ def main(argv: Sequence[str] | None = None) -> None:
 
     stopper = Stopper()  # before READY: a SIGTERM right after it must still end us cleanly
     _exit_with_parent()
+    if args.realtime:
+        _take_realtime_priority()
     start = time.monotonic()
     robot = build_robot(args, faults_config, start)
     with contextlib.ExitStack() as stack:
