@@ -11,6 +11,7 @@ simulated clock, its controller fed by its odometry, every step's commands passe
     python benchmarks/fleet_safety.py figure [--out docs/figures/fleet-safety.png]
     python benchmarks/fleet_safety.py timing [--robots 4 16] [--steps 200]
     python benchmarks/fleet_safety.py crowd [--robots 3 4 5 6 8] [--steps 400]
+    python benchmarks/fleet_safety.py split [--steps 200]      # the Zenoh crossing in lockstep, two filters
 
 `timing` drives N robots on crossing lines through one point (N = 4, 16) and reports the filter's time per
 step (all robots at once) as a ratio to the `rhc` controller's step (one robot) in the same run.
@@ -212,6 +213,87 @@ def simulate(
             sent[i, k] = (left, right)
             devices[i].set_speeds(left, right)
     return outcome
+
+
+def two_processes(steps: int = 200, names: bool = True, radius: float = 0.5) -> Outcome:
+    """The Zenoh crossing in lockstep, without a network: four robots from a `radius` circle through its
+    centre, k1 and k3 filtered by one SafetyFilter, k2 and k4 by another, each filter seeing the other's
+    robots only as neighbours at their last published state (the pose read and the command sent one step
+    before, age Ts), as two fleet processes do. `names` False: the filters without the robots' names
+    (nobody gives way to a neighbour: the four jam in a ring)."""
+    from khepera_rhc.fleet_safety import Neighbour
+
+    scenario = line_scenario(4, radius)
+    members = scenario.members
+    robot = _robot()
+    ts = robot.sample_time
+    controllers, sources, devices, odometries = [], [], [], []
+    for member in members:
+        controller = make_controller(member.controller, robot)
+        start_controller(controller, ReferenceSource(member.trajectory, ts), member.start)
+        devices.append(IdealRobot(robot, member.start, SimClock()))
+        odometries.append(Odometry(robot, member.start, devices[-1].read_encoders()))
+        controllers.append(controller)
+        sources.append(ReferenceSource(member.trajectory, ts))
+    groups = [[0, 2], [1, 3]]  # k1, k3 | k2, k4
+    everyone = [m.name for m in members]
+    arena = Arena((-1.2, 1.2), (-1.2, 1.2))
+    filters = [
+        SafetyFilter(SafetyParams(), arena, [robot] * 2, [everyone[i] for i in group] if names else None)
+        for group in groups
+    ]
+    times = np.arange(steps) * ts
+    outcome = Outcome(
+        scenario,
+        True,
+        times,
+        np.zeros((4, steps, 3)),
+        np.array([[m.trajectory.position(t) for t in times] for m in members]),
+        np.zeros((4, steps, 2)),
+        np.zeros((4, steps), dtype=bool),
+        np.zeros((4, steps), dtype=bool),
+    )
+    published: tuple[np.ndarray, np.ndarray] | None = None  # every robot's last state: pose, command
+    for k in range(steps):
+        estimates, nominal = np.zeros((4, 3)), np.zeros((4, 2))
+        for i in range(4):
+            devices[i].clock.sleep_until(k * ts)
+            estimates[i] = odometries[i].update(devices[i].read_encoders())
+            outcome.poses[i, k] = devices[i].pose
+            command = controllers[i].step(estimates[i].copy(), sources[i].window(k, controllers[i].horizon))
+            nominal[i] = to_wheel_units(robot, command.wheels)
+        wheels = np.zeros((4, 2))
+        for group, shield in zip(groups, filters):
+            neighbours = []
+            if published is not None:
+                poses, commands = published
+                for o in (o for o in range(4) if o not in group):
+                    state = dict(zip(("x", "y", "theta"), poses[o]))
+                    state.update(cmd_left=commands[o, 0], cmd_right=commands[o, 1])
+                    neighbours.append(Neighbour.from_state(state, ts, robot, everyone[o]))
+            result = shield.filter(estimates[group], nominal[group], neighbours)
+            wheels[group] = result.wheels
+            outcome.changed[group, k], outcome.stopped[group, k] = result.changed, result.stopped
+        for i in range(4):
+            left, right = (int(round(w)) for w in wheels[i])
+            outcome.sent[i, k] = (left, right)
+            devices[i].set_speeds(left, right)
+        published = (estimates, outcome.sent[:, k].copy())
+    return outcome
+
+
+def two_process_rows(steps: int = 200) -> None:
+    """The docs' lockstep rows of the two-process crossing: without the robots' names, and with them."""
+    for names in (False, True):
+        outcome = two_processes(steps, names)
+        final = outcome.final_errors()
+        arrived = int(np.sum(final < 0.03))
+        print(
+            f"| two processes in lockstep, {'names' if names else 'no names (before)'} | "
+            f"{outcome.min_distance():.3f} m | {arrived} of 4 within 30 mm after {steps * _robot().sample_time:.0f} s "
+            f"(farthest {final.max() * 1000:.0f} mm) | {outcome.wheel_violations(_robot().max_speed)} |",
+            flush=True,
+        )
 
 
 def _robot():
@@ -558,7 +640,7 @@ def two_fleets(
     }
 
 
-def zenoh_rows(hold: float = 12.0) -> None:
+def zenoh_rows(hold: float = 20.0) -> None:
     """The docs' Zenoh row: two fleet processes, two robots each, crossing, the filter off and on."""
     figures = {}
     for label, safety in (("off", False), ("on", True)):
@@ -594,6 +676,8 @@ def main(argv: list[str] | None = None) -> int:
     runs = sub.add_parser("fleet", help="the examples through khepera-rhc fleet (--simulate, and 4 mock robots)")
     runs.add_argument("--simulated-only", action="store_true")
     sub.add_parser("zenoh", help="two fleet processes over Zenoh on the loopback, two robots each, crossing")
+    split = sub.add_parser("split", help="the Zenoh crossing in lockstep: two filters, each seeing neighbours")
+    split.add_argument("--steps", type=int, default=200)
     args = parser.parse_args(argv)
     if args.command == "table":
         table(args.json, Imperfections(args.latency, args.jitter, args.motor_lag))
@@ -603,6 +687,8 @@ def main(argv: list[str] | None = None) -> int:
         fleet_rows(args.simulated_only)
     elif args.command == "zenoh":
         zenoh_rows()
+    elif args.command == "split":
+        two_process_rows(args.steps)
     elif args.command == "crowd":
         crowd(args.robots, args.steps)
     else:

@@ -667,9 +667,9 @@ def _safety_gate(
         return None
     robots = [p.config.robot for p in prepared]
     params = replace(params, neighbour_timeout=fleet.reference_timeout)
-    shield = SafetyFilter(params, arena, robots) if fleet.safety else None
-    window = None if fleet.simulate else DECIDE_SHARE * robots[0].sample_time  # simulated: lockstep
     names, starts = [p.options.name for p in prepared], [p.start_pose for p in prepared]
+    shield = SafetyFilter(params, arena, robots, names) if fleet.safety else None
+    window = None if fleet.simulate else DECIDE_SHARE * robots[0].sample_time  # simulated: lockstep
     return SafetyGate(names, robots, starts, shield, window, params)
 
 
@@ -707,7 +707,7 @@ def _neighbours(others: OtherRobots, robot: RobotParams, timeout: float) -> Call
                 log.log(level, "neighbour %s %s: kept as an obstacle at its last pose %s", name, why, where)
             elif age <= timeout:
                 silent.discard(name)
-            out.append(Neighbour.from_state(state, age, robot))
+            out.append(Neighbour.from_state(state, age, robot, name))
         return out
 
     return neighbours

@@ -20,7 +20,11 @@ barrier for ever; a robot that is close to one in front of it and whose command 
 right a little (`SafetyParams.bias`), deterministically, so the pair passes left side to left side.
 
 Robots of other processes (`Neighbour`) are discs at their published centre moving at their last published
-velocity; one not heard from for `neighbour_timeout` is a static obstacle at its last position.
+velocity; one not heard from for `neighbour_timeout` is a static obstacle at its last position. A right
+turn cannot free robots of different processes (no process can move the other's robots: four of them jam
+in a ring), so there the names decide: a robot whose refused row is with a neighbour in front of it whose
+name sorts before its own gives way, backing off slowly (`SafetyParams.give_way`), until that one has passed
+(while it is in front and within 2 (D_s + l)).
 """
 
 from __future__ import annotations
@@ -68,6 +72,7 @@ class SafetyParams:
     gamma: float = 100.0  # the barrier gain, 1/(m^4 s) on h in m^2
     projection: float = 0.03  # m, l: how far ahead of the axle the barrier's point sits
     bias: float = 0.6  # rad/s, the right turn that breaks a symmetric deadlock
+    give_way: float = 0.027  # m/s, how fast a robot backs off for a neighbour of another process that goes first
     neighbour_timeout: float = 0.5  # s: a neighbour silent this long is a static obstacle
 
     @property
@@ -85,14 +90,16 @@ class Neighbour:
     vx: float = 0.0  # m/s
     vy: float = 0.0
     age: float = 0.0  # s since the pose was published (inf: a robot whose run ended, an obstacle for good)
+    name: str = ""  # its robot's name: of two robots of different processes, the one named first goes first
 
     @classmethod
-    def from_state(cls, state: Mapping[str, Any], age: float, robot: RobotParams) -> Neighbour:
+    def from_state(cls, state: Mapping[str, Any], age: float, robot: RobotParams, name: str = "") -> Neighbour:
         """From a robot's published state (its logged row: x, y, theta and the command it sent,
         cmd_left/cmd_right in speed units): its centre moves at v = s (u_L + u_R) / 2 along its heading."""
         speed = robot.speed_unit * (float(state["cmd_left"]) + float(state["cmd_right"])) / 2
         theta = float(state["theta"])
-        return cls(float(state["x"]), float(state["y"]), speed * math.cos(theta), speed * math.sin(theta), age)
+        vx, vy = speed * math.cos(theta), speed * math.sin(theta)
+        return cls(float(state["x"]), float(state["y"]), vx, vy, age, name)
 
 
 @dataclass(frozen=True)
@@ -104,6 +111,7 @@ class FilterResult:
     solve_ms: float  # the filter's time this step, building and solving included
     status: str = "free"  # "free" (nominal kept), "filtered" or "stopped" (some robots)
     biased: Array = field(default_factory=lambda: np.zeros(0, dtype=bool))  # (N,) turned right this step
+    giving_way: Array = field(default_factory=lambda: np.zeros(0, dtype=bool))  # (N,) backed off for a neighbour
 
 
 def nearest_distances(poses: Array, others: Array | None = None) -> Array:
@@ -143,9 +151,16 @@ def turn_units(robot: RobotParams, omega: float) -> Array:
 
 class SafetyFilter:
     """Barrier certificates for N robots (module docstring). `robots` gives each robot's geometry and
-    wheel limit; they share one sample time (the fleet's clock)."""
+    wheel limit; they share one sample time (the fleet's clock). `names`, the robots' names, order them
+    against the neighbours of other processes (who gives way); without names no robot gives way."""
 
-    def __init__(self, params: SafetyParams, arena: Arena | None, robots: Sequence[RobotParams]):
+    def __init__(
+        self,
+        params: SafetyParams,
+        arena: Arena | None,
+        robots: Sequence[RobotParams],
+        names: Sequence[str] | None = None,
+    ):
         if not robots:
             raise ValueError("a safety filter needs at least one robot")
         sample_times = {robot.sample_time for robot in robots}
@@ -155,6 +170,9 @@ class SafetyFilter:
         import scipy.sparse  # noqa: F401
 
         self.params, self.arena, self.robots = params, arena, list(robots)
+        if names is not None and len(names) != len(self.robots):
+            raise ValueError(f"{len(names)} names for {len(self.robots)} robots")
+        self.names = None if names is None else list(names)
         self.sample_time = sample_times.pop()
         self.limits = np.array([[r.max_speed, r.max_speed] for r in robots], dtype=float)
         self.scale = float(self.limits.max())  # QP variables in units / scale: O(1), well conditioned
@@ -180,16 +198,17 @@ class SafetyFilter:
         fixed = np.zeros(n, dtype=bool) if held is None else np.asarray(held, dtype=bool)
         problem = _Problem(self, poses, fixed, wanted, self._neighbours(neighbours))
         nearest = nearest_distances(poses, problem.neighbours)
-        biased = np.zeros(n, dtype=bool)
-        if problem.satisfied(wanted):
+        names = [nb.name for nb in neighbours]
+        biased, giving_way = np.zeros(n, dtype=bool), self._waiting(poses, problem.neighbours, names) & ~fixed
+        if not giving_way.any() and problem.satisfied(wanted):
             wheels, stopped, status = wanted, np.zeros(n, dtype=bool), "free"
         else:
-            target, biased = self._biased(problem, wanted, fixed)
+            target, biased, giving_way = self._biased(problem, wanted, fixed, names, giving_way)
             wheels, stopped = problem.solve(target)
             status = "stopped" if stopped.any() else "filtered"
         changed = np.any(np.abs(wheels - wanted) > CHANGE_TOLERANCE, axis=1)
         solve_ms = (time.perf_counter() - tick) * 1000
-        return FilterResult(wheels, changed, stopped, nearest, solve_ms, status, biased)
+        return FilterResult(wheels, changed, stopped, nearest, solve_ms, status, biased, giving_way)
 
     def _neighbours(self, neighbours: Sequence[Neighbour]) -> Array:
         """(M, 4): each neighbour's centre now and its velocity; a stale one is still."""
@@ -205,16 +224,48 @@ class SafetyFilter:
                 rows.append((nb.x + nb.vx * age, nb.y + nb.vy * age, nb.vx, nb.vy))
         return np.array(rows, dtype=float).reshape(-1, 4)
 
-    def _biased(self, problem: _Problem, wanted: Array, fixed: Array) -> tuple[Array, Array]:
+    def _waiting(self, poses: Array, neighbours: Array, neighbour_names: Sequence[str]) -> Array:
+        """(N,) bool: a neighbour named before the robot is in front of it and within 2 (D_s + l) centre to
+        centre (0.38 m), twice the distance its barrier keeps: the robot keeps backing off until that one
+        has passed, not only in the steps its command is refused (it would creep back at it in between)."""
+        waiting = np.zeros(len(poses), dtype=bool)
+        if self.names is None or not len(neighbours):
+            return waiting
+        within = 2 * (self.params.safe_distance + self.params.projection)
+        for i, (x, y, theta) in enumerate(poses):
+            towards = neighbours[:, :2] - (x, y)
+            distance = np.linalg.norm(towards, axis=1)
+            ahead = towards @ (math.cos(theta), math.sin(theta)) >= FACING * distance
+            first = np.array([self._goes_first(name, i) for name in neighbour_names])
+            waiting[i] = bool(np.any(ahead & first & (distance > 0) & (distance < within)))
+        return waiting
+
+    def _biased(
+        self, problem: _Problem, wanted: Array, fixed: Array, neighbour_names: Sequence[str], waiting: Array
+    ) -> tuple[Array, Array, Array]:
         """The nominal with a right turn for each free robot whose refused pair constraint has the other
-        robot (or neighbour) in front of it: the deadlock breaker, a function of the state alone."""
+        robot (or neighbour) in front of it, and backing off instead for one whose refused neighbour in
+        front is named before it: the deadlock breakers, functions of the state (and the names) alone."""
+        n = len(wanted)
         target = wanted.copy()
-        biased = np.zeros(len(wanted), dtype=bool)
-        for i in problem.facing_refused(wanted):
-            if not fixed[i]:
-                target[i] += turn_units(self.robots[i], -self.params.bias)
+        biased, giving_way = np.zeros(n, dtype=bool), waiting.copy()
+        for i, other in problem.facing_refused(wanted):
+            if fixed[i]:
+                continue
+            if other >= n and self._goes_first(neighbour_names[other - n], i):
+                giving_way[i] = True
+            else:
                 biased[i] = True
-        return np.clip(target, -self.limits, self.limits), biased
+        for turning in np.flatnonzero(biased & ~giving_way).tolist():
+            target[turning] += turn_units(self.robots[turning], -self.params.bias)
+        back = self.params.give_way / np.array([r.speed_unit for r in self.robots])
+        target[giving_way] = -back[giving_way, None]
+        return np.clip(target, -self.limits, self.limits), biased & ~giving_way, giving_way
+
+    def _goes_first(self, neighbour: str, i: int) -> bool:
+        """The neighbour of another process goes before robot i: its name sorts first (the same answer
+        in every process, so exactly one of the two gives way)."""
+        return self.names is not None and neighbour != "" and neighbour < self.names[i]
 
 
 class _Problem:
@@ -317,8 +368,9 @@ class _Problem:
     def satisfied(self, wheels: Array) -> bool:
         return bool(np.all(self.violations(wheels) <= FEASIBILITY_TOLERANCE * (1.0 + np.abs(self.b))))
 
-    def facing_refused(self, wheels: Array) -> list[int]:
-        """Robots whose violated pair row has the other one within +-60 deg of their heading."""
+    def facing_refused(self, wheels: Array) -> list[tuple[int, int]]:
+        """(robot, other) for each violated pair or neighbour row whose other party is within +-60 deg of
+        the robot's heading; other >= N is neighbour other - N."""
         violated = self.violations(wheels) > 0
         pairs = np.array([(i, j) for row, i, j in self.pair_rows if violated[row]], dtype=int).reshape(-1, 2)
         n = len(self.poses)
@@ -330,7 +382,7 @@ class _Problem:
         heading = np.column_stack([np.cos(self.poses[me, 2]), np.sin(self.poses[me, 2])])
         distance = np.linalg.norm(towards, axis=1)
         ahead = (distance > 0) & (np.einsum("pk,pk->p", heading, towards) >= FACING * distance)
-        return sorted(set(me[ahead].tolist()))
+        return sorted(set(zip(me[ahead].tolist(), other[ahead].tolist())))
 
     def solve(self, target: Array) -> tuple[Array, Array]:
         """The QP for every group at once; if it fails, each group on its own, and a failed group stops."""

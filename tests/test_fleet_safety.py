@@ -267,6 +267,46 @@ def test_head_on_robots_both_give_way_to_their_right():
     assert np.array_equal(again.wheels, result.wheels)
 
 
+def test_of_robots_of_two_processes_head_on_the_one_named_later_backs_off():
+    # k1 here, k2 a neighbour of another process 0.2 m ahead, both driving at each other: each process
+    # decides alone, and the names make their answers agree, k2 giving way and k1 turning right
+    pose, forward = [[0.0, 0.0, 0.0]], [[150.0, 150.0]]
+    ahead = [Neighbour(0.2, 0.0, vx=-0.1, name="k2")]
+    first = SafetyFilter(PARAMS, None, [DEFAULT_ROBOT], names=["k1"]).filter(pose, forward, ahead)
+    assert first.biased.tolist() == [True] and first.giving_way.tolist() == [False]
+    assert unicycle(DEFAULT_ROBOT, first.wheels[0])[1] < 0  # to the right
+    behind = [Neighbour(0.2, 0.0, vx=-0.1, name="k1")]
+    second = SafetyFilter(PARAMS, None, [DEFAULT_ROBOT], names=["k2"]).filter(pose, forward, behind)
+    assert second.giving_way.tolist() == [True] and second.biased.tolist() == [False]
+    v, omega = unicycle(DEFAULT_ROBOT, second.wheels[0])
+    assert v < 0 and abs(omega) < 1e-9  # straight back
+    # and still inside the neighbour's barrier: the point ahead keeps D_s + l from its centre
+    d = point(pose[0], PARAMS.projection) - np.array([0.2, 0.0])
+    h = d @ d - (PARAMS.safe_distance + PARAMS.projection) ** 2
+    pdot = point_velocity(DEFAULT_ROBOT, pose[0], second.wheels[0], PARAMS.projection) - np.array([-0.1, 0.0])
+    assert barrier(h, PARAMS.gamma) + 2 * d @ pdot >= -SLACK
+    # without names (or an unnamed neighbour) nobody gives way: the right turn, as within one process
+    unnamed = SafetyFilter(PARAMS, None, [DEFAULT_ROBOT]).filter(pose, forward, behind)
+    assert unnamed.biased.tolist() == [True] and not unnamed.giving_way.any()
+    # a neighbour beside, not ahead: no one gives way
+    beside = [Neighbour(0.0, 0.18, name="k1")]
+    assert not SafetyFilter(PARAMS, None, [DEFAULT_ROBOT], names=["k2"]).filter(pose, forward, beside).giving_way.any()
+
+
+def test_two_processes_in_lockstep_jam_without_the_names_and_pass_with_them():
+    """The Zenoh crossing without a network: two filters, each seeing the other's two robots only as
+    neighbours at their last published state. A right turn alone leaves the four in a ring around the
+    centre (no process can turn the other's robots); the names make one of each pair give way."""
+    fleet_safety = benchmark("fleet_safety")
+    jammed = fleet_safety.two_processes(200, names=False)
+    assert jammed.min_distance() >= PARAMS.diameter
+    assert np.all(jammed.final_errors() > 0.3)  # all four stuck short of the centre
+    passed = fleet_safety.two_processes(200, names=True)
+    assert passed.min_distance() >= PARAMS.diameter
+    assert passed.wheel_violations(DEFAULT_ROBOT.max_speed) == 0 and not passed.stopped.any()
+    assert np.all(passed.final_errors() < 0.03)  # every robot through the centre and at its goal
+
+
 def test_robots_side_by_side_are_not_biased():
     # the other robot beside, not in front: a refused command is slowed, not turned
     shield = SafetyFilter(PARAMS, None, [DEFAULT_ROBOT, DEFAULT_ROBOT])

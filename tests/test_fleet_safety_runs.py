@@ -198,9 +198,10 @@ def test_two_mock_robots_head_on_in_real_time_keep_apart(tmp_path):
 def test_two_fleet_processes_over_zenoh_keep_their_robots_apart(tmp_path):
     """Two `fleet --simulate --zenoh` processes on the loopback, two robots each, on crossing lines; a
     planner (this test) streams their references in real time. Each fleet's filter sees the other's
-    robots as neighbours: no two robots, of one process or of two, come within D = 0.14 m."""
+    robots as neighbours: no two robots, of one process or of two, come within D = 0.14 m, and the ones
+    named later give way, so that all four pass the centre and arrive (10 s of crossing, 18 s at the goal)."""
     pytest.importorskip("zenoh")
-    outcome = benchmark("fleet_safety").two_fleets(tmp_path, safety=True, hold=1.5, timeout=90.0)
+    outcome = benchmark("fleet_safety").two_fleets(tmp_path, safety=True, hold=18.0, timeout=90.0)
     assert outcome["returncodes"] == {"a": 0, "b": 0}, outcome["stderr"]
     assert outcome["min_distance_across_m"] >= DIAMETER
     assert outcome["min_distance_within_m"] >= DIAMETER
@@ -213,6 +214,7 @@ def test_two_fleet_processes_over_zenoh_keep_their_robots_apart(tmp_path):
     # the processes' robots do meet: the filter acted on the neighbours in each process
     assert all(summaries[n]["safety_steps"] > 0 for n in ("k2", "k4"))
     assert min(s["min_distance_m"] for s in summaries.values()) < 0.4
+    assert outcome["final_error_max_m"] < 0.03  # no jam: every robot at its goal
 
 
 # --- the gate itself: one filter call a step, a late robot held ------------------------------------------
