@@ -841,9 +841,16 @@ def compare(
 
 @app.command()
 def report(
-    log: Path = typer.Argument(..., help="a run log CSV written by track or simulate, or a ROS 2 bag DIR (--rosbag)"),
+    logs: list[Path] = typer.Argument(
+        ...,
+        metavar="LOG",
+        help="a run log CSV written by track or simulate; a fleet's --log-dir DIR or several of its robots' "
+        "CSVs; or a ROS 2 bag DIR (--rosbag)",
+    ),
     plot: Path | None = typer.Option(
-        None, help="draw trajectory vs reference, wheel speeds, orientation and error to this PNG"
+        None,
+        help="draw trajectory vs reference, wheel speeds, orientation and error to this PNG; for a fleet, every "
+        "robot's path, body and safety disc and the closest approach",
     ),
     mcap: Path | None = typer.Option(
         None,
@@ -852,10 +859,12 @@ def report(
     ),
     overwrite: bool = typer.Option(False, "--overwrite", help="allow replacing an existing --plot or --mcap file"),
 ) -> None:
-    """Tracking indices of a logged run, and optionally the four-panel figure or an MCAP file for Foxglove."""
+    """Tracking indices of a logged run, and optionally the four-panel figure or an MCAP file for Foxglove.
+    Of a fleet (its log directory, or its robots' logs): every robot's indices, the closest approach, and
+    the fleet's figure."""
     from khepera_rhc.report import run_report
 
-    _guarded(lambda: run_report(log, plot, mcap, overwrite))
+    _guarded(lambda: run_report(logs, plot, mcap, overwrite))
 
 
 @app.command()

@@ -339,9 +339,10 @@ class SafetyGate:
         window: float | None,
         params: SafetyParams,
         neighbours: Callable[[], Sequence[Neighbour]] = lambda: (),
+        arena: Arena | None = None,
     ):
         self.names = list(names)
-        self.params = params
+        self.params, self.arena = params, arena
         self.robots = list(robots)
         self.shield, self.window, self.neighbours = shield, window, neighbours
         self.sample_time = self.robots[0].sample_time
@@ -473,14 +474,26 @@ class SafetyGate:
         return None if self.shield is not None else no_safety_warning(self.closest, self.params.diameter)
 
     def summary_fields(self, name: str) -> dict[str, Any]:
-        """Robot `name`'s summary keys: min_distance_m, and with the filter on safety_steps, safety_stops
-        and the filter's solve time p50/p99 (the fleet's: one call a step for every robot)."""
+        """Robot `name`'s summary keys: min_distance_m, the fleet file's [safety] and [arena] as used, and
+        with the filter on safety_steps, safety_stops and the filter's solve time p50/p99 (the fleet's: one
+        call a step for every robot)."""
+        params = self.params
+        used = {
+            "safety_filter": {
+                "on": self.shield is not None,
+                "diameter": params.diameter,
+                "margin": params.margin,
+                "gamma": params.gamma,
+                "safe_distance_m": params.safe_distance,
+            },
+            "arena": None if self.arena is None else {"x": list(self.arena.x), "y": list(self.arena.y)},
+        }
         with self._done_lock:
             fields = self.tally.fields(self._index[name])
             if self.shield is None:
-                return {"min_distance_m": fields["min_distance_m"]}
+                return {"min_distance_m": fields["min_distance_m"], **used}
             p50, p99 = self.tally.solve_ms_p50_p99()
-            return {**fields, "safety_solve_ms": {"p50": p50, "p99": p99}}
+            return {**fields, "safety_solve_ms": {"p50": p50, "p99": p99}, **used}
 
 
 def _units(value: float, robot: RobotParams) -> int:
@@ -543,6 +556,7 @@ def run_fleet(
                 cpu_of_thread=True,
                 command_gate=None if safety is None else safety.for_robot(p.options.name),
                 summary_fields=None if safety is None else functools.partial(safety.summary_fields, p.options.name),
+                safe_distance=None if safety is None or safety.shield is None else safety.params.safe_distance,
             )
         robots.append(FleetRobot(session, gate=gate, safety=safety))
     with contextlib.ExitStack() as stack:
@@ -607,23 +621,14 @@ def _check_plot(plot: Path, overwrite: bool) -> None:
 
 
 def draw_paths(fleet: FleetOptions, robots: Sequence[FleetRobot]) -> Path:
-    """--plot: every robot's logged path in one figure, the arena and the bodies at the closest instant."""
-    from khepera_rhc.plots import draw_fleet
+    """--plot: every robot's logged path in one figure, the arena, the bodies and safety discs (from the
+    summaries just written) at the start, the end and the closest approach: `report DIR`'s figure."""
+    from khepera_rhc.plots import draw_fleet_logs
 
     assert fleet.plot is not None
-    arena, params = parse_safety(read_fleet_file(fleet.path), str(fleet.path))
     logs = {robot.name: robot.session.log.path for robot in robots if robot.session.log is not None}
-    filtered = "off" if params is None or not fleet.safety else "on"
     mode = "simulated" if fleet.simulate else "real time"
-    return draw_fleet(
-        logs,
-        fleet.plot,
-        None if arena is None else (arena.x, arena.y),
-        None if params is None else params.diameter,
-        None if params is None else params.safe_distance,
-        title=f"{fleet.path.name}, {len(logs)} robots, {mode}, safety filter {filtered}",
-        overwrite=fleet.overwrite,
-    )
+    return draw_fleet_logs(logs, fleet.plot, f"{fleet.path.name} ({mode})", fleet.overwrite)
 
 
 def _gate_for(gate: SenseGate, name: str) -> Callable[[int], None]:
@@ -670,7 +675,7 @@ def _safety_gate(
     names, starts = [p.options.name for p in prepared], [p.start_pose for p in prepared]
     shield = SafetyFilter(params, arena, robots, names) if fleet.safety else None
     window = None if fleet.simulate else DECIDE_SHARE * robots[0].sample_time  # simulated: lockstep
-    return SafetyGate(names, robots, starts, shield, window, params)
+    return SafetyGate(names, robots, starts, shield, window, params, arena=arena)
 
 
 def _simulated(paced_origin: float | None, seed: int) -> DeviceFactory:

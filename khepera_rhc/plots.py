@@ -11,6 +11,7 @@ import io
 import json
 import math
 from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any  # Any: rows and summaries as JSON-like data (read_log's strings, the summary's values)
 
@@ -352,93 +353,253 @@ def draw_umbmark(
     return _save(fig, out_path, overwrite)
 
 
+BODY_DIAMETER = 0.14  # m, the Khepera IV's body: the fleet figure's discs when no summary says otherwise
+FLEET_COLUMNS = ("k", "t", "x", "y", "theta", "x_ref", "y_ref")  # what the fleet figure needs of each log
+
+
+@dataclass(frozen=True)
+class FleetGeometry:
+    """What the fleet figure draws besides the paths: the body, D_s, the arena, and where they came from."""
+
+    diameter: float = BODY_DIAMETER  # m
+    safe_distance: float | None = None  # m, D_s = diameter + margin (None: not known)
+    arena: tuple[tuple[float, float], tuple[float, float]] | None = None  # ((xmin, xmax), (ymin, ymax)), m
+    filter_on: bool | None = None  # the safety filter was on (False: --no-safety; None: not known)
+    source: str = "no fleet summary: the Khepera IV's 0.14 m body, D_s and the arena not known"
+
+
+def fleet_geometry(summaries: Mapping[str, Mapping[str, Any] | None]) -> FleetGeometry:
+    """The fleet's [safety] and [arena] from its robots' summaries (`safety_filter`, `arena`), the first
+    robot's that has them; a summary is input, so a value that is not plausible is not used."""
+    for name, summary in summaries.items():
+        safety = summary.get("safety_filter") if isinstance(summary, Mapping) else None
+        if not isinstance(safety, Mapping):
+            continue
+        diameter, safe = safety.get("diameter"), safety.get("safe_distance_m")
+        if not (_positive(diameter) and _positive(safe)):
+            continue
+        arena = _arena_of(summary.get("arena") if isinstance(summary, Mapping) else None)
+        on = safety.get("on")
+        return FleetGeometry(
+            float(diameter),  # type: ignore[arg-type]
+            float(safe),  # type: ignore[arg-type]
+            arena,
+            on if isinstance(on, bool) else None,
+            f"diameter, D_s and arena from {name}'s summary (the fleet file's [safety] and [arena])",
+        )
+    return FleetGeometry()
+
+
+def _positive(value: Any) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value) and 0 < value < 10
+
+
+def _arena_of(value: Any) -> tuple[tuple[float, float], tuple[float, float]] | None:
+    if not isinstance(value, Mapping):
+        return None
+    sides = []
+    for axis in ("x", "y"):
+        pair = value.get(axis)
+        if not (isinstance(pair, list) and len(pair) == 2 and all(isinstance(v, int | float) for v in pair)):
+            return None
+        low, high = float(pair[0]), float(pair[1])
+        if not (math.isfinite(low) and math.isfinite(high) and low < high):
+            return None
+        sides.append((low, high))
+    return sides[0], sides[1]
+
+
+@dataclass(frozen=True)
+class Closest:
+    """The closest two robots of the figure came, centre to centre, at one step k of the fleet's clock."""
+
+    distance: float
+    k: int
+    t: float
+    first: str
+    second: str
+
+
+def closest_pair(robots: Mapping[str, Mapping[str, np.ndarray]]) -> Closest | None:
+    """The poses at equal k (one fleet, one clock); None for fewer than two robots with common steps."""
+    best: Closest | None = None
+    names = list(robots)
+    for a, first in enumerate(names):
+        for second in names[a + 1 :]:
+            one, two = robots[first], robots[second]
+            common, i, j = np.intersect1d(one["k"], two["k"], return_indices=True)
+            gaps = np.hypot(one["x"][i] - two["x"][j], one["y"][i] - two["y"][j])
+            if not np.isfinite(gaps).any():
+                continue
+            at = int(np.nanargmin(gaps))
+            if best is None or gaps[at] < best.distance:
+                best = Closest(float(gaps[at]), int(common[at]), float(one["t"][i[at]]), first, second)
+    return best
+
+
+def nearest_by_step(robots: Mapping[str, Mapping[str, np.ndarray]], name: str) -> np.ndarray:
+    """Robot `name`'s distance to the nearest other robot of the figure at each of its steps (inf: none)."""
+    mine = robots[name]
+    nearest = np.full(len(mine["k"]), np.inf)
+    for other, cols in robots.items():
+        if other == name:
+            continue
+        _, i, j = np.intersect1d(mine["k"], cols["k"], return_indices=True)
+        gaps = np.hypot(mine["x"][i] - cols["x"][j], mine["y"][i] - cols["y"][j])
+        nearest[i] = np.fmin(nearest[i], gaps)
+    return nearest
+
+
 def draw_fleet(
-    logs: Mapping[str, Path],
+    robots: Mapping[str, Mapping[str, np.ndarray]],
     out_path: Path,
-    arena: tuple[tuple[float, float], tuple[float, float]] | None = None,
-    diameter: float | None = None,
-    safe_distance: float | None = None,
+    geometry: FleetGeometry = FleetGeometry(),
     title: str = "fleet",
     overwrite: bool = False,
 ) -> Path:
-    """Every robot of a fleet in one figure: its path (solid, from its log) and its reference (dotted), o
-    its start, x its last reference point, the arena's rectangle, and every robot's body (and D_s / 2,
-    dashed) at the instant two robots came closest (the logs' `nearest_m`, else the poses at equal k)."""
+    """Every robot of a fleet in one figure (`fleet --plot` and `report` of a fleet's logs draw this).
+
+    Left, the floor: each robot's reference (dotted) and travelled path (solid), the arena's rectangle,
+    and each robot's body (diameter) with its safety disc (D_s, dashed: two robots' safety discs touch
+    when their centres are D_s apart) at its start, at its end and, filled, at the closest approach, whose
+    two centres are joined. Right, each robot's distance to the nearest other robot over time, against
+    the diameter (bodies touch) and D_s. `robots[name]` holds FLEET_COLUMNS as arrays, at equal k on one
+    clock; an existing file is replaced only with `overwrite`."""
     try:
         import matplotlib
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
-        from matplotlib.patches import Circle, Rectangle
+        from matplotlib.lines import Line2D
+        from matplotlib.patches import Circle, Patch, Rectangle
     except ImportError:
         raise UsageError(MATPLOTLIB_MISSING) from None
-    from khepera_rhc.runlog import read_log
 
-    columns = {}
-    for name, path in logs.items():
-        try:
-            columns[name] = to_columns(read_log(path), ("k", "x", "y", "theta", "x_ref", "y_ref", "nearest_m"))
-        except (OSError, ValueError) as exc:
-            raise UsageError(f"cannot read the run log {path}: {exc}") from None
-    closest_k, closest = _closest_step(columns)
-    fig, ax = plt.subplots(figsize=(7.5, 7.0))
-    if arena is not None:
-        (x0, x1), (y0, y1) = arena
-        ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, color="0.4", lw=1.2, label="arena"))
+    cols = {name: {c: np.asarray(v[c], dtype=float) for c in FLEET_COLUMNS} for name, v in robots.items()}
+    cols = {name: c for name, c in cols.items() if len(c["k"])}
+    if not cols:
+        raise UsageError("the fleet's logs have no steps to draw")
+    closest = closest_pair(cols)
+    radius, safe = geometry.diameter / 2, geometry.safe_distance
+    fig, (ax, ax_d) = plt.subplots(1, 2, figsize=(14, 7.2), width_ratios=[1.15, 1], constrained_layout=True)
+    if geometry.arena is not None:
+        (x0, x1), (y0, y1) = geometry.arena
+        ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, color="0.35", lw=1.4, zorder=1))
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
-    for number, (name, cols) in enumerate(columns.items()):
+
+    def disc(x: float, y: float, theta: float, colour: str, instant: str) -> None:
+        body = Circle((x, y), radius, color=colour, lw=1.3, zorder=4)
+        if instant == "closest":
+            body.set(fill=True, alpha=0.35)
+        else:
+            body.set(fill=False, ls=":" if instant == "start" else "-", alpha=0.8)
+        ax.add_patch(body)
+        if safe is not None:
+            ring = Circle((x, y), safe / 2, fill=False, color=colour, lw=0.9, ls="--", zorder=4)
+            ring.set_alpha(0.9 if instant == "closest" else 0.45)
+            ax.add_patch(ring)
+        if math.isfinite(theta) and instant == "closest":
+            tip = (x + 0.9 * radius * math.cos(theta), y + 0.9 * radius * math.sin(theta))
+            ax.annotate("", xy=tip, xytext=(x, y), arrowprops={"arrowstyle": "->", "color": colour, "lw": 1.4})
+
+    handles: list[Any] = []  # Any: matplotlib's legend handles (lines and patches)
+    for number, (name, c) in enumerate(cols.items()):
         colour = colours[number % len(colours)]
-        ax.plot(cols["x_ref"], cols["y_ref"], ls=":", color=colour, lw=1)
-        ax.plot(cols["x"], cols["y"], color=colour, lw=1.8, label=name)
-        if len(cols["x"]):
-            ax.plot(cols["x"][0], cols["y"][0], "o", color=colour, ms=6)
-        finite = np.isfinite(cols["x_ref"]) & np.isfinite(cols["y_ref"])
-        if finite.any():
-            ax.plot(cols["x_ref"][finite][-1], cols["y_ref"][finite][-1], "x", color=colour, ms=9, mew=2)
-        at = np.flatnonzero(cols["k"] == closest_k)
-        if diameter is not None and at.size:
-            x, y, theta = (float(cols[c][at[0]]) for c in ("x", "y", "theta"))
-            ax.add_patch(Circle((x, y), diameter / 2, fill=False, color=colour, lw=1.2))
-            if safe_distance is not None:
-                ax.add_patch(Circle((x, y), safe_distance / 2, fill=False, color=colour, lw=0.6, ls="--"))
-            ax.arrow(
-                x, y, 0.6 * diameter * math.cos(theta), 0.6 * diameter * math.sin(theta), color=colour, width=0.004
-            )
-    caption = f"{title}\nsolid: the robots' paths (odometry); dotted: their references; o start, x goal"
-    if math.isfinite(closest):
-        caption += f"\nclosest {closest:.3f} m centre to centre, at step {closest_k}"
-        if diameter is not None:
-            caption += " (bodies drawn then; dashed: D_s / 2)"
-    ax.set_title(caption, fontsize=9)
-    ax.set_aspect("equal")
+        ax.plot(c["x_ref"], c["y_ref"], ls=(0, (1, 2)), color=colour, lw=1.2, zorder=2)
+        ax.plot(c["x"], c["y"], color=colour, lw=1.9, zorder=3)
+        handles.append(Line2D([], [], color=colour, lw=1.9, label=name))
+        finite = np.flatnonzero(np.isfinite(c["x"]) & np.isfinite(c["y"]))
+        if finite.size:
+            first, last = finite[0], finite[-1]
+            disc(c["x"][first], c["y"][first], c["theta"][first], colour, "start")
+            disc(c["x"][last], c["y"][last], c["theta"][last], colour, "end")
+        if closest is not None:
+            at = np.flatnonzero(c["k"] == closest.k)
+            if at.size and np.isfinite(c["x"][at[0]]) and np.isfinite(c["y"][at[0]]):
+                disc(c["x"][at[0]], c["y"][at[0]], c["theta"][at[0]], colour, "closest")
+        # widest first: robots at the same distance (a symmetric scenario) stay visible one over another
+        width = 1.3 + 2.4 * (len(cols) - 1 - number) / max(len(cols) - 1, 1)
+        ax_d.plot(c["t"], nearest_by_step(cols, name), color=colour, lw=width, label=name)
+    grey = "0.3"
+    handles += [
+        Line2D([], [], color=grey, lw=1.9, label="travelled path (log)"),
+        Line2D([], [], color=grey, lw=1.2, ls=(0, (1, 2)), label="reference"),
+        Line2D([], [], color=grey, lw=1.3, ls=":", marker="o", mfc="none", ms=9, label="body at the start"),
+        Line2D([], [], color=grey, lw=0, marker="o", mfc="none", ms=9, label="body at the end"),
+    ]
+    if closest is not None:
+        handles.append(Patch(color=grey, alpha=0.35, label=f"body at the closest approach, t = {closest.t:.2f} s"))
+    if safe is not None:
+        handles.append(Line2D([], [], color=grey, lw=0.9, ls="--", label=f"safety disc, D_s = {safe:.3f} m"))
+    if geometry.arena is not None:
+        handles.append(Patch(fill=False, edgecolor="0.35", lw=1.4, label="arena"))
+    if closest is not None:
+        one, two = cols[closest.first], cols[closest.second]
+        i, j = np.flatnonzero(one["k"] == closest.k)[0], np.flatnonzero(two["k"] == closest.k)[0]
+        ax.plot([one["x"][i], two["x"][j]], [one["y"][i], two["y"][j]], color="black", lw=1.2, zorder=5)
+        ax.annotate(
+            f"{closest.distance:.3f} m",
+            xy=((one["x"][i] + two["x"][j]) / 2, (one["y"][i] + two["y"][j]) / 2),
+            xytext=(8, 8),
+            textcoords="offset points",
+            fontsize=10,
+            fontweight="bold",
+            zorder=6,
+            bbox={"boxstyle": "round,pad=0.2", "fc": "white", "ec": "0.6", "alpha": 0.9},
+        )
+    if geometry.arena is not None:  # the floor's rectangle fixes the view
+        (x0, x1), (y0, y1) = geometry.arena
+        pad = 0.04 * max(x1 - x0, y1 - y0)
+        ax.set_xlim(x0 - pad, x1 + pad)
+        ax.set_ylim(y0 - pad, y1 + pad)
+        ax.set_aspect("equal", adjustable="box")
+    else:
+        ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x (m, arena frame)")
     ax.set_ylabel("y (m)")
+    ax.set_title("the floor: paths, and the bodies and safety discs at three instants")
     ax.grid(alpha=0.3)
-    ax.legend(loc="upper right", fontsize=8)
-    fig.tight_layout()
+    ax.legend(handles=handles, loc="upper left", fontsize=8, framealpha=0.9)
+
+    ax_d.axhline(geometry.diameter, color="black", lw=1.4, label=f"bodies touch ({geometry.diameter:.2f} m)")
+    if safe is not None:
+        ax_d.axhline(safe, color="black", lw=1.1, ls="--", label=f"D_s = {safe:.3f} m (the filter's distance)")
+    if closest is not None:
+        ax_d.axvline(closest.t, color="0.4", lw=0.9, ls=":")
+        ax_d.plot(closest.t, closest.distance, "o", color="black", ms=6, zorder=5)
+        ax_d.annotate(
+            f"closest {closest.distance:.3f} m\n{closest.first}-{closest.second}, t = {closest.t:.2f} s",
+            xy=(closest.t, closest.distance),
+            xytext=(12, 24),
+            textcoords="offset points",
+            fontsize=9,
+            arrowprops={"arrowstyle": "-", "color": "0.4"},
+        )
+    gaps = np.concatenate([line.get_ydata() for line in ax_d.lines if len(line.get_xdata()) > 2] or [np.zeros(1)])
+    top = float(np.max(gaps[np.isfinite(gaps)], initial=geometry.diameter))
+    ax_d.set_ylim(0, 1.3 * max(top, safe or 0.0, geometry.diameter))  # room above the curves for the legend
+    ax_d.set_xlabel("time (s)")
+    ax_d.set_ylabel("distance to the nearest other robot, centre to centre (m)")
+    ax_d.set_title("distance to the nearest robot (the poses at equal k)")
+    ax_d.grid(alpha=0.3)
+    ax_d.legend(loc="upper right", fontsize=8, framealpha=0.9)
+    line = f"closest {closest.distance:.3f} m, {closest.first} and {closest.second}" if closest else "one robot"
+    filtered = {True: "safety filter on", False: "safety filter off (--no-safety)", None: ""}[geometry.filter_on]
+    fig.suptitle(
+        f"{title}: {len(cols)} robots{', ' + filtered if filtered else ''}; {line}\n{geometry.source}", fontsize=11
+    )
     return _save(fig, out_path, overwrite)
 
 
-def _closest_step(columns: Mapping[str, Mapping[str, np.ndarray]]) -> tuple[int, float]:
-    """(k, m) of the closest approach: the logs' smallest `nearest_m`, or the poses at equal k."""
-    best_k, best = -1, math.inf
-    for cols in columns.values():
-        nearest = cols["nearest_m"]
-        if np.isfinite(nearest).any():
-            at = int(np.nanargmin(nearest))
-            if nearest[at] < best:
-                best_k, best = int(cols["k"][at]), float(nearest[at])
-    if best_k >= 0:
-        return best_k, best
-    names = list(columns)
-    for a, first in enumerate(names):
-        for second in names[a + 1 :]:
-            one, two = columns[first], columns[second]
-            common, i, j = np.intersect1d(one["k"], two["k"], return_indices=True)
-            if not common.size:
-                continue
-            gaps = np.hypot(one["x"][i] - two["x"][j], one["y"][i] - two["y"][j])
-            if np.isfinite(gaps).any() and np.nanmin(gaps) < best:
-                at = int(np.nanargmin(gaps))
-                best_k, best = int(common[at]), float(gaps[at])
-    return best_k, best
+def draw_fleet_logs(logs: Mapping[str, Path], out_path: Path, title: str, overwrite: bool = False) -> Path:
+    """`fleet --plot`: its robots' logs (and the summaries beside them) read and drawn by `draw_fleet`."""
+    from khepera_rhc.runlog import read_log
+
+    robots, summaries = {}, {}
+    for name, path in logs.items():
+        try:
+            robots[name] = to_columns(read_log(path), FLEET_COLUMNS)
+        except (OSError, ValueError) as exc:
+            raise UsageError(f"cannot read the run log {path}: {exc}") from None
+        summaries[name] = summary_beside(path)
+    return draw_fleet(robots, out_path, fleet_geometry(summaries), title, overwrite)

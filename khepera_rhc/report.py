@@ -1,5 +1,8 @@
 """`khepera-rhc report LOG.csv [--plot PATH.png]`: the indices and the figure of any logged run.
 
+`report DIR` (a fleet's --log-dir) or `report A.csv B.csv ...` (its robots' logs) reports every robot and
+the fleet's closest approach; its --plot is the fleet's figure (plots.draw_fleet, as `fleet --plot`).
+
 Light on purpose: csv, numpy and the run log; no controller, no cvxpy. matplotlib only with --plot, the
 Foxglove SDK only with --mcap.
 """
@@ -15,6 +18,7 @@ import stat
 import sys
 import time
 from collections import Counter
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any  # Any: the report and the summary beside the log as JSON-like data
@@ -37,6 +41,8 @@ OPTIONAL = (
     "period_ms",
     "t_sample",
     "delay_ms",
+    "safety",
+    "nearest_m",
 )
 
 
@@ -284,6 +290,10 @@ def describe(run: LoggedRun) -> dict[str, Any]:
         out["violations"] = int(np.sum(over))
     if "clamped" in cols:
         out["clamped"] = int(np.nansum(cols["clamped"]))
+    if "safety" in cols and np.isfinite(cols["safety"]).any():  # a fleet's robot with the filter on
+        out["safety_steps"] = int(np.nansum(cols["safety"]))
+    if "nearest_m" in cols and np.isfinite(cols["nearest_m"]).any():
+        out["min_distance_m"] = float(np.nanmin(cols["nearest_m"]))
     for name in ("period_ms", "solve_ms"):
         if name in cols:
             p50, p99, pmax = percentiles([v for v in cols[name] if np.isfinite(v)], 50, 99, 100)
@@ -361,6 +371,13 @@ def format_report(info: dict[str, Any]) -> str:
         wheels.append(f"clamped steps {info['clamped']}")
     if wheels:
         lines.append("wheels: " + ", ".join(wheels))
+    safety = {  # a fleet's robot
+        "min_distance_m": "nearest other robot {:.3f} m centre to centre",
+        "safety_steps": "the filter changed the command in {} steps",
+    }
+    found = [text.format(info[key]) for key, text in safety.items() if key in info]
+    if found:
+        lines.append("safety: " + ", ".join(found))
     if info["statuses"]:
         counts = ", ".join(f"{k} {v}" for k, v in sorted(info["statuses"].items(), key=lambda kv: -kv[1]))
         lines.append(f"statuses: {counts}; fallbacks {info['fallbacks']}")
@@ -391,9 +408,16 @@ def report_files(log: Path, plot: Path | None = None) -> list[tuple[str, Path]]:
     return files + ([("the --plot figure", Path(plot))] if plot is not None else [])
 
 
-def run_report(log: Path, plot: Path | None, mcap: Path | None = None, overwrite: bool = False) -> dict[str, Any]:
+def run_report(
+    log: Path | Sequence[Path], plot: Path | None, mcap: Path | None = None, overwrite: bool = False
+) -> dict[str, Any]:
+    """`report`: one run's CSV, a ROS 2 bag DIR, or a fleet (its --log-dir, or several robots' CSVs)."""
     from khepera_rhc.ros2.bag import is_bag  # light: rosbags only when it is one
 
+    given = [Path(log)] if isinstance(log, str | os.PathLike) else [Path(p) for p in log]
+    if len(given) > 1 or (given and given[0].is_dir() and not is_bag(given[0])):
+        return report_fleet(given, plot, mcap, overwrite)
+    log = given[0]
     if is_bag(Path(log)):
         if plot is not None or mcap is not None:
             raise UsageError(f"{log} is a ROS 2 bag: report prints its indices; --plot and --mcap take a run's CSV")
@@ -425,6 +449,99 @@ def run_report(log: Path, plot: Path | None, mcap: Path | None = None, overwrite
         info["mcap"] = str(mcap)
         print(f"mcap: {mcap} ({steps} steps on the Foxglove channels)")
     return info
+
+
+def fleet_logs(given: Sequence[Path]) -> dict[str, Path]:
+    """A fleet's robots' logs by name: each path a CSV (its stem the robot's name, as the fleet writes
+    DIR/NAME.csv) or a fleet's --log-dir (its *.csv); UsageError with one line otherwise."""
+    from khepera_rhc.ros2.bag import is_bag
+
+    logs: dict[str, Path] = {}
+    for path in given:
+        if is_bag(path):
+            raise UsageError(f"{path} is a ROS 2 bag: report it alone (report {path})")
+        found = sorted(path.glob("*.csv")) if path.is_dir() else [path]
+        if path.is_dir() and not found:
+            raise UsageError(
+                f"{path} is a directory without run logs (*.csv) and not a ROS 2 bag: give a run's CSV, "
+                "a fleet's --log-dir or a ROS 2 bag"
+            )
+        for csv_path in found:
+            name = csv_path.stem
+            if name in logs:
+                if csv_path.resolve() == logs[name].resolve():
+                    continue
+                name = f"{csv_path.parent.name}/{csv_path.stem}"
+            if name in logs:
+                raise UsageError(f"{csv_path} and {logs[name]} would be one robot {name}: give each log once")
+            logs[name] = csv_path
+    return logs
+
+
+def report_fleet(
+    given: Sequence[Path], plot: Path | None, mcap: Path | None = None, overwrite: bool = False
+) -> dict[str, Any]:
+    """`report DIR` of a fleet's --log-dir, or `report A.csv B.csv ...`: each robot's report, the
+    fleet's closest approach (the poses at equal k), and with --plot the fleet's figure."""
+    from khepera_rhc.plots import FLEET_COLUMNS, closest_pair, fleet_geometry
+
+    logs = fleet_logs(given)
+    inputs = [(what, path) for log in logs.values() for what, path in report_files(log)]
+    if mcap is not None:
+        raise UsageError(
+            "--mcap converts one run's CSV (report NAME.csv --mcap OUT.mcap, once per robot); "
+            "`fleet --mcap` records every robot of a fleet in one file"
+        )
+    if plot is not None:
+        from khepera_rhc.outputs import check_output
+
+        check_output(Path(plot), "--plot", overwrite, inputs=[path for _, path in inputs])
+    needed = NEEDED + (PLOT_COLUMNS + FLEET_COLUMNS if plot is not None else ())
+    runs = {name: load_run(path, tuple(dict.fromkeys(needed))) for name, path in logs.items()}
+    described = {}
+    for name, run in runs.items():
+        info = describe(run)
+        print(format_report(info))
+        described[name] = info
+    geometry = fleet_geometry({name: run.summary for name, run in runs.items()})
+    tracks = {name: run.columns for name, run in runs.items() if {"k", "x", "y"} <= set(run.columns)}
+    closest = closest_pair(tracks) if len(tracks) > 1 else None
+    out: dict[str, Any] = {"robots": described, "geometry": geometry, "closest": closest}
+    print(format_fleet(out))
+    if plot is not None:
+        from khepera_rhc.plots import draw_fleet
+
+        title = given[0].name if len(given) == 1 else "fleet"
+        draw_fleet({name: run.columns for name, run in runs.items()}, Path(plot), geometry, title, overwrite)
+        out["plot"] = str(plot)
+        print(f"figure: {plot}")
+    return out
+
+
+def format_fleet(info: dict[str, Any]) -> str:
+    """The fleet's lines after its robots': the closest approach and the geometry it is judged by."""
+    robots, geometry, closest = info["robots"], info["geometry"], info["closest"]
+    lines = ["", f"fleet: {len(robots)} robots ({', '.join(robots)})"]
+    if closest is None:
+        lines.append("closest approach: not known (fewer than two robots with poses at common steps)")
+    else:
+        verdict = "the bodies touched" if closest.distance < geometry.diameter else "no contact"
+        lines.append(
+            f"closest approach: {closest.distance:.3f} m centre to centre, {closest.first} and {closest.second} "
+            f"at t = {closest.t:.2f} s (step {closest.k}); diameter {geometry.diameter:g} m: {verdict}"
+        )
+    logged = [r["min_distance_m"] for r in robots.values() if "min_distance_m" in r]
+    if logged and closest is not None and min(logged) < closest.distance - 1e-3:
+        lines.append(
+            f"note: the logs' nearest_m came to {min(logged):.3f} m: a robot not among these logs "
+            "(another process's, over Zenoh) came closer"
+        )
+    if geometry.safe_distance is not None:
+        state = {True: "on", False: "off (--no-safety)", None: "?"}[geometry.filter_on]
+        lines.append(f"safety filter {state}: D_s {geometry.safe_distance:.3f} m; {geometry.source}")
+    else:
+        lines.append(f"note: {geometry.source}")
+    return "\n".join(lines)
 
 
 def report_bag(path: Path) -> dict[str, Any]:
@@ -474,6 +591,9 @@ def convert_log(log: Path, out: Path, overwrite: bool = False, name: str | None 
     except UsageError as exc:
         raise UsageError(f"run log {log}: {exc}") from None
     summary = run.summary or {}
+    from khepera_rhc.plots import fleet_geometry
+
+    geometry = fleet_geometry({Path(log).stem: summary})  # a fleet's robot with its filter on: its D_s disc
     reference = np.column_stack([run.columns["x_ref"], run.columns["y_ref"]])
     reference = reference[np.all(np.isfinite(reference), axis=1)]
     info = RunInfo(
@@ -484,6 +604,7 @@ def convert_log(log: Path, out: Path, overwrite: bool = False, name: str | None 
         max_speed=speed_limit(summary),
         total_steps=len(rows),
         reference_path=reference,  # a finished run's whole reference is known: sent once, as live
+        safe_distance=geometry.safe_distance if geometry.filter_on else None,
     )
     with Sink(out, None, overwrite, report_files(log)) as sink:
         return record_rows(sink, info.name, rows, log_times_ns(rows, run.summary, log), info, run.summary)

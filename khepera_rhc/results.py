@@ -99,7 +99,7 @@ _OPTIONAL = frozenset(
     }
 )
 # A fleet's safety keys: written whenever the fleet set them (0 is a value), absent otherwise.
-_WHEN_SET = frozenset({"min_distance_m", "safety_steps", "safety_stops", "safety_solve_ms"})
+_WHEN_SET = frozenset({"min_distance_m", "safety_steps", "safety_stops", "safety_solve_ms", "safety_filter", "arena"})
 
 
 @dataclass
@@ -150,6 +150,10 @@ class RunSummary:
     safety_steps: int | None = None
     safety_stops: int | None = None
     safety_solve_ms: dict[str, float | None] | None = None
+    # the fleet file's [safety] as used: diameter, margin, gamma (m, m, -), safe_distance_m (D_s) and on
+    # (false: --no-safety); its [arena] (x, y as [min, max], m): what report draws a fleet's discs with
+    safety_filter: dict[str, Any] | None = None
+    arena: dict[str, list[float]] | None = None
 
     def as_dict(self) -> dict[str, Any]:
         """The summary as plain JSON values (enums as their strings), optional keys only when set."""

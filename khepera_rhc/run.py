@@ -441,6 +441,7 @@ class RunSession:
         cpu_of_thread: bool = False,
         command_gate: CommandGate | None = None,
         summary_fields: Callable[[], dict[str, Any]] | None = None,
+        safe_distance: float | None = None,
     ) -> None:
         from khepera_rhc.controllers import make_controller
         from khepera_rhc.loop import start_controller
@@ -463,6 +464,7 @@ class RunSession:
         self.after_sense = after_sense
         self.command_gate = command_gate  # a fleet's safety filter, between each step's decision and its command
         self.summary_fields = summary_fields  # a fleet's own summary keys (its safety filter's), set at close
+        self.safe_distance = safe_distance  # D_s of the fleet's safety filter, for the observers (RunInfo)
         # cpu_s: the process's CPU time for a run alone; in a fleet, the robot's own (the calls it made).
         self.cpu_of_thread = cpu_of_thread
         self._cpu = 0.0
@@ -535,7 +537,8 @@ class RunSession:
         try:  # a set-up that fails before the robot is connected leaves nothing behind (docs/interface.md)
             self.context = run_context(self.prepared, self.controller, self.log.path)
             self.watchers = Observers(self.observers)
-            self.watchers.on_start(run_info(self.prepared, self.source))
+            info = dataclasses.replace(run_info(self.prepared, self.source), safe_distance=self.safe_distance)
+            self.watchers.on_start(info)
         except BaseException:
             self.log.discard()
             self.log = None

@@ -70,6 +70,7 @@ def test_the_examples_collide_without_the_filter_and_keep_apart_with_it(tmp_path
     assert "they would have touched" in warning
     assert min(s["min_distance_m"] for s in summaries.values()) == pytest.approx(off, abs=1e-6)
     assert all("safety_steps" not in s for s in summaries.values())  # the filter was off
+    assert all(s["safety_filter"]["on"] is False for s in summaries.values())  # and the summaries say so
     assert all(row["safety"] == "" for r in rows.values() for row in r)
 
     figure = tmp_path / f"{name}.png"

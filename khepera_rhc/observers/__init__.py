@@ -39,6 +39,7 @@ class RunInfo:
     total_steps: int
     reference_path: np.ndarray | None = None  # (N, 2) m, the whole reference when known ahead; None if streamed
     rejected_points: Callable[[], int] | None = None  # a streamed reference: how many points it refused so far
+    safe_distance: float | None = None  # m, D_s of a fleet's safety filter when it is on (None: no filter)
 
 
 @dataclass(frozen=True)

@@ -4,7 +4,8 @@ the Foxglove WebSocket protocol (`--foxglove [HOST:]PORT`), with the Foxglove SD
 Channels per robot NAME, one message per logged step (the summary once), all in frame `world`:
 `/NAME/state` (JSON, the CSV row), `/NAME/pose` and `/NAME/reference` (`foxglove.PoseInFrame`),
 `/NAME/scene` (`foxglove.SceneUpdate`: reference path, travelled path, 140 mm footprint (red in a step
-whose command a fleet's safety filter changed), for `rhc` the
+whose command a fleet's safety filter changed) and, with a fleet's filter on, its translucent safety disc
+of diameter D_s (two robots' discs touch when their centres are D_s apart), for `rhc` the
 ellipsoid {xi : xi' Q_k^-1 xi <= 1} around r(k)), `/NAME/summary` (JSON). Log times are wall-clock
 nanoseconds, so the robots of a fleet line up.
 
@@ -37,6 +38,7 @@ if TYPE_CHECKING:
 FRAME = "world"
 FOOTPRINT_DIAMETER = 0.140  # m, the Khepera IV's body
 FOOTPRINT_HEIGHT = 0.058  # m
+SAFETY_DISC_HEIGHT = 0.004  # m: a flat disc on the floor under the body
 PATH_CHUNK = 64  # travelled-path points per scene entity: a step resends only the newest chunk
 FLUSH_EVERY_S = 1.0  # s of run time per MCAP chunk: a file cut short (a full disk, a kill) loses at most this
 DEFAULT_PORT = 8765
@@ -321,12 +323,14 @@ class RobotChannels(RunObserver):
 
     def __init__(self, sink: Sink, name: str):
         self.sink = sink
+        self.safe_distance: float | None = None  # RunInfo's, at the start
         self._open(name)
 
     # -- the observer --------------------------------------------------------------------------------
     def on_start(self, info: RunInfo) -> None:
         self.sink.open_recording()
         self.reference_path = None if info.reference_path is None else np.asarray(info.reference_path, float)
+        self.safe_distance = info.safe_distance
         self._heading = ReferenceHeading(initial_heading(self.reference_path))
         self._travelled: list[Any] = []
         self._streamed_reference: list[Any] = []  # a streamed reference (no path ahead): the points seen
@@ -366,6 +370,8 @@ class RobotChannels(RunObserver):
             "travelled": m.Color(r=0.1, g=0.45, b=0.95, a=1.0),
             "robot": m.Color(r=0.95, g=0.55, b=0.1, a=0.85),
             "filtered": m.Color(r=0.9, g=0.1, b=0.1, a=0.85),  # the safety filter changed this step's command
+            "safety": m.Color(r=0.95, g=0.55, b=0.1, a=0.2),  # the safety disc, D_s
+            "safety-filtered": m.Color(r=0.9, g=0.1, b=0.1, a=0.3),
             "heading": m.Color(r=0.1, g=0.1, b=0.1, a=1.0),
             "ellipsoid": m.Color(r=0.2, g=0.75, b=0.3, a=0.25),
         }
@@ -458,7 +464,18 @@ class RobotChannels(RunObserver):
             head_diameter=0.025,
             color=self._colors["heading"],
         )
-        return m.SceneEntity(timestamp=stamp, frame_id=FRAME, id="robot", cylinders=[disc], arrows=[heading])
+        cylinders = [disc]
+        if self.safe_distance is not None:
+            cylinders.append(
+                m.CylinderPrimitive(
+                    pose=self._pose(row.x, row.y, row.theta, z=SAFETY_DISC_HEIGHT / 2),
+                    size=m.Vector3(x=self.safe_distance, y=self.safe_distance, z=SAFETY_DISC_HEIGHT),
+                    bottom_scale=1.0,
+                    top_scale=1.0,
+                    color=self._colors["safety-filtered" if row.safety == 1 else "safety"],
+                )
+            )
+        return m.SceneEntity(timestamp=stamp, frame_id=FRAME, id="robot", cylinders=cylinders, arrows=[heading])
 
     def _ellipsoid_entity(self, stamp: Any, centre: tuple[float, ...], q: np.ndarray) -> Any | None:
         axes = ellipse_axes(q)
