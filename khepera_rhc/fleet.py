@@ -622,13 +622,15 @@ def _check_plot(plot: Path, overwrite: bool) -> None:
 
 def draw_paths(fleet: FleetOptions, robots: Sequence[FleetRobot]) -> Path:
     """--plot: every robot's logged path in one figure, the arena, the bodies and safety discs (from the
-    summaries just written) at the start, the end and the closest approach: `report DIR`'s figure."""
+    summaries just written) at the start, the end and the closest approach: `report DIR`'s figure (the
+    true poses for mock robots, from the mocks' logs)."""
     from khepera_rhc.plots import draw_fleet_logs
+    from khepera_rhc.truth import true_poses
 
     assert fleet.plot is not None
     logs = {robot.name: robot.session.log.path for robot in robots if robot.session.log is not None}
     mode = "simulated" if fleet.simulate else "real time"
-    return draw_fleet_logs(logs, fleet.plot, f"{fleet.path.name} ({mode})", fleet.overwrite)
+    return draw_fleet_logs(logs, fleet.plot, f"{fleet.path.name} ({mode})", fleet.overwrite, true_poses)
 
 
 def _gate_for(gate: SenseGate, name: str) -> Callable[[int], None]:

@@ -10,7 +10,7 @@ from __future__ import annotations
 import io
 import json
 import math
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any  # Any: rows and summaries as JSON-like data (read_log's strings, the summary's values)
@@ -450,12 +450,28 @@ def nearest_by_step(robots: Mapping[str, Mapping[str, np.ndarray]], name: str) -
     return nearest
 
 
+ODOMETRY, TRUE_POSES = "odometry", "true poses, the mocks' logs"
+
+
+def use_true_poses(robots: dict[str, dict[str, np.ndarray]], true: Mapping[str, np.ndarray | None]) -> str:
+    """Every robot's x, y, theta replaced by its true pose (`true[name]`, (N, 3) at its rows) when every
+    robot has one (mock robots); returns which poses the robots now hold (ODOMETRY or TRUE_POSES)."""
+    if not robots or any(true.get(name) is None for name in robots):
+        return ODOMETRY
+    for name, cols in robots.items():
+        poses = true[name]
+        assert poses is not None
+        cols["x"], cols["y"], cols["theta"] = poses[:, 0], poses[:, 1], poses[:, 2]
+    return TRUE_POSES
+
+
 def draw_fleet(
     robots: Mapping[str, Mapping[str, np.ndarray]],
     out_path: Path,
     geometry: FleetGeometry = FleetGeometry(),
     title: str = "fleet",
     overwrite: bool = False,
+    poses: str = ODOMETRY,
 ) -> Path:
     """Every robot of a fleet in one figure (`fleet --plot` and `report` of a fleet's logs draw this).
 
@@ -464,7 +480,7 @@ def draw_fleet(
     when their centres are D_s apart) at its start, at its end and, filled, at the closest approach, whose
     two centres are joined. Right, each robot's distance to the nearest other robot over time, against
     the diameter (bodies touch) and D_s. `robots[name]` holds FLEET_COLUMNS as arrays, at equal k on one
-    clock; an existing file is replaced only with `overwrite`."""
+    clock, its poses `poses` (ODOMETRY or TRUE_POSES); an existing file is replaced only with `overwrite`."""
     try:
         import matplotlib
 
@@ -522,7 +538,7 @@ def draw_fleet(
         ax_d.plot(c["t"], nearest_by_step(cols, name), color=colour, lw=width, label=name)
     grey = "0.3"
     handles += [
-        Line2D([], [], color=grey, lw=1.9, label="travelled path (log)"),
+        Line2D([], [], color=grey, lw=1.9, label=f"travelled path ({poses})"),
         Line2D([], [], color=grey, lw=1.2, ls=(0, (1, 2)), label="reference"),
         Line2D([], [], color=grey, lw=1.3, ls=":", marker="o", mfc="none", ms=9, label="body at the start"),
         Line2D([], [], color=grey, lw=0, marker="o", mfc="none", ms=9, label="body at the end"),
@@ -570,7 +586,7 @@ def draw_fleet(
         ax_d.annotate(
             f"closest {closest.distance:.3f} m\n{closest.first}-{closest.second}, t = {closest.t:.2f} s",
             xy=(closest.t, closest.distance),
-            xytext=(12, 24),
+            xytext=(-150 if closest.t > 0.7 * ax_d.get_xlim()[1] else 12, 24),  # inside the axes, late or early
             textcoords="offset points",
             fontsize=9,
             arrowprops={"arrowstyle": "-", "color": "0.4"},
@@ -584,6 +600,7 @@ def draw_fleet(
     ax_d.grid(alpha=0.3)
     ax_d.legend(loc="upper right", fontsize=8, framealpha=0.9)
     line = f"closest {closest.distance:.3f} m, {closest.first} and {closest.second}" if closest else "one robot"
+    line += f" ({poses})"
     filtered = {True: "safety filter on", False: "safety filter off (--no-safety)", None: ""}[geometry.filter_on]
     fig.suptitle(
         f"{title}: {len(cols)} robots{', ' + filtered if filtered else ''}; {line}\n{geometry.source}", fontsize=11
@@ -591,15 +608,25 @@ def draw_fleet(
     return _save(fig, out_path, overwrite)
 
 
-def draw_fleet_logs(logs: Mapping[str, Path], out_path: Path, title: str, overwrite: bool = False) -> Path:
-    """`fleet --plot`: its robots' logs (and the summaries beside them) read and drawn by `draw_fleet`."""
+def draw_fleet_logs(
+    logs: Mapping[str, Path],
+    out_path: Path,
+    title: str,
+    overwrite: bool = False,
+    true_poses: Callable[[Path, list[dict[str, str]]], np.ndarray | None] | None = None,
+) -> Path:
+    """`fleet --plot`: its robots' logs (and the summaries beside them) read and drawn by `draw_fleet`;
+    `true_poses(log, rows)` (truth.true_poses) gives mock robots' true poses, drawn when every robot has them."""
     from khepera_rhc.runlog import read_log
 
-    robots, summaries = {}, {}
+    robots, summaries, true = {}, {}, {}
     for name, path in logs.items():
         try:
-            robots[name] = to_columns(read_log(path), FLEET_COLUMNS)
+            rows = read_log(path)
+            robots[name] = to_columns(rows, FLEET_COLUMNS)
         except (OSError, ValueError) as exc:
             raise UsageError(f"cannot read the run log {path}: {exc}") from None
         summaries[name] = summary_beside(path)
-    return draw_fleet(robots, out_path, fleet_geometry(summaries), title, overwrite)
+        true[name] = None if true_poses is None else true_poses(path, rows)
+    poses = use_true_poses(robots, true)
+    return draw_fleet(robots, out_path, fleet_geometry(summaries), title, overwrite, poses)

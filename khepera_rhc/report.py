@@ -483,7 +483,8 @@ def report_fleet(
 ) -> dict[str, Any]:
     """`report DIR` of a fleet's --log-dir, or `report A.csv B.csv ...`: each robot's report, the
     fleet's closest approach (the poses at equal k), and with --plot the fleet's figure."""
-    from khepera_rhc.plots import FLEET_COLUMNS, closest_pair, fleet_geometry
+    from khepera_rhc.plots import FLEET_COLUMNS, closest_pair, fleet_geometry, use_true_poses
+    from khepera_rhc.truth import mock_log_beside, true_poses
 
     logs = fleet_logs(given)
     inputs = [(what, path) for log in logs.values() for what, path in report_files(log)]
@@ -504,15 +505,19 @@ def report_fleet(
         print(format_report(info))
         described[name] = info
     geometry = fleet_geometry({name: run.summary for name, run in runs.items()})
-    tracks = {name: run.columns for name, run in runs.items() if {"k", "x", "y"} <= set(run.columns)}
+    tracks = {name: dict(run.columns) for name, run in runs.items() if {"k", "x", "y", "theta"} <= set(run.columns)}
+    # mock robots: where they really were (the mocks' logs), as the fleet's --plot draws them
+    mocked = {name: mock_log_beside(runs[name].path).exists() for name in tracks}  # rows read only then
+    true = {name: true_poses(runs[name].path, runs[name].rows) if mocked[name] else None for name in tracks}
+    poses = use_true_poses(tracks, true)
     closest = closest_pair(tracks) if len(tracks) > 1 else None
-    out: dict[str, Any] = {"robots": described, "geometry": geometry, "closest": closest}
+    out: dict[str, Any] = {"robots": described, "geometry": geometry, "closest": closest, "poses": poses}
     print(format_fleet(out))
     if plot is not None:
         from khepera_rhc.plots import draw_fleet
 
         title = given[0].name if len(given) == 1 else "fleet"
-        draw_fleet({name: run.columns for name, run in runs.items()}, Path(plot), geometry, title, overwrite)
+        draw_fleet(tracks, Path(plot), geometry, title, overwrite, poses)
         out["plot"] = str(plot)
         print(f"figure: {plot}")
     return out
@@ -527,8 +532,8 @@ def format_fleet(info: dict[str, Any]) -> str:
     else:
         verdict = "the bodies touched" if closest.distance < geometry.diameter else "no contact"
         lines.append(
-            f"closest approach: {closest.distance:.3f} m centre to centre, {closest.first} and {closest.second} "
-            f"at t = {closest.t:.2f} s (step {closest.k}); diameter {geometry.diameter:g} m: {verdict}"
+            f"closest approach ({info['poses']}): {closest.distance:.3f} m centre to centre, {closest.first} and "
+            f"{closest.second} at t = {closest.t:.2f} s (step {closest.k}); diameter {geometry.diameter:g} m: {verdict}"
         )
     logged = [r["min_distance_m"] for r in robots.values() if "min_distance_m" in r]
     if logged and closest is not None and min(logged) < closest.distance - 1e-3:

@@ -75,6 +75,21 @@ def match_readings(
     return matched
 
 
+def true_poses(log_path: Path, rows: list[dict[str, str]]) -> np.ndarray | None:
+    """(len(rows), 3): the mock's true pose (x, y, theta) at each row's sampling instant, NaN where the
+    mock was not seen answering that step's read; None without a usable mock log beside the run log."""
+    mock_log = mock_log_beside(log_path)
+    try:
+        entries = read_mock_log(mock_log)
+    except (OSError, ValueError):
+        return None
+    poses = np.full((len(rows), 3), math.nan)
+    at = {id(row): i for i, row in enumerate(rows)}
+    for row, pose in match_readings(rows, entries):
+        poses[at[id(row)], : min(len(pose), 3)] = pose[:3]
+    return poses
+
+
 def true_metrics(log_path: Path, mock_log: Path) -> dict[str, Any]:
     """IAE, ISE, ITAE, ITSE of the true pose against the reference over t_sample, and the final distance
     between odometry and the true pose (m). Raises OSError/ValueError when the logs cannot give them."""

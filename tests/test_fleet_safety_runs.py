@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import math
 import re
+import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +22,7 @@ from khepera_rhc.fleet_safety import closest_approach
 from khepera_rhc.params import DEFAULT_ROBOT
 from khepera_rhc.runlog import read_log
 from khepera_rhc.truth import match_readings, read_mock_log
-from tests.cli_runs import benchmark, fleet, write_fleet
+from tests.cli_runs import KHEPERA, benchmark, fleet, write_fleet
 
 ROOT = Path(__file__).parents[1]
 EXAMPLES = ROOT / "examples"
@@ -193,6 +194,12 @@ def test_two_mock_robots_head_on_in_real_time_keep_apart(tmp_path):
         true_tracks[name] = {int(row["k"]): (pose[0], pose[1]) for row, pose in matched}
     assert closest(true_tracks) >= DIAMETER
     assert min(s["min_distance_m"] for s in summaries.values()) >= DIAMETER
+    # report of the fleet judges mock robots by their true poses too, and draws them
+    figure = tmp_path / "fleet.png"
+    done = subprocess.run([*KHEPERA, "report", str(logs), "--plot", str(figure)], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert f"closest approach (true poses, the mocks' logs): {closest(true_tracks):.3f} m" in done.stdout
+    assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 @pytest.mark.realtime

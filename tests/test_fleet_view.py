@@ -72,7 +72,7 @@ def test_report_of_a_fleet_dir_gives_every_robot_and_the_closest_approach(swap, 
     assert out.count("log: ") == 2 and f"log: {logs / 'k1.csv'}" in out and f"log: {logs / 'k2.csv'}" in out
     distance, t = closest_from_logs(logs)
     assert distance >= DIAMETER
-    assert f"closest approach: {distance:.3f} m centre to centre, k1 and k2 at t = {t:.2f} s" in out
+    assert f"closest approach (odometry): {distance:.3f} m centre to centre, k1 and k2 at t = {t:.2f} s" in out
     assert "safety filter on: D_s 0.160 m; diameter, D_s and arena from k1's summary" in out
     assert f"safety: nearest other robot {distance:.3f} m" in out  # each robot's own nearest_m
     assert figure.read_bytes()[:8] == PNG
@@ -81,7 +81,7 @@ def test_report_of_a_fleet_dir_gives_every_robot_and_the_closest_approach(swap, 
     # the robots' CSVs named one by one report the same fleet
     both = report(str(logs / "k1.csv"), str(logs / "k2.csv"))
     assert both.returncode == 0
-    assert f"closest approach: {distance:.3f} m" in both.stdout
+    assert f"closest approach (odometry): {distance:.3f} m" in both.stdout
 
 
 def _png_size(path: Path) -> tuple[int, int]:
