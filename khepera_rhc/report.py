@@ -27,7 +27,16 @@ import numpy as np
 
 from khepera_rhc.errors import UsageError
 from khepera_rhc.metrics import percentiles, run_indices
-from khepera_rhc.plots import DEFAULT_LIMIT, PLOT_COLUMNS, speed_limit, summary_beside
+from khepera_rhc.plots import (
+    DEFAULT_LIMIT,
+    FLEET_COLUMNS,
+    PLOT_COLUMNS,
+    closest_pair,
+    fleet_geometry,
+    speed_limit,
+    summary_beside,
+    use_true_poses,
+)
 from khepera_rhc.results import StepStatus
 
 NEEDED = ("t", "error")  # what the indices need; the figure needs PLOT_COLUMNS
@@ -483,11 +492,9 @@ def report_fleet(
 ) -> dict[str, Any]:
     """`report DIR` of a fleet's --log-dir, or `report A.csv B.csv ...`: each robot's report, the
     fleet's closest approach (the poses at equal k), and with --plot the fleet's figure."""
-    from khepera_rhc.plots import FLEET_COLUMNS, closest_pair, fleet_geometry, use_true_poses
     from khepera_rhc.truth import mock_log_beside, true_poses
 
     logs = fleet_logs(given)
-    inputs = [(what, path) for log in logs.values() for what, path in report_files(log)]
     if mcap is not None:
         raise UsageError(
             "--mcap converts one run's CSV (report NAME.csv --mcap OUT.mcap, once per robot); "
@@ -496,7 +503,8 @@ def report_fleet(
     if plot is not None:
         from khepera_rhc.outputs import check_output
 
-        check_output(Path(plot), "--plot", overwrite, inputs=[path for _, path in inputs])
+        inputs = [path for log in logs.values() for _, path in report_files(log)]  # logs, summaries, mock logs
+        check_output(Path(plot), "--plot", overwrite, inputs=inputs)
     needed = NEEDED + (PLOT_COLUMNS + FLEET_COLUMNS if plot is not None else ())
     runs = {name: load_run(path, tuple(dict.fromkeys(needed))) for name, path in logs.items()}
     described = {}
@@ -506,12 +514,14 @@ def report_fleet(
         described[name] = info
     geometry = fleet_geometry({name: run.summary for name, run in runs.items()})
     tracks = {name: dict(run.columns) for name, run in runs.items() if {"k", "x", "y", "theta"} <= set(run.columns)}
+    by_odometry = closest_pair(tracks) if len(tracks) > 1 else None  # as the logs' nearest_m are
     # mock robots: where they really were (the mocks' logs), as the fleet's --plot draws them
     mocked = {name: mock_log_beside(runs[name].path).exists() for name in tracks}  # rows read only then
     true = {name: true_poses(runs[name].path, runs[name].rows) if mocked[name] else None for name in tracks}
     poses = use_true_poses(tracks, true)
     closest = closest_pair(tracks) if len(tracks) > 1 else None
     out: dict[str, Any] = {"robots": described, "geometry": geometry, "closest": closest, "poses": poses}
+    out["closest_odometry"] = by_odometry
     print(format_fleet(out))
     if plot is not None:
         from khepera_rhc.plots import draw_fleet
@@ -536,7 +546,8 @@ def format_fleet(info: dict[str, Any]) -> str:
             f"{closest.second} at t = {closest.t:.2f} s (step {closest.k}); diameter {geometry.diameter:g} m: {verdict}"
         )
     logged = [r["min_distance_m"] for r in robots.values() if "min_distance_m" in r]
-    if logged and closest is not None and min(logged) < closest.distance - 1e-3:
+    odometry = info.get("closest_odometry")
+    if logged and odometry is not None and min(logged) < odometry.distance - 1e-3:
         lines.append(
             f"note: the logs' nearest_m came to {min(logged):.3f} m: a robot not among these logs "
             "(another process's, over Zenoh) came closer"
@@ -596,8 +607,6 @@ def convert_log(log: Path, out: Path, overwrite: bool = False, name: str | None 
     except UsageError as exc:
         raise UsageError(f"run log {log}: {exc}") from None
     summary = run.summary or {}
-    from khepera_rhc.plots import fleet_geometry
-
     geometry = fleet_geometry({Path(log).stem: summary})  # a fleet's robot with its filter on: its D_s disc
     reference = np.column_stack([run.columns["x_ref"], run.columns["y_ref"]])
     reference = reference[np.all(np.isfinite(reference), axis=1)]

@@ -139,6 +139,24 @@ def test_without_the_summaries_the_figure_draws_the_bodies_only(swap, tmp_path):
     assert (tmp_path / "bare.png").read_bytes()[:8] == PNG
 
 
+def test_a_robot_of_another_process_that_came_closer_is_noted(swap, tmp_path):
+    # one process's logs of a fleet over Zenoh: its robots' nearest_m count the other process's robots,
+    # which these logs do not hold; the report says that one came closer than the logs' own robots
+    logs, _ = swap
+    half = tmp_path / "a"
+    shutil.copytree(logs, half)
+    text = (half / "k1.csv").read_text().splitlines()
+    header = text[0].split(",")
+    cells = text[40].split(",")
+    cells[header.index("nearest_m")] = "0.2"
+    text[40] = ",".join(cells)
+    (half / "k1.csv").write_text("\n".join(text) + "\n")
+    done = report(str(half))
+    assert done.returncode == 0, done.stderr
+    assert "note: the logs' nearest_m came to 0.200 m: a robot not among these logs" in done.stdout
+    assert "nearest_m came to" not in report(str(logs)).stdout  # not for the whole fleet
+
+
 @pytest.mark.parametrize(
     "args, fragment",
     [
