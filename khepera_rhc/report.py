@@ -1,7 +1,8 @@
 """`khepera-rhc report LOG.csv [--plot PATH.png]`: the indices and the figure of any logged run.
 
 `report DIR` (a fleet's --log-dir) or `report A.csv B.csv ...` (its robots' logs) reports every robot and
-the fleet's closest approach; its --plot is the fleet's figure (plots.draw_fleet, as `fleet --plot`).
+the fleet's closest approach; its --plot is the fleet's figure (plots.draw_fleet, as `fleet --plot`), its
+--mcap one file with every robot's channels on one clock.
 
 Light on purpose: csv, numpy and the run log; no controller, no cvxpy. matplotlib only with --plot, the
 Foxglove SDK only with --mcap.
@@ -18,10 +19,10 @@ import stat
 import sys
 import time
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any  # Any: the report and the summary beside the log as JSON-like data
+from typing import TYPE_CHECKING, Any  # Any: the report and the summary beside the log as JSON-like data
 
 import numpy as np
 
@@ -38,6 +39,10 @@ from khepera_rhc.plots import (
     use_true_poses,
 )
 from khepera_rhc.results import StepStatus
+
+if TYPE_CHECKING:
+    from khepera_rhc.observers import RunInfo
+    from khepera_rhc.runlog import StepRow
 
 NEEDED = ("t", "error")  # what the indices need; the figure needs PLOT_COLUMNS
 OPTIONAL = (
@@ -495,16 +500,16 @@ def report_fleet(
     from khepera_rhc.truth import mock_log_beside, true_poses
 
     logs = fleet_logs(given)
-    if mcap is not None:
-        raise UsageError(
-            "--mcap converts one run's CSV (report NAME.csv --mcap OUT.mcap, once per robot); "
-            "`fleet --mcap` records every robot of a fleet in one file"
-        )
-    if plot is not None:
-        from khepera_rhc.outputs import check_output
+    taken = [(what, path) for log in logs.values() for what, path in report_files(log)]  # logs, summaries, mocks
+    if mcap is not None:  # refused before anything is printed or written, as for one run
+        from khepera_rhc.observers.recording import check_mcap_path
 
-        inputs = [path for log in logs.values() for _, path in report_files(log)]  # logs, summaries, mock logs
-        check_output(Path(plot), "--plot", overwrite, inputs=inputs)
+        check_mcap_path(Path(mcap), overwrite, taken + ([("the --plot figure", Path(plot))] if plot else []))
+    if plot is not None:
+        from khepera_rhc.outputs import check_distinct, check_output
+
+        check_output(Path(plot), "--plot", overwrite, inputs=[path for _, path in taken])
+        check_distinct([("--plot", Path(plot)), ("--mcap", mcap)])
     needed = NEEDED + (PLOT_COLUMNS + FLEET_COLUMNS if plot is not None else ())
     runs = {name: load_run(path, tuple(dict.fromkeys(needed))) for name, path in logs.items()}
     described = {}
@@ -530,6 +535,10 @@ def report_fleet(
         draw_fleet(tracks, Path(plot), geometry, title, overwrite, poses)
         out["plot"] = str(plot)
         print(f"figure: {plot}")
+    if mcap is not None:
+        steps = convert_fleet(logs, Path(mcap), overwrite)
+        out["mcap"] = str(mcap)
+        print(f"mcap: {mcap} ({len(steps)} robots, {sum(steps.values())} steps on the channels /NAME/...)")
     return out
 
 
@@ -597,10 +606,37 @@ def _sample_time(summary: dict[str, Any]) -> float:
 
 def convert_log(log: Path, out: Path, overwrite: bool = False, name: str | None = None) -> int:
     """`report LOG.csv --mcap OUT.mcap`: a finished run to the live channels; returns the steps written."""
-    from khepera_rhc.observers import DEFAULT_NAME, RunInfo
-    from khepera_rhc.observers.recording import Sink, check_mcap_path, log_times_ns, record_rows, rows_from_log
+    from khepera_rhc.observers.recording import Sink, check_mcap_path, log_times_ns, record_rows
 
     check_mcap_path(out, overwrite, report_files(log))
+    rows, info, summary = _replayed(Path(log), name)
+    with Sink(out, None, overwrite, report_files(log)) as sink:
+        return record_rows(sink, info.name, rows, log_times_ns(rows, summary, log), info, summary)
+
+
+def convert_fleet(logs: Mapping[str, Path], out: Path, overwrite: bool = False) -> dict[str, int]:
+    """`report DIR --mcap OUT.mcap`: a fleet's logs to one file, each robot's channels under its name
+    (/k1/state, /k1/scene, ...), all on one clock: every robot's log times count from the first robot's
+    start (a fleet's robots start together). Returns the steps written per robot."""
+    from khepera_rhc.observers.recording import Sink, check_mcap_path, log_times_ns, record_rows
+
+    taken = [(what, path) for log in logs.values() for what, path in report_files(log)]
+    check_mcap_path(out, overwrite, taken)
+    replayed = {name: _replayed(log, name) for name, log in logs.items()}
+    first = next(iter(logs))
+    origin_summary, origin_log = replayed[first][2], logs[first]
+    with Sink(out, None, overwrite, taken) as sink:
+        return {
+            name: record_rows(sink, name, rows, log_times_ns(rows, origin_summary, origin_log), info, summary)
+            for name, (rows, info, summary) in replayed.items()
+        }
+
+
+def _replayed(log: Path, name: str | None) -> tuple[list[StepRow], RunInfo, dict[str, Any] | None]:
+    """A run log as the recorder's rows, what it is told at the start (RunInfo) and its summary."""
+    from khepera_rhc.observers import DEFAULT_NAME, RunInfo
+    from khepera_rhc.observers.recording import rows_from_log
+
     run = load_run(Path(log), ("t", "error", "x", "y", "theta", "x_ref", "y_ref"))
     try:
         rows = rows_from_log(run.rows)
@@ -620,5 +656,4 @@ def convert_log(log: Path, out: Path, overwrite: bool = False, name: str | None 
         reference_path=reference,  # a finished run's whole reference is known: sent once, as live
         safe_distance=geometry.safe_distance if geometry.filter_on else None,
     )
-    with Sink(out, None, overwrite, report_files(log)) as sink:
-        return record_rows(sink, info.name, rows, log_times_ns(rows, run.summary, log), info, run.summary)
+    return rows, info, run.summary

@@ -164,7 +164,9 @@ def test_a_robot_of_another_process_that_came_closer_is_noted(swap, tmp_path):
         (["{logs}", "--plot", "{logs}/k1.csv"], "is an input of this command"),
         (["{logs}", "--plot", "{logs}/k2.json"], "is an input of this command"),
         (["{logs}", "--plot", "{existing}"], "exists; pass --overwrite"),
-        (["{logs}", "--mcap", "{tmp}/fleet.mcap"], "--mcap converts one run's CSV"),
+        (["{logs}", "--mcap", "{existing}"], "exists; pass --overwrite"),
+        (["{logs}", "--mcap", "{logs}/k1.json"], "k1.json"),
+        (["{logs}", "--plot", "{tmp}/same", "--mcap", "{tmp}/same"], "is the --plot figure"),
         (["{logs}/k1.csv", "{tmp}/missing.csv"], "missing.csv does not exist"),
         (["{junk}"], "lacks the column(s) t, error"),
     ],
@@ -184,7 +186,7 @@ def test_bad_fleet_reports_exit_2_with_one_line_and_write_nothing(swap, tmp_path
     assert done.stdout == ""  # refused before any robot is reported
     (line,) = done.stderr.splitlines()
     assert line.startswith("khepera-rhc: ") and fragment in line
-    assert existing.read_bytes() == b"keep me" and not (tmp_path / "fleet.mcap").exists()
+    assert existing.read_bytes() == b"keep me" and not (tmp_path / "same").exists()
     assert {p: p.read_bytes() for p in logs.iterdir()} == before
 
 
@@ -207,3 +209,29 @@ def test_a_fleet_robots_scene_has_its_safety_disc(swap, tmp_path):
         assert disc.color.a < 0.5  # translucent: the body shows through
         assert (disc.color.g < 0.2) == (row["safety"] == "1")  # red in a step the filter changed
     assert any(row["safety"] == "1" for row in rows) and any(row["safety"] == "0" for row in rows)
+
+
+def test_report_of_a_fleet_dir_to_mcap_has_every_robot_on_one_clock(swap, tmp_path):
+    pytest.importorskip("foxglove")
+    from tests.test_recording import decoded
+
+    logs, _ = swap
+    out = tmp_path / "fleet.mcap"
+    done = report(str(logs), "--mcap", str(out))
+    assert done.returncode == 0, done.stderr
+    rows = {name: read_log(logs / f"{name}.csv") for name in ("k1", "k2")}
+    assert f"mcap: {out} (2 robots, {len(rows['k1']) + len(rows['k2'])} steps" in done.stdout
+    messages = decoded(out)
+    assert {f"/{n}/{leaf}" for n in rows for leaf in ("state", "pose", "reference", "scene", "summary")} <= set(
+        messages
+    )
+    for name, robot_rows in rows.items():
+        scenes = [m for _, m in messages[f"/{name}/scene"]]
+        assert len(scenes) == len(robot_rows)
+        for row, scene in zip(robot_rows, scenes):
+            (robot,) = [e for e in scene.entities if e.id == "robot"]
+            assert [round(c.size.x, 6) for c in robot.cylinders] == [DIAMETER, SAFE]
+            assert math.isclose(robot.cylinders[1].pose.position.y, float(row["y"]), abs_tol=1e-8)
+    # one clock: the two robots' step k at the same log time
+    times = {name: [t for t, _ in messages[f"/{name}/state"]] for name in rows}
+    assert times["k1"] == times["k2"]
