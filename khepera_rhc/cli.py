@@ -696,7 +696,11 @@ def fleet(
         0.0, "--motor-lag", metavar="S", help="with --simulate: the simulated motors' first-order lag, s"
     ),
     plot: Path | None = typer.Option(
-        None, "--plot", metavar="PNG", help="every robot's path and reference in one figure, drawn at the end"
+        None,
+        "--plot",
+        metavar="PNG",
+        help="every robot's path and reference, its body and safety disc at the start, the end and the closest "
+        "approach, in one figure drawn at the end (as report DIR --plot)",
     ),
 ) -> None:
     """Drive several robots from one process on one clock (every robot's step k at the same deadline).
