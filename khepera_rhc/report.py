@@ -1,5 +1,9 @@
 """`khepera-rhc report LOG.csv [--plot PATH.png]`: the indices and the figure of any logged run.
 
+`report DIR` (a fleet's --log-dir) or `report A.csv B.csv ...` (its robots' logs) reports every robot and
+the fleet's closest approach; its --plot is the fleet's figure (plots.draw_fleet, as `fleet --plot`), its
+--mcap one file with every robot's channels on one clock.
+
 Light on purpose: csv, numpy and the run log; no controller, no cvxpy. matplotlib only with --plot, the
 Foxglove SDK only with --mcap.
 """
@@ -15,16 +19,30 @@ import stat
 import sys
 import time
 from collections import Counter
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any  # Any: the report and the summary beside the log as JSON-like data
+from typing import TYPE_CHECKING, Any  # Any: the report and the summary beside the log as JSON-like data
 
 import numpy as np
 
 from khepera_rhc.errors import UsageError
 from khepera_rhc.metrics import percentiles, run_indices
-from khepera_rhc.plots import DEFAULT_LIMIT, PLOT_COLUMNS, speed_limit, summary_beside
+from khepera_rhc.plots import (
+    DEFAULT_LIMIT,
+    FLEET_COLUMNS,
+    PLOT_COLUMNS,
+    closest_pair,
+    fleet_geometry,
+    speed_limit,
+    summary_beside,
+    use_true_poses,
+)
 from khepera_rhc.results import StepStatus
+
+if TYPE_CHECKING:
+    from khepera_rhc.observers import RunInfo
+    from khepera_rhc.runlog import StepRow
 
 NEEDED = ("t", "error")  # what the indices need; the figure needs PLOT_COLUMNS
 OPTIONAL = (
@@ -37,6 +55,8 @@ OPTIONAL = (
     "period_ms",
     "t_sample",
     "delay_ms",
+    "safety",
+    "nearest_m",
 )
 
 
@@ -284,6 +304,10 @@ def describe(run: LoggedRun) -> dict[str, Any]:
         out["violations"] = int(np.sum(over))
     if "clamped" in cols:
         out["clamped"] = int(np.nansum(cols["clamped"]))
+    if "safety" in cols and np.isfinite(cols["safety"]).any():  # a fleet's robot with the filter on
+        out["safety_steps"] = int(np.nansum(cols["safety"]))
+    if "nearest_m" in cols and np.isfinite(cols["nearest_m"]).any():
+        out["min_distance_m"] = float(np.nanmin(cols["nearest_m"]))
     for name in ("period_ms", "solve_ms"):
         if name in cols:
             p50, p99, pmax = percentiles([v for v in cols[name] if np.isfinite(v)], 50, 99, 100)
@@ -361,6 +385,13 @@ def format_report(info: dict[str, Any]) -> str:
         wheels.append(f"clamped steps {info['clamped']}")
     if wheels:
         lines.append("wheels: " + ", ".join(wheels))
+    safety = {  # a fleet's robot
+        "min_distance_m": "nearest other robot {:.3f} m centre to centre",
+        "safety_steps": "the filter changed the command in {} steps",
+    }
+    found = [text.format(info[key]) for key, text in safety.items() if key in info]
+    if found:
+        lines.append("safety: " + ", ".join(found))
     if info["statuses"]:
         counts = ", ".join(f"{k} {v}" for k, v in sorted(info["statuses"].items(), key=lambda kv: -kv[1]))
         lines.append(f"statuses: {counts}; fallbacks {info['fallbacks']}")
@@ -391,9 +422,16 @@ def report_files(log: Path, plot: Path | None = None) -> list[tuple[str, Path]]:
     return files + ([("the --plot figure", Path(plot))] if plot is not None else [])
 
 
-def run_report(log: Path, plot: Path | None, mcap: Path | None = None, overwrite: bool = False) -> dict[str, Any]:
+def run_report(
+    log: Path | Sequence[Path], plot: Path | None, mcap: Path | None = None, overwrite: bool = False
+) -> dict[str, Any]:
+    """`report`: one run's CSV, a ROS 2 bag DIR, or a fleet (its --log-dir, or several robots' CSVs)."""
     from khepera_rhc.ros2.bag import is_bag  # light: rosbags only when it is one
 
+    given = [Path(log)] if isinstance(log, str | os.PathLike) else [Path(p) for p in log]
+    if len(given) > 1 or (given and given[0].is_dir() and not is_bag(given[0])):
+        return report_fleet(given, plot, mcap, overwrite)
+    log = given[0]
     if is_bag(Path(log)):
         if plot is not None or mcap is not None:
             raise UsageError(f"{log} is a ROS 2 bag: report prints its indices; --plot and --mcap take a run's CSV")
@@ -425,6 +463,110 @@ def run_report(log: Path, plot: Path | None, mcap: Path | None = None, overwrite
         info["mcap"] = str(mcap)
         print(f"mcap: {mcap} ({steps} steps on the Foxglove channels)")
     return info
+
+
+def fleet_logs(given: Sequence[Path]) -> dict[str, Path]:
+    """A fleet's robots' logs by name: each path a CSV (its stem the robot's name, as the fleet writes
+    DIR/NAME.csv) or a fleet's --log-dir (its *.csv); UsageError with one line otherwise."""
+    from khepera_rhc.ros2.bag import is_bag
+
+    logs: dict[str, Path] = {}
+    for path in given:
+        if is_bag(path):
+            raise UsageError(f"{path} is a ROS 2 bag: report it alone (report {path})")
+        found = sorted(path.glob("*.csv")) if path.is_dir() else [path]
+        if path.is_dir() and not found:
+            raise UsageError(
+                f"{path} is a directory without run logs (*.csv) and not a ROS 2 bag: give a run's CSV, "
+                "a fleet's --log-dir or a ROS 2 bag"
+            )
+        for csv_path in found:
+            name = csv_path.stem
+            if name in logs:
+                if csv_path.resolve() == logs[name].resolve():
+                    continue
+                name = f"{csv_path.parent.name}/{csv_path.stem}"
+            if name in logs:
+                raise UsageError(f"{csv_path} and {logs[name]} would be one robot {name}: give each log once")
+            logs[name] = csv_path
+    return logs
+
+
+def report_fleet(
+    given: Sequence[Path], plot: Path | None, mcap: Path | None = None, overwrite: bool = False
+) -> dict[str, Any]:
+    """`report DIR` of a fleet's --log-dir, or `report A.csv B.csv ...`: each robot's report, the
+    fleet's closest approach (the poses at equal k), and with --plot the fleet's figure."""
+    from khepera_rhc.truth import mock_log_beside, true_poses
+
+    logs = fleet_logs(given)
+    taken = [(what, path) for log in logs.values() for what, path in report_files(log)]  # logs, summaries, mocks
+    if mcap is not None:  # refused before anything is printed or written, as for one run
+        from khepera_rhc.observers.recording import check_mcap_path
+
+        check_mcap_path(Path(mcap), overwrite, taken + ([("the --plot figure", Path(plot))] if plot else []))
+    if plot is not None:
+        from khepera_rhc.outputs import check_distinct, check_output
+
+        check_output(Path(plot), "--plot", overwrite, inputs=[path for _, path in taken])
+        check_distinct([("--plot", Path(plot)), ("--mcap", mcap)])
+    needed = NEEDED + (PLOT_COLUMNS + FLEET_COLUMNS if plot is not None else ())
+    runs = {name: load_run(path, tuple(dict.fromkeys(needed))) for name, path in logs.items()}
+    described = {}
+    for name, run in runs.items():
+        info = describe(run)
+        print(format_report(info))
+        described[name] = info
+    geometry = fleet_geometry({name: run.summary for name, run in runs.items()})
+    tracks = {name: dict(run.columns) for name, run in runs.items() if {"k", "x", "y", "theta"} <= set(run.columns)}
+    by_odometry = closest_pair(tracks) if len(tracks) > 1 else None  # as the logs' nearest_m are
+    # mock robots: where they really were (the mocks' logs), as the fleet's --plot draws them
+    mocked = {name: mock_log_beside(runs[name].path).exists() for name in tracks}  # rows read only then
+    true = {name: true_poses(runs[name].path, runs[name].rows) if mocked[name] else None for name in tracks}
+    poses = use_true_poses(tracks, true)
+    closest = closest_pair(tracks) if len(tracks) > 1 else None
+    out: dict[str, Any] = {"robots": described, "geometry": geometry, "closest": closest, "poses": poses}
+    out["closest_odometry"] = by_odometry
+    print(format_fleet(out))
+    if plot is not None:
+        from khepera_rhc.plots import draw_fleet
+
+        title = given[0].name if len(given) == 1 else "fleet"
+        draw_fleet(tracks, Path(plot), geometry, title, overwrite, poses)
+        out["plot"] = str(plot)
+        print(f"figure: {plot}")
+    if mcap is not None:
+        steps = convert_fleet(logs, Path(mcap), overwrite)
+        out["mcap"] = str(mcap)
+        print(f"mcap: {mcap} ({len(steps)} robots, {sum(steps.values())} steps on the channels /NAME/...)")
+    return out
+
+
+def format_fleet(info: dict[str, Any]) -> str:
+    """The fleet's lines after its robots': the closest approach and the geometry it is judged by."""
+    robots, geometry, closest = info["robots"], info["geometry"], info["closest"]
+    lines = ["", f"fleet: {len(robots)} robots ({', '.join(robots)})"]
+    if closest is None:
+        lines.append("closest approach: not known (fewer than two robots with poses at common steps)")
+    else:
+        verdict = "the bodies touched" if closest.distance < geometry.diameter else "no contact"
+        lines.append(
+            f"closest approach ({info['poses']}): {closest.distance:.3f} m centre to centre, {closest.first} and "
+            f"{closest.second} at t = {closest.t:.2f} s (step {closest.k}); diameter {geometry.diameter:g} m: {verdict}"
+        )
+    logged = [r["min_distance_m"] for r in robots.values() if "min_distance_m" in r]
+    odometry = info.get("closest_odometry")
+    if logged and odometry is not None and min(logged) < odometry.distance - 1e-3:
+        lines.append(
+            f"note: the logs' nearest_m came to {min(logged):.3f} m: a robot not among these logs "
+            "(another process's, over Zenoh) came closer"
+        )
+    if geometry.safe_distance is not None:
+        state = {True: "on", False: "off (--no-safety)", None: "?"}[geometry.filter_on]
+        lines.append(f"safety filter {state}: D_s {geometry.safe_distance:.3f} m; {geometry.source}")
+    else:
+        lines.append(f"note: {geometry.source}")
+    return "\n".join(lines)
 
 
 def report_bag(path: Path) -> dict[str, Any]:
@@ -464,16 +606,44 @@ def _sample_time(summary: dict[str, Any]) -> float:
 
 def convert_log(log: Path, out: Path, overwrite: bool = False, name: str | None = None) -> int:
     """`report LOG.csv --mcap OUT.mcap`: a finished run to the live channels; returns the steps written."""
-    from khepera_rhc.observers import DEFAULT_NAME, RunInfo
-    from khepera_rhc.observers.recording import Sink, check_mcap_path, log_times_ns, record_rows, rows_from_log
+    from khepera_rhc.observers.recording import Sink, check_mcap_path, log_times_ns, record_rows
 
     check_mcap_path(out, overwrite, report_files(log))
+    rows, info, summary = _replayed(Path(log), name)
+    with Sink(out, None, overwrite, report_files(log)) as sink:
+        return record_rows(sink, info.name, rows, log_times_ns(rows, summary, log), info, summary)
+
+
+def convert_fleet(logs: Mapping[str, Path], out: Path, overwrite: bool = False) -> dict[str, int]:
+    """`report DIR --mcap OUT.mcap`: a fleet's logs to one file, each robot's channels under its name
+    (/k1/state, /k1/scene, ...), all on one clock: every robot's log times count from the first robot's
+    start (a fleet's robots start together). Returns the steps written per robot."""
+    from khepera_rhc.observers.recording import Sink, check_mcap_path, log_times_ns, record_rows
+
+    taken = [(what, path) for log in logs.values() for what, path in report_files(log)]
+    check_mcap_path(out, overwrite, taken)
+    replayed = {name: _replayed(log, name) for name, log in logs.items()}
+    first = next(iter(logs))
+    origin_summary, origin_log = replayed[first][2], logs[first]
+    with Sink(out, None, overwrite, taken) as sink:
+        return {
+            name: record_rows(sink, name, rows, log_times_ns(rows, origin_summary, origin_log), info, summary)
+            for name, (rows, info, summary) in replayed.items()
+        }
+
+
+def _replayed(log: Path, name: str | None) -> tuple[list[StepRow], RunInfo, dict[str, Any] | None]:
+    """A run log as the recorder's rows, what it is told at the start (RunInfo) and its summary."""
+    from khepera_rhc.observers import DEFAULT_NAME, RunInfo
+    from khepera_rhc.observers.recording import rows_from_log
+
     run = load_run(Path(log), ("t", "error", "x", "y", "theta", "x_ref", "y_ref"))
     try:
         rows = rows_from_log(run.rows)
     except UsageError as exc:
         raise UsageError(f"run log {log}: {exc}") from None
     summary = run.summary or {}
+    geometry = fleet_geometry({Path(log).stem: summary})  # a fleet's robot with its filter on: its D_s disc
     reference = np.column_stack([run.columns["x_ref"], run.columns["y_ref"]])
     reference = reference[np.all(np.isfinite(reference), axis=1)]
     info = RunInfo(
@@ -484,6 +654,6 @@ def convert_log(log: Path, out: Path, overwrite: bool = False, name: str | None 
         max_speed=speed_limit(summary),
         total_steps=len(rows),
         reference_path=reference,  # a finished run's whole reference is known: sent once, as live
+        safe_distance=geometry.safe_distance if geometry.filter_on else None,
     )
-    with Sink(out, None, overwrite, report_files(log)) as sink:
-        return record_rows(sink, info.name, rows, log_times_ns(rows, run.summary, log), info, run.summary)
+    return rows, info, run.summary

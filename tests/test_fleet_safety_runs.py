@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import math
 import re
+import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +22,7 @@ from khepera_rhc.fleet_safety import closest_approach
 from khepera_rhc.params import DEFAULT_ROBOT
 from khepera_rhc.runlog import read_log
 from khepera_rhc.truth import match_readings, read_mock_log
-from tests.cli_runs import benchmark, fleet, write_fleet
+from tests.cli_runs import KHEPERA, benchmark, fleet, write_fleet
 
 ROOT = Path(__file__).parents[1]
 EXAMPLES = ROOT / "examples"
@@ -70,6 +71,7 @@ def test_the_examples_collide_without_the_filter_and_keep_apart_with_it(tmp_path
     assert "they would have touched" in warning
     assert min(s["min_distance_m"] for s in summaries.values()) == pytest.approx(off, abs=1e-6)
     assert all("safety_steps" not in s for s in summaries.values())  # the filter was off
+    assert all(s["safety_filter"]["on"] is False for s in summaries.values())  # and the summaries say so
     assert all(row["safety"] == "" for r in rows.values() for row in r)
 
     figure = tmp_path / f"{name}.png"
@@ -192,15 +194,22 @@ def test_two_mock_robots_head_on_in_real_time_keep_apart(tmp_path):
         true_tracks[name] = {int(row["k"]): (pose[0], pose[1]) for row, pose in matched}
     assert closest(true_tracks) >= DIAMETER
     assert min(s["min_distance_m"] for s in summaries.values()) >= DIAMETER
+    # report of the fleet judges mock robots by their true poses too, and draws them
+    figure = tmp_path / "fleet.png"
+    done = subprocess.run([*KHEPERA, "report", str(logs), "--plot", str(figure)], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert f"closest approach (true poses, the mocks' logs): {closest(true_tracks):.3f} m" in done.stdout
+    assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 @pytest.mark.realtime
 def test_two_fleet_processes_over_zenoh_keep_their_robots_apart(tmp_path):
     """Two `fleet --simulate --zenoh` processes on the loopback, two robots each, on crossing lines; a
     planner (this test) streams their references in real time. Each fleet's filter sees the other's
-    robots as neighbours: no two robots, of one process or of two, come within D = 0.14 m."""
+    robots as neighbours: no two robots, of one process or of two, come within D = 0.14 m, and the ones
+    named later give way, so that all four pass the centre and arrive (10 s of crossing, 18 s at the goal)."""
     pytest.importorskip("zenoh")
-    outcome = benchmark("fleet_safety").two_fleets(tmp_path, safety=True, hold=1.5, timeout=90.0)
+    outcome = benchmark("fleet_safety").two_fleets(tmp_path, safety=True, hold=18.0, timeout=90.0)
     assert outcome["returncodes"] == {"a": 0, "b": 0}, outcome["stderr"]
     assert outcome["min_distance_across_m"] >= DIAMETER
     assert outcome["min_distance_within_m"] >= DIAMETER
@@ -213,6 +222,7 @@ def test_two_fleet_processes_over_zenoh_keep_their_robots_apart(tmp_path):
     # the processes' robots do meet: the filter acted on the neighbours in each process
     assert all(summaries[n]["safety_steps"] > 0 for n in ("k2", "k4"))
     assert min(s["min_distance_m"] for s in summaries.values()) < 0.4
+    assert outcome["final_error_max_m"] < 0.03  # no jam: every robot at its goal
 
 
 # --- the gate itself: one filter call a step, a late robot held ------------------------------------------
