@@ -18,6 +18,7 @@ What happens in between, as on the real robot:
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import select
@@ -438,6 +439,20 @@ def serve_pty(channel: PtyChannel | TtyChannel, session: Session, stopper: Stopp
         if is_open and session.close_requested:
             _drop(channel, session)
             is_open = False
+    if is_open:
+        _take_in_what_was_written(channel, session)
+
+
+def _take_in_what_was_written(channel: PtyChannel | TtyChannel, session: Session) -> None:
+    """Stopped: the bytes a client wrote before the signal still reach the robot, and its log. A
+    client that writes its last D,0,0 and exits (whose exit stops us) must not lose that request to the
+    race between its write and our signal. Nothing is answered: the client has gone."""
+    with contextlib.suppress(OSError):
+        data = channel.read_waiting()
+        if data:
+            now = time.monotonic()
+            session.receive(data, now)
+            session.advance(now)
 
 
 def serve_tcp(listener: socket.socket, session: Session, stopper: Stopper) -> None:
