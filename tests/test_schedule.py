@@ -10,9 +10,10 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from khepera_rhc import schedule
+from khepera_rhc.params import DEFAULT_ROBOT
 from khepera_rhc.schedule import KEPT, LATE_SHARE, LEAD_SHARE, SPACING, LinkSchedule
 
-TS = 0.15
+TS = DEFAULT_ROBOT.sample_time
 seconds = st.floats(min_value=0.0, max_value=0.5, allow_nan=False)
 steps = st.lists(st.tuples(seconds, seconds, seconds), min_size=1, max_size=3 * KEPT)
 
