@@ -11,6 +11,7 @@
 
 from __future__ import annotations
 
+import compileall
 import json
 import os
 import signal
@@ -52,6 +53,12 @@ def stop_signals_given_back() -> Iterator[None]:
         signal.signal(sig, handler)
 
 
+# pytest rewrites the asserts of each test module and of Hypothesis in every pytest process (the workers,
+# the ROS 2 tests' own in their network namespaces: 3.5 s of CPU each); keep what it rewrote, and let these
+# processes keep their imports' bytecode, even where PYTHONDONTWRITEBYTECODE is set. The processes the tests
+# start keep the environment as it is: they only read the bytecode `compile_the_sources` wrote.
+sys.dont_write_bytecode = False
+
 # Property tests: on CI (a fresh clone, CI=true) Hypothesis draws the same examples every run, so a rare
 # counterexample is found by a developer's run, where its seed is printed and kept, not by a submission's.
 from hypothesis import settings as hypothesis_settings  # noqa: E402
@@ -61,27 +68,57 @@ if os.environ.get("CI"):
     hypothesis_settings.load_profile("ci")
 
 
-# The suite runs on 4 pytest-xdist workers (pyproject.toml: -n 4 --dist loadscope), two per core: most of
-# the time goes to real-time runs that sleep between steps. Each module is one unit of work, handed out
-# in collection order, so the modules that take longest (`pytest -n 0 --durations=0`: 10-40 s each) are
-# collected first; the rest keep their order after them.
+# The suite runs on 4 pytest-xdist workers (pyproject.toml: -n 4 --dist loadscope), two per core: much of
+# the time goes to real-time runs that sleep between steps. Each module is one unit of work, handed out in
+# collection order, so the modules that take longest are collected first (per-module totals of
+# `pytest --junitxml`, summed by file: 20-160 s each on the shared machine), the ROS 2 and end-to-end ones,
+# which mostly wait, in turn with those that keep a core busy (many `khepera-rhc` processes, compare's 8
+# runs), so that neither the start nor the tail leaves a core idle; the rest keep their order after them.
 LONGEST_FIRST = (
-    "test_ros2_zenoh_bag.py",
     "test_ros2_dds.py",
-    "test_ros2_streams.py",
-    "test_e2e.py",
     "test_exits.py",
+    "test_ros2_zenoh_bag.py",
+    "test_fleet_safety_runs.py",
+    "test_ros2_streams.py",
+    "test_delay.py",
+    "test_e2e.py",
+    "test_compare_report.py",
     "test_recording.py",
+    "test_watchdog.py",
+    "test_plugins.py",
+    "test_inputs.py",
+    "test_fleet_safety.py",
     "test_zenoh.py",
     "test_mock_robot.py",
+    "test_contracts.py",
+    "test_calibrate.py",
     "test_fleet.py",
-    "test_compare_report.py",
+    "test_competitors.py",
+    "test_zenoh_security.py",
+    "test_lifecycle.py",
+    "test_startup.py",
+    "test_kh4mock_runs.py",
 )
 
 
 def pytest_configure(config: pytest.Config) -> None:
     if not hasattr(config, "workerinput"):  # this process, not a pytest-xdist worker, before they start
+        compile_the_sources()
         prepare_solver_cache()
+
+
+# The sources every `khepera-rhc` and `mock-robot` process of the suite imports (the example plugin too).
+SOURCES = ("khepera_rhc", "drivers", "mock_robot", "examples/my_controller/my_controller")
+
+
+def compile_the_sources() -> None:
+    """Write their bytecode (`__pycache__`, git-ignored) once, first: where PYTHONDONTWRITEBYTECODE is set,
+    each of the suite's few hundred processes would otherwise compile them again (0.1 s of CPU each). Where
+    it is not, a process the tests start under a file-size limit (test_exits.py, test_recording.py) would
+    otherwise be the first to write a module's bytecode, cut short, and break every later import of it."""
+    root = Path(__file__).resolve().parent.parent
+    for source in SOURCES:
+        compileall.compile_dir(root / source, quiet=2)
 
 
 def prepare_solver_cache() -> None:
