@@ -71,17 +71,17 @@ if os.environ.get("CI"):
 # The suite runs on 4 pytest-xdist workers (pyproject.toml: -n 4 --dist loadscope), two per core: much of
 # the time goes to real-time runs that sleep between steps. Each module is one unit of work, handed out in
 # collection order, so the modules that take longest are collected first (per-module totals of
-# `pytest --junitxml`, summed by file: 20-160 s each on the shared machine), the ROS 2 and end-to-end ones,
-# which mostly wait, in turn with those that keep a core busy (many `khepera-rhc` processes, compare's 8
-# runs), so that neither the start nor the tail leaves a core idle; the rest keep their order after them.
+# `pytest --junitxml`, summed by file: 20-160 s each on the shared machine); the rest keep their order after
+# them. The first four mostly wait, so that test_e2e.py's runs at once (its signals, then the soak) start
+# beside no busy module; the ones that start many `khepera-rhc` processes come next.
 LONGEST_FIRST = (
-    "test_ros2_dds.py",
-    "test_exits.py",
     "test_ros2_zenoh_bag.py",
-    "test_fleet_safety_runs.py",
+    "test_ros2_dds.py",
     "test_ros2_streams.py",
-    "test_delay.py",
     "test_e2e.py",
+    "test_exits.py",
+    "test_fleet_safety_runs.py",
+    "test_delay.py",
     "test_compare_report.py",
     "test_recording.py",
     "test_watchdog.py",
