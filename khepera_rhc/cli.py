@@ -1147,16 +1147,36 @@ def with_default_foxglove_address(argv: list[str]) -> list[str]:
 
 
 def main() -> None:
+    code: int | None = None
     try:
         app(args=with_default_foxglove_address(sys.argv[1:]))
+    except SystemExit as exc:  # how every command ends (click's standalone mode)
+        code = _exit_status(exc.code)
     finally:
         from khepera_rhc.interrupts import interrupts
 
         interrupts.block()  # a late signal must not change the exit code the run chose
-        try:
-            sys.stdout.flush()
-        except OSError:  # stdout closed (`| head -1`) or the terminal gone: exit quietly all the same
-            _detach(1)
+        for fd, stream in ((1, sys.stdout), (2, sys.stderr)):
+            try:
+                stream.flush()
+            except OSError:  # stdout closed (`| head -1`) or the terminal gone: exit quietly all the same
+                _detach(fd)
+    if code is not None:
+        # Everything is closed and flushed. The interpreter's own shutdown would put the default action
+        # back on the stop signals, and block() holds them only on this thread: a SIGTERM taken then by
+        # another thread (the ROS 2, Zenoh or numba ones) would end the process as -15, not with the
+        # exit code the run chose. Leaving now keeps our (disarmed) handlers to the end.
+        os._exit(code)
+
+
+def _exit_status(code: object) -> int:
+    """sys.exit's argument as an exit status: None 0, an int itself, anything else printed and 1."""
+    if code is None:
+        return 0
+    if isinstance(code, int):
+        return code
+    print(code, file=sys.stderr)
+    return 1
 
 
 if __name__ == "__main__":
