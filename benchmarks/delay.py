@@ -272,6 +272,9 @@ def round_trips(port: str, count: int = 300) -> list[float]:
 
     device = Khepera4.open(port)
     try:
+        # Answered once before timing: a port opened while the watchdog is still reopening its end after
+        # the previous connection's hang-up loses its first requests (retried here for up to 5 s).
+        device.version(deadline=device.clock.monotonic() + 5.0)
         out = []
         for _ in range(count):
             began = time.monotonic()
