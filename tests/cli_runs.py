@@ -271,9 +271,13 @@ def check_soak(run: Run, seconds: int) -> None:
     garbled = sum(e.get("fault") == "garble" for e in entries)
     assert garbled > 0 and summary["link"]["retries"] >= garbled - 1  # a garbled first B is just dropped
     assert summary["failed_steps"] <= steps // 100
-    # No drift, by the loop's clock: every step starts on its own absolute deadline k Ts.
+    # No drift, by the loop's clock: every step starts on its own absolute deadline k Ts. A loaded machine
+    # may hold one wake-up back now and then (a CI run saw one step 75 ms late, at real-time priority);
+    # the step after it is on time again, and lateness never builds up.
     late = [float(r["late_ms"]) for r in rows]
-    assert max(late) < 50 and max(late[-50:]) < 20 and sum(late[-50:]) / 50 < 10, max(late)
+    held = [k for k, ms in enumerate(late) if ms > 20]
+    assert len(held) <= max(2, steps // 100) and not any(b == a + 1 for a, b in zip(held, held[1:])), late
+    assert sum(late[-50:]) / 50 < 10 and max(late) < 150, max(late)  # never a whole step
     # ... and by the robot's: the mock saw the last step's read (N - 1) Ts after the first step's.
     reads = [e["t"] for e in entries if e["rx"] == "R"]
     first_step, last_step = reads[1], reads[-1]  # reads[0] is the loop's start, before step 0
