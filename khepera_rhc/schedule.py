@@ -9,10 +9,10 @@ deadline comes, and the `D` leaves ON the deadline. The lead is not the worst of
 whose counts come later than the lead still gets its command, late, until `LATE_SHARE` of Ts after the
 deadline (and the compensation predicts for the instant it is written), whereas every ms of lead is
 a ms more for the prediction to span, and a ms less between a command and the next `R` (which
-kh4server discards if it arrives while the command is being served). Its `d` comes back while the next step's `R` may already be on its way; replies
-are paired in order by the driver. The next `R` leaves at least `SPACING` after the `D`, because
-kh4server discards whatever reached it before it replied: an `R` arriving while the `D` is being served
-would be lost.
+kh4server discards if it arrives while the command is being served). Its `d` comes back while the next
+step's `R` may already be on its way; replies are paired in order by the driver. The next `R` leaves at
+least `SPACING` after the `D`, because kh4server discards whatever reached it before it replied: an `R`
+arriving while the `D` is being served would be lost.
 
 A device without them (a test double) keeps the old schedule: `R` on the deadline, then the command and
 its `d` within the step, two round trips.
